@@ -1,0 +1,40 @@
+# Two commands do everything on a fresh machine:
+#   make serve   set up .venv and start the studio on the shipped memory and first example scene
+#   make test    set up .venv (+ dev tools, Chromium) and run lint, type check and the whole suite
+.PHONY: serve test lint typecheck pytest bench setup setup-dev clean
+
+VENV := .venv
+BIN := $(VENV)/bin
+HOST ?= 127.0.0.1
+PORT ?= 8080
+
+setup:
+	@tools/bootstrap.sh run
+
+setup-dev:
+	@tools/bootstrap.sh dev
+
+serve: setup
+	$(BIN)/grim-studio serve --memory memory_store --host $(HOST) --port $(PORT)
+
+lint: setup-dev
+	$(BIN)/ruff check grim grim_studio tests benchmarks examples
+	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples
+
+typecheck: setup-dev
+	$(BIN)/mypy grim grim_studio
+
+pytest: setup-dev
+	$(BIN)/python -m pytest
+
+test: setup-dev
+	$(BIN)/ruff check grim grim_studio tests benchmarks examples
+	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples
+	$(BIN)/mypy grim grim_studio
+	$(BIN)/python -m pytest
+
+bench: setup-dev
+	$(BIN)/python benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,265 @@
+"""THE parallel-jaw gripper convention of GRIM, the converters to outside formats, and the
+gripper model used for drawing and collision checks.
+
+Internal convention (every grasp pose inside ``grim`` uses it)
+-------------------------------------------------------------
+A grasp pose is a rigid transform ``T_object_from_gripper`` (4x4, metres) whose gripper frame is:
+
+* origin  -- the **grasp centre**: the midpoint between the two finger pads, i.e. the point the
+  jaws close on;
+* ``+x``  -- the **approach** direction (from the palm towards the object);
+* ``+y``  -- the **closing** axis (the two fingers sit at ``±width/2`` along it);
+* ``+z``  -- ``x × y`` (right-handed), the finger "thickness" direction.
+
+In a :class:`~grim.types.GraspSet` this is ``rotations[i]`` (columns are the x/y/z axes above,
+expressed in the object/scene frame) and ``translations[i]`` (the grasp centre).
+
+Outside formats and the exact maps
+----------------------------------
+* **TaskGrasp** 4x4 (``grasps/<id>/grasp.npy``): approach ``+x``, fingers at ``±y``, origin
+  between the fingers -- the same frame as ours, so the map is the identity (exact).
+* **graspnet** ``GraspGroup`` rows, 17 floats ``[score, width, height, depth, R (9, row-major),
+  t (3), object_id]``: rotation columns are approach ``x`` / closing ``y`` / ``z``; ``t`` is the
+  grasp centre. Identity on the pose; ``score/height/depth/object_id`` ride along as named fields
+  so the round trip is exact.
+* **ACRONYM / GraspGen** 4x4: approach ``+z``, closing ``+x``, origin at the gripper *base*
+  (the Franka hand flange side). ``R_ours = R_acronym @ P`` with ``P = [e_z | e_x | e_y]`` and
+  ``t_ours = t_acronym + ACRONYM_BASE_TO_CENTRE · z_acronym`` (0.1034 m, the Franka hand's
+  flange-to-TCP distance, the centre between the finger pads).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from grim._validate import as_array
+from grim.errors import InputError
+
+APPROACH_AXIS = 0
+"""Column of a grasp rotation that is the approach direction (``x``)."""
+CLOSING_AXIS = 1
+"""Column of a grasp rotation that is the closing direction (``y``)."""
+
+ACRONYM_BASE_TO_CENTRE = 0.1034
+"""Metres from ACRONYM's gripper origin (hand base) to the grasp centre, along its ``+z``."""
+
+# Columns of P are the ACRONYM-frame coordinates of our x (approach = acronym z),
+# y (closing = acronym x) and z (= acronym y) axes.
+_P_ACRONYM_FROM_OURS = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+GRASPNET_ROW_LEN = 17
+
+
+def _as_poses(poses: np.ndarray, name: str) -> np.ndarray:
+    arr = as_array(poses, name)
+    if arr.shape == (4, 4):
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+        raise InputError(f"{name}: expected 4x4 pose(s), shape (4,4) or (N,4,4); got {arr.shape}")
+    return arr
+
+
+def check_rotations(rotations: np.ndarray, name: str = "rotations", tol: float = 1e-4) -> None:
+    """Raise :class:`InputError` unless every ``(3,3)`` matrix is a proper rotation."""
+    if len(rotations) == 0:
+        return
+    eye = np.eye(3)
+    err = np.abs(np.einsum("nji,njk->nik", rotations, rotations) - eye).max(axis=(1, 2))
+    det = np.linalg.det(rotations)
+    bad = np.flatnonzero((err > tol) | (det < 0))
+    if bad.size:
+        raise InputError(
+            f"{name}: {bad.size} matrices are not proper rotations (first bad index {bad[0]}, "
+            f"orthogonality error {err[bad[0]]:.2e}, det {det[bad[0]]:.3f})"
+        )
+
+
+def poses_from_rt(rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+    """Stack ``(N,3,3)`` rotations and ``(N,3)`` translations into ``(N,4,4)`` poses."""
+    n = len(rotations)
+    out = np.zeros((n, 4, 4))
+    out[:, :3, :3] = rotations
+    out[:, :3, 3] = translations
+    out[:, 3, 3] = 1.0
+    return out
+
+
+# ---- TaskGrasp -------------------------------------------------------------------------------
+
+
+def taskgrasp_to_internal(poses: np.ndarray) -> np.ndarray:
+    """TaskGrasp 4x4 pose(s) -> internal ``(N,4,4)`` (identity map; validated)."""
+    arr = _as_poses(poses, "taskgrasp poses")
+    check_rotations(arr[:, :3, :3], "taskgrasp poses")
+    return arr.copy()
+
+
+def internal_to_taskgrasp(poses: np.ndarray) -> np.ndarray:
+    """Internal ``(N,4,4)`` -> TaskGrasp 4x4 (identity map)."""
+    return _as_poses(poses, "internal poses").copy()
+
+
+# ---- ACRONYM / GraspGen ----------------------------------------------------------------------
+
+
+def acronym_to_internal(poses: np.ndarray) -> np.ndarray:
+    """ACRONYM/GraspGen 4x4 (approach +z, closing x, origin at the base) -> internal."""
+    arr = _as_poses(poses, "acronym poses")
+    check_rotations(arr[:, :3, :3], "acronym poses")
+    out = np.zeros_like(arr)
+    out[:, :3, :3] = arr[:, :3, :3] @ _P_ACRONYM_FROM_OURS
+    out[:, :3, 3] = arr[:, :3, 3] + ACRONYM_BASE_TO_CENTRE * arr[:, :3, 2]
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def internal_to_acronym(poses: np.ndarray) -> np.ndarray:
+    """Internal -> ACRONYM/GraspGen 4x4 (exact inverse of :func:`acronym_to_internal`)."""
+    arr = _as_poses(poses, "internal poses")
+    out = np.zeros_like(arr)
+    out[:, :3, :3] = arr[:, :3, :3] @ _P_ACRONYM_FROM_OURS.T
+    out[:, :3, 3] = arr[:, :3, 3] - ACRONYM_BASE_TO_CENTRE * arr[:, :3, APPROACH_AXIS]
+    out[:, 3, 3] = 1.0
+    return out
+
+
+# ---- graspnet --------------------------------------------------------------------------------
+
+
+def graspnet_rows_split(rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Split graspnet ``(N,17)`` rows into named parts: score, width, height, depth,
+    rotations (N,3,3), translations (N,3), object_id."""
+    arr = as_array(rows, "graspnet rows")
+    if arr.ndim == 1 and arr.shape[0] == GRASPNET_ROW_LEN:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != GRASPNET_ROW_LEN:
+        raise InputError(
+            f"graspnet rows: expected shape (N, {GRASPNET_ROW_LEN}) "
+            "[score, width, height, depth, R(9), t(3), object_id]; got " + str(arr.shape)
+        )
+    rot = arr[:, 4:13].reshape(-1, 3, 3)
+    check_rotations(rot, "graspnet rows")
+    return {
+        "score": arr[:, 0].copy(),
+        "width": arr[:, 1].copy(),
+        "height": arr[:, 2].copy(),
+        "depth": arr[:, 3].copy(),
+        "rotations": rot.copy(),
+        "translations": arr[:, 13:16].copy(),
+        "object_id": arr[:, 16].copy(),
+    }
+
+
+def graspnet_rows_join(
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    width: np.ndarray,
+    score: np.ndarray | None = None,
+    height: np.ndarray | None = None,
+    depth: np.ndarray | None = None,
+    object_id: np.ndarray | None = None,
+) -> np.ndarray:
+    """Build graspnet ``(N,17)`` rows; missing score 0, height 0.02, depth 0.02, object_id -1."""
+    n = len(rotations)
+
+    def col(v: np.ndarray | None, default: float) -> np.ndarray:
+        return np.full(n, default) if v is None else np.asarray(v, dtype=np.float64)
+
+    rows = np.zeros((n, GRASPNET_ROW_LEN))
+    rows[:, 0] = col(score, 0.0)
+    rows[:, 1] = col(width, 0.0)
+    rows[:, 2] = col(height, 0.02)
+    rows[:, 3] = col(depth, 0.02)
+    rows[:, 4:13] = np.asarray(rotations).reshape(n, 9)
+    rows[:, 13:16] = translations
+    rows[:, 16] = col(object_id, -1.0)
+    return rows
+
+
+# ---- the gripper model -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GripperModel:
+    """A parallel-jaw gripper, in the internal gripper frame (see the module docstring).
+
+    Dimensions default to a Franka Emika hand. All lengths in metres.
+
+    Attributes:
+        max_width: largest opening between the finger pads.
+        finger_length: length of each finger along the approach axis ``x``.
+        finger_tip_beyond_centre: how far the finger tips reach past the grasp centre along ``+x``
+            (the pads are centred on the origin when this is half the pad length).
+        finger_thickness: finger size along the closing axis ``y``.
+        finger_breadth: finger size along ``z``.
+        palm_depth: palm size along ``x`` (it sits behind the fingers).
+        palm_breadth: palm size along ``z``.
+        stem_length: a drawn stem behind the palm (the wrist), not used for collision.
+    """
+
+    max_width: float = 0.08
+    finger_length: float = 0.045
+    finger_tip_beyond_centre: float = 0.01
+    finger_thickness: float = 0.01
+    finger_breadth: float = 0.02
+    palm_depth: float = 0.02
+    palm_breadth: float = 0.02
+    stem_length: float = 0.04
+
+    @property
+    def finger_base_x(self) -> float:
+        """x of the finger roots (where the palm begins)."""
+        return self.finger_tip_beyond_centre - self.finger_length
+
+    def boxes(self, width: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Collision boxes ``(centre (3,), half_extents (3,))`` in the gripper frame for an
+        opening ``width``: left finger, right finger, palm."""
+        w = float(np.clip(width, 0.0, self.max_width))
+        fx = self.finger_tip_beyond_centre - self.finger_length / 2
+        fy = w / 2 + self.finger_thickness / 2
+        half_f = np.array(
+            [self.finger_length / 2, self.finger_thickness / 2, self.finger_breadth / 2]
+        )
+        palm_c = np.array([self.finger_base_x - self.palm_depth / 2, 0.0, 0.0])
+        half_p = np.array(
+            [self.palm_depth / 2, w / 2 + self.finger_thickness, self.palm_breadth / 2]
+        )
+        return [
+            (np.array([fx, -fy, 0.0]), half_f),
+            (np.array([fx, fy, 0.0]), half_f),
+            (palm_c, half_p),
+        ]
+
+    def closing_region(self, width: float) -> tuple[np.ndarray, np.ndarray]:
+        """Box ``(centre, half_extents)`` swept by the finger pads between the fingers."""
+        w = float(np.clip(width, 0.0, self.max_width))
+        cx = self.finger_tip_beyond_centre - self.finger_length / 2
+        return (
+            np.array([cx, 0.0, 0.0]),
+            np.array([self.finger_length / 2, w / 2, self.finger_breadth / 2]),
+        )
+
+    def mesh(self, width: float | None = None) -> trimesh.Trimesh:
+        """A triangle mesh of the gripper (fingers, palm, stem) in the gripper frame."""
+        w = self.max_width if width is None else width
+        parts = []
+        for centre, half in self.boxes(w):
+            box = trimesh.creation.box(extents=2 * half)
+            box.apply_translation(centre)
+            parts.append(box)
+        stem = trimesh.creation.box(
+            extents=[self.stem_length, self.finger_thickness, self.finger_thickness]
+        )
+        stem.apply_translation(
+            [self.finger_base_x - self.palm_depth - self.stem_length / 2, 0.0, 0.0]
+        )
+        parts.append(stem)
+        mesh = trimesh.util.concatenate(parts)
+        assert isinstance(mesh, trimesh.Trimesh)
+        return mesh
+
+
+DEFAULT_GRIPPER = GripperModel()

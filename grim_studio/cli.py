@@ -1,0 +1,54 @@
+"""``grim-studio``: the command line. A thin click layer over :mod:`grim`.
+
+Every error GRIM raises on purpose becomes one clear line on stderr and exit code 1 (never a
+traceback); click's own usage errors exit 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Any
+
+import click
+
+from grim.errors import GrimError
+from grim_studio import __version__
+
+
+class GrimGroup(click.Group):
+    """A click group that turns :class:`GrimError` (and OSError) into a one-line error."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except (GrimError, OSError) as exc:
+            raise click.ClickException(str(exc)) from exc
+
+    def group(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("cls", GrimGroup)
+        return super().group(*args, **kwargs)
+
+
+@click.group(cls=GrimGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="grim-studio")
+@click.option("-v", "--verbose", is_flag=True, help="Log progress to stderr.")
+def main(verbose: bool) -> None:
+    """GRIM Studio: task-oriented grasping by retrieval, semantic alignment and transfer."""
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _register() -> None:
+    from grim_studio.commands.memory import memory
+
+    main.add_command(memory)
+
+
+_register()
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

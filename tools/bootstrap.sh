@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up of the checkout's .venv (and, as root on Debian, the few system
+# libraries it needs). Fast when already done: a stamp keyed on pyproject.toml skips pip.
+#   tools/bootstrap.sh          runtime only (for `make serve`)
+#   tools/bootstrap.sh dev      runtime + dev extras + Chromium for browser tests (`make test`)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MODE="${1:-run}"
+PY="${PYTHON:-python3}"
+VENV=.venv
+
+apt_install() {
+  # Install Debian packages when we are root and they are missing; otherwise say what is needed.
+  local missing=()
+  for pkg in "$@"; do
+    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+  done
+  [ ${#missing[@]} -eq 0 ] && return 0
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "bootstrap: apt-get install ${missing[*]}"
+    apt-get update -qq >/dev/null || true
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  else
+    echo "bootstrap: please install these Debian packages: ${missing[*]}" >&2
+  fi
+}
+
+# open3d's wheel links libusb and libgomp.
+if command -v dpkg-query >/dev/null; then
+  apt_install libusb-1.0-0 libgomp1
+  if [ "$MODE" = dev ] && [ ! -x /usr/bin/chromium ]; then
+    apt_install chromium
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "bootstrap: creating $VENV with $($PY --version)"
+  "$PY" -m venv "$VENV"
+fi
+PIP="$VENV/bin/python -m pip"
+
+# Torch first, from the CPU wheel: an unpinned torch would pull a multi-GB CUDA build.
+if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
+  echo "bootstrap: installing torch==2.13.0 (CPU)"
+  $PIP install -q --disable-pip-version-check torch==2.13.0
+fi
+
+extras="examples"
+[ "$MODE" = dev ] && extras="dev,examples"
+key=$( (cat pyproject.toml; echo "$extras") | sha256sum | cut -c1-16)
+stamp="$VENV/.grim-installed-$key"
+if [ ! -f "$stamp" ]; then
+  echo "bootstrap: installing grim-studio[$extras] (editable)"
+  $PIP install -q --disable-pip-version-check -e ".[$extras]"
+  rm -f "$VENV"/.grim-installed-*
+  touch "$stamp"
+fi
