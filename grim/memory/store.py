@@ -1,0 +1,1128 @@
+"""The memory store on disk: versioned, human-readable, crash-safe, safe for concurrent writers.
+
+On-disk layout
+--------------
+::
+
+    <root>/
+      store.json                 {"schema": "grim-memory", "version": 1, "generation": G, ...}
+      .lock                      fcntl.flock target; every write holds it exclusively
+      entries/<id>/
+        rev-<n>.json             metadata of revision n (schema "grim-memory-entry" v1): id,
+                                 object_name, task, source, created, provenance, revision,
+                                 feature_model, text_model, grasp {pose: 4x4 nested list, width},
+                                 arrays {file, sha256, size, keys}
+        rev-<n>.npz              the arrays of revision n (numbers only, read with
+                                 allow_pickle=False); a revision that changes no array
+                                 references the previous revision's .npz instead of copying it
+        HEAD                     the current revision number ("3\\n")
+      trash/<id>/                deleted entries, same layout (``restore`` moves them back)
+      index.npz                  cached global descriptors of the live entries (one read gives a
+                                 :class:`~grim.types.MemoryIndex`), stamped with the generation
+      index.json                 a human-readable summary of index.npz (never read back)
+      staging/<token>/           transient: where new entries are assembled before they move in
+
+Consistency rules
+-----------------
+* Every write runs under the exclusive file lock (plus a :class:`threading.RLock`, so one store
+  object is safe to use from a thread pool). A lock not obtained within ``lock_timeout`` seconds
+  raises :class:`~grim.errors.MemoryStoreError`.
+* Each write first bumps ``generation`` in ``store.json``, then changes entries, then refreshes the
+  index stamped with the new generation. The index is fresh iff its stamp equals the store's
+  generation, so an interrupted write can only leave it stale (it is rebuilt lazily), never wrong.
+  :meth:`MemoryStore.generation` lets a UI notice changes made by other processes.
+* Files are written atomically: a temp file in the same folder, fsync, ``os.replace``, fsync of
+  the folder. New entries are assembled completely in ``staging/`` (arrays, then metadata, then
+  HEAD), a ``COMMITTED`` marker is written, and only then are the entry folders renamed into
+  ``entries/``. A correction writes arrays, then metadata, then HEAD (HEAD is the commit point).
+  Readers therefore never see half-written entries.
+* Recovery runs at the start of every write (and in :meth:`MemoryStore.recover`): staging folders
+  with a ``COMMITTED`` marker are rolled forward, those without are removed; temp files and
+  revisions above HEAD left by a killed writer are removed. Entries that are corrupt anyway
+  (bad checksum, unreadable metadata, a HEAD pointing nowhere) are never deleted: they are skipped
+  by readers and reported by :meth:`MemoryStore.problems` and :meth:`MemoryStore.verify`.
+
+Ids are one namespace across ``entries/`` and ``trash/``: an id in the trash cannot be reused
+until it is restored or purged.
+
+Mixed backbones
+---------------
+Entries featurized by different backbones may coexist, but a :class:`~grim.types.MemoryIndex`
+holds one ``feature_model``: the **most common** ``(feature_model, feature_dim)`` among the
+featurized live entries wins (ties broken by name). Rows of entries with other (or no) features are
+zero -- their visual cosine is 0, they stay retrievable by task -- and are listed, with the reason,
+by :meth:`MemoryStore.index_gaps`. Refusing instead would make a whole memory unusable while it is
+being re-featurized; a zero row degrades one entry, visibly. Task embeddings follow the same rule.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import fcntl
+import io
+import logging
+import os
+import re
+import secrets
+import shutil
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from grim.errors import InputError, MemoryStoreError
+from grim.memory._codec import (
+    EntrySummary,
+    check_meta,
+    decode_entry,
+    dumps_meta,
+    encode_entry,
+    loads_json,
+    normalized,
+    sha256_hex,
+    summary_from_meta,
+)
+from grim.types import SOURCES, Grasp, MemoryEntry, MemoryIndex, check_entry_id, utc_now
+
+log = logging.getLogger(__name__)
+
+STORE_SCHEMA = "grim-memory"
+STORE_VERSION = 1
+INDEX_SCHEMA = "grim-memory-index"
+INDEX_VERSION = 1
+
+OnConflict = Literal["error", "new-id", "skip"]
+ON_CONFLICT: tuple[str, ...] = ("error", "new-id", "skip")
+
+_REV_JSON = re.compile(r"^rev-([1-9][0-9]*)\.json$")
+_REV_ANY = re.compile(r"^rev-([1-9][0-9]*)\.(json|npz)$")
+_TMP_PREFIX = ".tmp-"
+_COMMITTED = "COMMITTED"
+_ALLOWED_IN_NEW_ROOT = re.compile(r"^(\..*|README.*)$")
+
+PAUSE_ENV = "GRIM_MEMORY_TEST_PAUSE"
+"""Crash-test hook: ``"<point>:<marker file>"`` makes a writer create the marker file and sleep
+at ``<point>`` (``after-generation``, ``after-arrays``, ``after-metadata``, ``before-commit``,
+``mid-commit``, ``after-commit``), so a test can SIGKILL it there. Inert when unset."""
+
+
+def _pause_point(point: str) -> None:
+    spec = os.environ.get(PAUSE_ENV)
+    if not spec:
+        return
+    want, _, marker = spec.partition(":")
+    if want != point:
+        return
+    Path(marker).write_text(str(os.getpid()))
+    time.sleep(600)
+
+
+# ---- atomic file helpers ---------------------------------------------------------------------
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, replace)."""
+    tmp = path.parent / f"{_TMP_PREFIX}{os.getpid()}-{secrets.token_hex(4)}-{path.name}"
+    try:
+        _write_synced(tmp, data)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+
+
+def _slug(text: str) -> str:
+    s = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:40].strip("-")
+    return s or "entry"
+
+
+# ---- index rows --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Row:
+    """What the index needs to know about one live entry."""
+
+    id: str
+    object_name: str
+    task: str
+    source: str
+    revision: int
+    feature_model: str | None
+    visual: np.ndarray | None  # (D,) L2-normalised mean feature
+    text_model: str | None
+    text: np.ndarray | None  # (E,) L2-normalised task embedding
+
+
+_OK, _ABSENT, _MISMATCH = 0, 1, 2
+
+
+def _pick_model(keys: Sequence[tuple[str, int] | None]) -> tuple[str, int] | None:
+    counts = Counter(k for k in keys if k is not None)
+    if not counts:
+        return None
+    return min(counts, key=lambda k: (-counts[k], k))
+
+
+def _assemble(
+    rows: Sequence[_Row], generation: int
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Index arrays (for index.npz) and the readable summary (index.json) of ``rows``."""
+    rows = sorted(rows, key=lambda r: r.id)
+    m = len(rows)
+    out: dict[str, np.ndarray] = {"generation": np.array(generation, dtype=np.int64)}
+    info: dict[str, Any] = {}
+    for kind, model_attr, vec_attr in (
+        ("visual", "feature_model", "visual"),
+        ("text", "text_model", "text"),
+    ):
+        keys: list[tuple[str, int] | None] = []
+        for r in rows:
+            vec = getattr(r, vec_attr)
+            keys.append(None if vec is None else (getattr(r, model_attr), int(vec.shape[0])))
+        chosen = _pick_model(keys)
+        dim = 0 if chosen is None else chosen[1]
+        mat = np.zeros((m, dim), dtype=np.float32)
+        status = np.full(m, _ABSENT, dtype=np.int8)
+        missing: dict[str, str] = {}
+        for i, (r, k) in enumerate(zip(rows, keys, strict=True)):
+            if k is None:
+                missing[r.id] = "no features" if kind == "visual" else "no task embedding"
+            elif k == chosen:
+                mat[i] = getattr(r, vec_attr)
+                status[i] = _OK
+            else:
+                status[i] = _MISMATCH
+                assert chosen is not None
+                missing[r.id] = (
+                    f"{'features' if kind == 'visual' else 'embedding'} from {k[0]} ({k[1]}-d); "
+                    f"the index uses {chosen[0]} ({chosen[1]}-d)"
+                )
+        out[kind] = mat
+        out[f"{kind}_status"] = status
+        out[f"{kind}_model"] = np.array("" if chosen is None else chosen[0])
+        info[f"{kind}_model"] = None if chosen is None else chosen[0]
+        info[f"{kind}_missing"] = missing
+    for name in ("id", "object_name", "task", "source"):
+        out[name + "s"] = np.array([getattr(r, name) for r in rows], dtype=str).reshape(m)
+    out["revisions"] = np.array([r.revision for r in rows], dtype=np.int64).reshape(m)
+    summary = {
+        "schema": INDEX_SCHEMA,
+        "version": INDEX_VERSION,
+        "generation": generation,
+        "entries": m,
+        "feature_model": info["visual_model"],
+        "text_model": info["text_model"],
+        "visual_missing": info["visual_missing"],
+        "text_missing": info["text_missing"],
+        "ids": [r.id for r in rows],
+        "note": "informational copy of index.npz; grim reads index.npz only",
+    }
+    return out, summary
+
+
+def _index_from_arrays(raw: dict[str, np.ndarray]) -> MemoryIndex:
+    fm = str(raw["visual_model"]) or None
+    tm = str(raw["text_model"]) or None
+    return MemoryIndex(
+        ids=tuple(str(s) for s in raw["ids"]),
+        object_names=tuple(str(s) for s in raw["object_names"]),
+        tasks=tuple(str(s) for s in raw["tasks"]),
+        sources=tuple(str(s) for s in raw["sources"]),
+        visual=raw["visual"],
+        feature_model=fm,
+        task_embeddings=raw["text"],
+        text_model=tm,
+    )
+
+
+def _rows_from_arrays(raw: dict[str, np.ndarray]) -> list[_Row] | None:
+    """Rows back from a stored index, or ``None`` when some row was excluded for a model
+    mismatch (its vector is not stored, so only a full rebuild can re-decide the majority)."""
+    if np.any(raw["visual_status"] == _MISMATCH) or np.any(raw["text_status"] == _MISMATCH):
+        return None
+    fm = str(raw["visual_model"]) or None
+    tm = str(raw["text_model"]) or None
+    rows = []
+    for i, eid in enumerate(raw["ids"]):
+        vis_ok = raw["visual_status"][i] == _OK
+        txt_ok = raw["text_status"][i] == _OK
+        rows.append(
+            _Row(
+                id=str(eid),
+                object_name=str(raw["object_names"][i]),
+                task=str(raw["tasks"][i]),
+                source=str(raw["sources"][i]),
+                revision=int(raw["revisions"][i]),
+                feature_model=fm if vis_ok else None,
+                visual=raw["visual"][i] if vis_ok else None,
+                text_model=tm if txt_ok else None,
+                text=raw["text"][i] if txt_ok else None,
+            )
+        )
+    return rows
+
+
+_INDEX_KEYS = frozenset(
+    {
+        "generation",
+        "ids",
+        "object_names",
+        "tasks",
+        "sources",
+        "revisions",
+        "visual",
+        "visual_status",
+        "visual_model",
+        "text",
+        "text_status",
+        "text_model",
+    }
+)
+
+
+# ---- the store ---------------------------------------------------------------------------------
+
+
+class MemoryStore:
+    """A folder of memory entries with revisions, a trash, and a cached retrieval index.
+
+    Args:
+        root: the store folder (``memory_store/`` by default in the CLI).
+        create: make a new, empty store when ``root`` holds none (``root`` may be missing or an
+            empty folder). With ``create=False`` a missing store raises MemoryStoreError.
+        lock_timeout: seconds to wait for the inter-process write lock.
+
+    See the module docstring for the layout and the consistency rules.
+    """
+
+    def __init__(
+        self, root: Path | str, *, create: bool = True, lock_timeout: float = 30.0
+    ) -> None:
+        self.root = Path(root)
+        self.lock_timeout = float(lock_timeout)
+        self._rlock = threading.RLock()
+        self._lock_fd: int | None = None
+        self._lock_depth = 0
+        self._index_cache: tuple[int, MemoryIndex, dict[str, np.ndarray]] | None = None
+        self._open(create)
+
+    def __repr__(self) -> str:
+        return f"MemoryStore({str(self.root)!r})"
+
+    # -- paths ---------------------------------------------------------------------------------
+
+    @property
+    def _store_json(self) -> Path:
+        return self.root / "store.json"
+
+    @property
+    def _entries(self) -> Path:
+        return self.root / "entries"
+
+    @property
+    def _trash(self) -> Path:
+        return self.root / "trash"
+
+    @property
+    def _staging(self) -> Path:
+        return self.root / "staging"
+
+    # -- opening and store.json ------------------------------------------------------------------
+
+    def _open(self, create: bool) -> None:
+        if self._store_json.exists():
+            self._read_store_json()
+            return
+        if not create:
+            raise MemoryStoreError(
+                f"{self.root} is not a memory store (no store.json); "
+                "create one with `grim-studio memory add` or `memory import`"
+            )
+        if self.root.exists():
+            if not self.root.is_dir():
+                raise MemoryStoreError(f"{self.root} exists and is not a folder")
+            stray = [p.name for p in self.root.iterdir() if not _ALLOWED_IN_NEW_ROOT.match(p.name)]
+            if stray:
+                raise MemoryStoreError(
+                    f"refusing to create a memory store in {self.root}: the folder is not empty "
+                    f"and holds no store.json (found {', '.join(sorted(stray)[:5])})"
+                )
+        self.root.mkdir(parents=True, exist_ok=True)
+        with self._write_lock(recover=False):
+            if not self._store_json.exists():
+                for d in (self._entries, self._trash, self._staging):
+                    d.mkdir(exist_ok=True)
+                meta = {
+                    "schema": STORE_SCHEMA,
+                    "version": STORE_VERSION,
+                    "generation": 0,
+                    "created": utc_now(),
+                    "updated": utc_now(),
+                }
+                atomic_write(self._store_json, dumps_meta(meta))
+                self._write_index([], 0)
+
+    def _read_store_json(self) -> dict[str, Any]:
+        try:
+            data = self._store_json.read_bytes()
+        except FileNotFoundError as exc:
+            raise MemoryStoreError(f"{self.root}: store.json is missing") from exc
+        meta = loads_json(data, f"{self._store_json}")
+        if not isinstance(meta, dict) or meta.get("schema") != STORE_SCHEMA:
+            raise MemoryStoreError(f"{self._store_json}: not a grim memory store (schema)")
+        version = meta.get("version")
+        if not isinstance(version, int) or isinstance(version, bool):
+            raise MemoryStoreError(f"{self._store_json}: version must be an integer")
+        if version > STORE_VERSION:
+            raise MemoryStoreError(
+                f"{self._store_json}: store version {version} is newer than this grim "
+                f"understands ({STORE_VERSION}); upgrade grim"
+            )
+        if version < 1:
+            raise MemoryStoreError(f"{self._store_json}: unknown store version {version}")
+        gen = meta.get("generation")
+        if not isinstance(gen, int) or isinstance(gen, bool) or gen < 0:
+            raise MemoryStoreError(f"{self._store_json}: generation must be an integer >= 0")
+        return meta
+
+    def generation(self) -> int:
+        """A counter bumped by every write (by any process); compare to notice changes."""
+        return int(self._read_store_json()["generation"])
+
+    def _bump_generation(self) -> int:
+        meta = self._read_store_json()
+        meta["generation"] = int(meta["generation"]) + 1
+        meta["updated"] = utc_now()
+        atomic_write(self._store_json, dumps_meta(meta))
+        return int(meta["generation"])
+
+    # -- locking -------------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def _write_lock(self, *, recover: bool = True) -> Iterator[None]:
+        """Hold the thread lock and the exclusive inter-process lock (re-entrant)."""
+        with self._rlock:
+            if self._lock_depth == 0:
+                fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+                deadline = time.monotonic() + self.lock_timeout
+                while True:
+                    try:
+                        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                        break
+                    except BlockingIOError:
+                        if time.monotonic() >= deadline:
+                            os.close(fd)
+                            raise MemoryStoreError(
+                                f"memory store {self.root} is locked by another writer "
+                                f"(waited {self.lock_timeout:g} s)"
+                            ) from None
+                        time.sleep(0.005)
+                self._lock_fd = fd
+            self._lock_depth += 1
+            try:
+                if recover and self._lock_depth == 1:
+                    self._quick_recover()
+                yield
+            finally:
+                self._lock_depth -= 1
+                if self._lock_depth == 0 and self._lock_fd is not None:
+                    fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+                    os.close(self._lock_fd)
+                    self._lock_fd = None
+
+    # -- recovery ------------------------------------------------------------------------------
+
+    def _quick_recover(self) -> list[str]:
+        """Finish or undo what a killed writer left in staging/ and at the root (under lock)."""
+        notes: list[str] = []
+        for tmp in self.root.glob(_TMP_PREFIX + "*"):
+            tmp.unlink(missing_ok=True)
+            notes.append(f"removed temp file {tmp.name} of an interrupted write")
+        if not self._staging.is_dir():
+            return notes
+        moved = False
+        for stage in sorted(self._staging.iterdir()):
+            if stage.is_dir() and (stage / _COMMITTED).is_file():
+                self._entries.mkdir(exist_ok=True)
+                for child in sorted(stage.iterdir()):
+                    if child.is_dir() and not (self._entries / child.name).exists():
+                        os.rename(child, self._entries / child.name)
+                        moved = True
+                        notes.append(f"completed an interrupted write: entries/{child.name}")
+                _fsync_dir(self._entries)
+            else:
+                notes.append(f"removed uncommitted staging/{stage.name} of an interrupted write")
+            if stage.is_dir():
+                shutil.rmtree(stage)
+            else:
+                stage.unlink(missing_ok=True)
+        if moved:
+            self._bump_generation()
+        for note in notes:
+            log.info("%s: %s", self.root, note)
+        return notes
+
+    def _clean_entry_dir(self, d: Path) -> list[str]:
+        """Remove temp files and revisions above HEAD left in one entry folder (under lock)."""
+        notes = []
+        head = self._head_or_none(d)
+        for f in d.iterdir():
+            m = _REV_ANY.match(f.name)
+            if f.name.startswith(_TMP_PREFIX) or (
+                head is not None and m is not None and int(m.group(1)) > head
+            ):
+                f.unlink(missing_ok=True)
+                notes.append(f"removed {d.parent.name}/{d.name}/{f.name} of an interrupted write")
+        return notes
+
+    def recover(self) -> list[str]:
+        """Clean up after killed writers (rolls committed imports forward, removes uncommitted
+        leftovers) and return what was done. Never deletes committed data."""
+        with self._write_lock(recover=False):
+            notes = self._quick_recover()
+            for base in (self._entries, self._trash):
+                if base.is_dir():
+                    for d in sorted(base.iterdir()):
+                        if d.is_dir():
+                            notes.extend(self._clean_entry_dir(d))
+        return notes
+
+    # -- reading -------------------------------------------------------------------------------
+
+    def _head_or_none(self, d: Path) -> int | None:
+        try:
+            text = (d / "HEAD").read_text(encoding="utf-8")
+        except (FileNotFoundError, NotADirectoryError, UnicodeDecodeError):
+            return None
+        if not re.fullmatch(r"[1-9][0-9]*\n?", text):
+            return None
+        return int(text)
+
+    def _head(self, d: Path) -> int:
+        label = f"{d.parent.name}/{d.name}"
+        if not (d / "HEAD").is_file():
+            raise MemoryStoreError(f"{label}: HEAD is missing (partial or damaged entry)")
+        head = self._head_or_none(d)
+        if head is None:
+            raise MemoryStoreError(f"{label}: HEAD does not hold a revision number")
+        if not (d / f"rev-{head}.json").is_file():
+            raise MemoryStoreError(f"{label}: HEAD points to revision {head}, which is missing")
+        return head
+
+    def _read_meta(self, d: Path, rev: int) -> dict[str, Any]:
+        where = f"{d.parent.name}/{d.name}/rev-{rev}.json"
+        meta = check_meta(loads_json((d / f"rev-{rev}.json").read_bytes(), where), where)
+        if meta["id"] != d.name or meta["revision"] != rev:
+            raise MemoryStoreError(
+                f"{where}: holds id {meta['id']!r} revision {meta['revision']}, expected "
+                f"{d.name!r} revision {rev}"
+            )
+        if not _REV_ANY.match(meta["arrays"]["file"]) or not meta["arrays"]["file"].endswith(
+            ".npz"
+        ):
+            raise MemoryStoreError(f"{where}: bad arrays file name {meta['arrays']['file']!r}")
+        return meta
+
+    def _load(self, d: Path, rev: int) -> MemoryEntry:
+        where = f"{d.parent.name}/{d.name}/rev-{rev}"
+        try:
+            meta = self._read_meta(d, rev)
+            data = (d / meta["arrays"]["file"]).read_bytes()
+        except FileNotFoundError as exc:
+            raise MemoryStoreError(f"{where}: file missing ({exc.filename})") from exc
+        return decode_entry(meta, data, where)
+
+    def _live_dir(self, entry_id: str) -> Path:
+        check_entry_id(entry_id)
+        d = self._entries / entry_id
+        if not d.is_dir():
+            hint = (
+                " (it is in the trash; restore it first)"
+                if (self._trash / entry_id).is_dir()
+                else ""
+            )
+            raise MemoryStoreError(f"no entry {entry_id!r} in {self.root}{hint}")
+        return d
+
+    def get(self, entry_id: str, revision: int | None = None) -> MemoryEntry:
+        """The entry at its current revision (or at ``revision``)."""
+        d = self._live_dir(entry_id)
+        head = self._head(d)
+        rev = head if revision is None else revision
+        if not isinstance(rev, int) or not 1 <= rev <= head:
+            raise MemoryStoreError(f"entry {entry_id!r} has revisions 1..{head}, not {revision!r}")
+        return self._load(d, rev)
+
+    def _list(self, base: Path) -> list[str]:
+        if not base.is_dir():
+            return []
+        out = []
+        for d in base.iterdir():
+            try:
+                check_entry_id(d.name)
+            except InputError:
+                continue
+            if d.is_dir() and (d / "HEAD").is_file():
+                out.append(d.name)
+        return sorted(out)
+
+    def ids(self) -> list[str]:
+        """Ids of the live (committed, not deleted) entries, sorted."""
+        return self._list(self._entries)
+
+    def deleted_ids(self) -> list[str]:
+        """Ids of the entries in the trash, sorted."""
+        return self._list(self._trash)
+
+    def __len__(self) -> int:
+        return len(self.ids())
+
+    def __contains__(self, entry_id: object) -> bool:
+        return isinstance(entry_id, str) and entry_id in self.ids()
+
+    def _summary(self, d: Path, rev: int | None = None) -> EntrySummary:
+        head = self._head(d) if rev is None else rev
+        return summary_from_meta(self._read_meta(d, head), f"{d.parent.name}/{d.name}")
+
+    def summaries(
+        self,
+        *,
+        object_name: str | None = None,
+        task: str | None = None,
+        source: str | None = None,
+    ) -> list[EntrySummary]:
+        """Metadata of the live entries (no arrays read), filtered by exact object/task/source.
+        Unreadable entries are skipped (see :meth:`problems`)."""
+        if source is not None and source not in SOURCES:
+            raise InputError(f"source: {source!r} is not one of {', '.join(SOURCES)}")
+        out = []
+        for eid in self.ids():
+            try:
+                s = self._summary(self._entries / eid)
+            except (MemoryStoreError, OSError) as exc:
+                log.warning("skipping entry %s: %s", eid, exc)
+                continue
+            if (
+                (object_name is None or s.object_name == object_name)
+                and (task is None or s.task == task)
+                and (source is None or s.source == source)
+            ):
+                out.append(s)
+        return out
+
+    def entries(
+        self,
+        *,
+        object_name: str | None = None,
+        task: str | None = None,
+        source: str | None = None,
+    ) -> list[MemoryEntry]:
+        """The live entries (current revisions) matching the filters; corrupt ones are skipped
+        with a warning (see :meth:`problems`)."""
+        out = []
+        for s in self.summaries(object_name=object_name, task=task, source=source):
+            try:
+                out.append(self.get(s.id))
+            except (MemoryStoreError, OSError) as exc:
+                log.warning("skipping entry %s: %s", s.id, exc)
+        return out
+
+    def revisions(self, entry_id: str) -> list[EntrySummary]:
+        """Summaries of every revision of an entry, oldest first."""
+        d = self._live_dir(entry_id)
+        head = self._head(d)
+        return [self._summary(d, k) for k in range(1, head + 1)]
+
+    def new_id(self, object_name: str) -> str:
+        """A fresh id like ``"mug-3f2a9c1b"`` (unused in entries and trash)."""
+        taken = set(self.ids()) | set(self.deleted_ids())
+        return self._fresh_id(object_name, taken)
+
+    def _fresh_id(self, object_name: str, taken: set[str]) -> str:
+        while True:
+            candidate = f"{_slug(object_name)}-{secrets.token_hex(4)}"
+            if candidate not in taken and not (self._entries / candidate).exists():
+                return candidate
+
+    # -- writing -------------------------------------------------------------------------------
+
+    def add(self, entry: MemoryEntry) -> MemoryEntry:
+        """Store a new entry (as revision 1). Raises MemoryStoreError if its id is taken."""
+        return self.add_many([entry], on_conflict="error")[0]
+
+    def add_many(
+        self, entries: Iterable[MemoryEntry], *, on_conflict: OnConflict = "error"
+    ) -> list[MemoryEntry]:
+        """Store several new entries all-or-nothing; returns them as stored (revision 1).
+
+        ``on_conflict`` says what to do with an id already used in the store (live or trash) or
+        earlier in ``entries``: ``"error"`` refuses the whole batch (nothing is written),
+        ``"new-id"`` stores it under a fresh id, ``"skip"`` leaves it out.
+        """
+        if on_conflict not in ON_CONFLICT:
+            raise InputError(f"on_conflict: {on_conflict!r} is not one of {', '.join(ON_CONFLICT)}")
+        batch = list(entries)
+        for e in batch:
+            if not isinstance(e, MemoryEntry):
+                raise InputError(f"add: expected MemoryEntry objects, got {type(e).__name__}")
+        with self._write_lock():
+            taken = set(self.ids()) | set(self.deleted_ids())
+            if self._entries.is_dir():
+                taken |= {p.name for p in self._entries.iterdir()}
+            plan: list[MemoryEntry] = []
+            conflicts: list[str] = []
+            for e in batch:
+                if e.id in taken:
+                    if on_conflict == "error":
+                        conflicts.append(e.id)
+                        continue
+                    if on_conflict == "skip":
+                        continue
+                    e = dataclasses.replace(e, id=self._fresh_id(e.object_name, taken))
+                if e.revision != 1:
+                    e = dataclasses.replace(e, revision=1)
+                taken.add(e.id)
+                plan.append(e)
+            if conflicts:
+                raise MemoryStoreError(
+                    f"entry id(s) already in {self.root}: {', '.join(conflicts)} "
+                    "(pick new ids, or correct the existing entries)"
+                )
+            if not plan:
+                return []
+            old_gen = self.generation()
+            new_gen = self._bump_generation()
+            _pause_point("after-generation")
+            self._staging.mkdir(exist_ok=True)
+            self._entries.mkdir(exist_ok=True)
+            stage = self._staging / f"{time.time_ns()}-{os.getpid()}-{secrets.token_hex(4)}"
+            stage.mkdir()
+            for e in plan:
+                d = stage / e.id
+                d.mkdir()
+                meta, data = encode_entry(e, "rev-1.npz")
+                _write_synced(d / "rev-1.npz", data)
+                _pause_point("after-arrays")
+                _write_synced(d / "rev-1.json", dumps_meta(meta))
+                _pause_point("after-metadata")
+                _write_synced(d / "HEAD", b"1\n")
+                _fsync_dir(d)
+            _fsync_dir(stage)
+            _pause_point("before-commit")
+            _write_synced(stage / _COMMITTED, b"")
+            _fsync_dir(stage)
+            for i, e in enumerate(plan):
+                os.rename(stage / e.id, self._entries / e.id)
+                if i == 0:
+                    _pause_point("mid-commit")
+            _fsync_dir(self._entries)
+            shutil.rmtree(stage)
+            _pause_point("after-commit")
+            self._refresh_index(old_gen, new_gen, changed=[e.id for e in plan], removed=[])
+        return plan
+
+    def correct(
+        self,
+        entry_id: str,
+        *,
+        task: str | None = None,
+        object_name: str | None = None,
+        grasp: Grasp | None = None,
+        cloud: Any = None,
+        provenance: str | None = None,
+        task_embedding: np.ndarray | None = None,
+        text_model: str | None = None,
+        source: str | None = None,
+    ) -> MemoryEntry:
+        """Make a new revision of an entry with the given fields changed; earlier revisions stay
+        readable (:meth:`revisions`, ``get(id, revision=k)``).
+
+        ``provenance`` replaces the notes (pass the old text plus yours to append). Changing
+        ``task`` without a new ``task_embedding`` drops the embedding (it would describe the old
+        text). A revision that changes no array reuses the previous revision's ``.npz``.
+        """
+        with self._write_lock():
+            d = self._live_dir(entry_id)
+            self._clean_entry_dir(d)
+            head = self._head(d)
+            cur = self._load(d, head)
+            changes: dict[str, Any] = {}
+            for name, val in (
+                ("task", task),
+                ("object_name", object_name),
+                ("grasp", grasp),
+                ("cloud", cloud),
+                ("provenance", provenance),
+                ("source", source),
+            ):
+                if val is not None:
+                    changes[name] = val
+            if task_embedding is not None:
+                changes["task_embedding"] = task_embedding
+                changes["text_model"] = text_model or cur.text_model
+            elif text_model is not None:
+                raise InputError("correct: text_model given without task_embedding")
+            elif task is not None and task.strip() != cur.task:
+                changes["task_embedding"] = None
+                changes["text_model"] = None
+            if not changes:
+                raise InputError("correct: nothing to change (give at least one field)")
+            new = dataclasses.replace(cur, **changes, revision=head + 1, created=utc_now())
+            rev = head + 1
+            meta, data = encode_entry(new, f"rev-{rev}.npz")
+            prev = self._read_meta(d, head)
+            arrays_same = meta["arrays"]["sha256"] == prev["arrays"]["sha256"] or (
+                "cloud" not in changes and "task_embedding" not in changes
+            )
+            if arrays_same:
+                meta["arrays"] = dict(prev["arrays"])
+            meta["corrects_revision"] = head
+            meta["changed"] = sorted(changes)
+            old_gen = self.generation()
+            new_gen = self._bump_generation()
+            if not arrays_same:
+                atomic_write(d / f"rev-{rev}.npz", data)
+            _pause_point("after-arrays")
+            atomic_write(d / f"rev-{rev}.json", dumps_meta(meta))
+            _pause_point("after-metadata")
+            atomic_write(d / "HEAD", f"{rev}\n".encode())
+            _pause_point("after-commit")
+            self._refresh_index(old_gen, new_gen, changed=[entry_id], removed=[])
+            return self._load(d, rev)
+
+    def delete(self, entry_id: str) -> None:
+        """Move an entry (all its revisions) to the trash; :meth:`restore` brings it back."""
+        with self._write_lock():
+            d = self._live_dir(entry_id)
+            if (self._trash / entry_id).exists():
+                raise MemoryStoreError(f"trash/{entry_id} already exists; purge it first")
+            self._trash.mkdir(exist_ok=True)
+            old_gen = self.generation()
+            new_gen = self._bump_generation()
+            _pause_point("after-generation")
+            os.rename(d, self._trash / entry_id)
+            _fsync_dir(self._entries)
+            _fsync_dir(self._trash)
+            self._refresh_index(old_gen, new_gen, changed=[], removed=[entry_id])
+
+    def restore(self, entry_id: str) -> MemoryEntry:
+        """Bring a deleted entry back from the trash; returns its current revision."""
+        check_entry_id(entry_id)
+        with self._write_lock():
+            src = self._trash / entry_id
+            if not src.is_dir():
+                raise MemoryStoreError(f"no entry {entry_id!r} in the trash of {self.root}")
+            if (self._entries / entry_id).exists():
+                raise MemoryStoreError(f"entry {entry_id!r} is already live in {self.root}")
+            self._head(src)
+            old_gen = self.generation()
+            new_gen = self._bump_generation()
+            self._entries.mkdir(exist_ok=True)
+            os.rename(src, self._entries / entry_id)
+            _fsync_dir(self._trash)
+            _fsync_dir(self._entries)
+            self._refresh_index(old_gen, new_gen, changed=[entry_id], removed=[])
+            return self.get(entry_id)
+
+    def purge(self, entry_id: str) -> None:
+        """Delete an entry from the trash for good."""
+        check_entry_id(entry_id)
+        with self._write_lock():
+            src = self._trash / entry_id
+            if not src.is_dir():
+                raise MemoryStoreError(f"no entry {entry_id!r} in the trash of {self.root}")
+            self._bump_generation()
+            self._staging.mkdir(exist_ok=True)
+            doomed = self._staging / f"purge-{secrets.token_hex(4)}"
+            os.rename(src, doomed)
+            _fsync_dir(self._trash)
+            shutil.rmtree(doomed)
+
+    # -- the index -----------------------------------------------------------------------------
+
+    def _row(self, entry_id: str) -> _Row:
+        """The index row of a live entry, reading only its metadata and two small arrays."""
+        d = self._entries / entry_id
+        head = self._head(d)
+        meta = self._read_meta(d, head)
+        where = f"entries/{entry_id}/rev-{head}"
+        data = (d / meta["arrays"]["file"]).read_bytes()
+        if sha256_hex(data) != meta["arrays"]["sha256"]:
+            raise MemoryStoreError(f"{where}: arrays do not match their recorded sha256")
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            vis = npz["global_visual"] if "global_visual" in npz.files else None
+            emb = npz["task_embedding"] if "task_embedding" in npz.files else None
+        for name, arr in (("global_visual", vis), ("task_embedding", emb)):
+            if arr is not None and (arr.ndim != 1 or arr.dtype.kind != "f" or not arr.size):
+                raise MemoryStoreError(f"{where}: {name} must be a non-empty float vector")
+        return _Row(
+            id=entry_id,
+            object_name=meta["object_name"],
+            task=meta["task"],
+            source=meta["source"],
+            revision=head,
+            feature_model=meta["feature_model"] if vis is not None else None,
+            visual=None if vis is None else normalized(vis),
+            text_model=meta["text_model"] if emb is not None else None,
+            text=None if emb is None else normalized(emb),
+        )
+
+    def _rows(self) -> list[_Row]:
+        rows = []
+        for eid in self.ids():
+            try:
+                rows.append(self._row(eid))
+            except (MemoryStoreError, OSError, ValueError) as exc:
+                log.warning("index: skipping entry %s: %s", eid, exc)
+        return rows
+
+    def _read_index_arrays(self, generation: int) -> dict[str, np.ndarray] | None:
+        path = self.root / "index.npz"
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                if set(npz.files) != _INDEX_KEYS:
+                    return None
+                raw = {k: npz[k] for k in npz.files}
+        except FileNotFoundError:
+            return None
+        except Exception as exc:  # a damaged cache is rebuilt, never fatal
+            log.warning("%s: unreadable index.npz (%s); rebuilding", self.root, exc)
+            return None
+        if int(raw["generation"]) != generation:
+            return None
+        try:
+            _index_from_arrays(raw)
+        except Exception as exc:
+            log.warning("%s: inconsistent index.npz (%s); rebuilding", self.root, exc)
+            return None
+        return raw
+
+    def _write_index(self, rows: Sequence[_Row], generation: int) -> dict[str, np.ndarray]:
+        raw, summary = _assemble(rows, generation)
+        buf = io.BytesIO()
+        np.savez(buf, **raw)  # type: ignore[arg-type]
+        atomic_write(self.root / "index.npz", buf.getvalue())
+        atomic_write(self.root / "index.json", dumps_meta(summary))
+        return raw
+
+    def _refresh_index(
+        self, old_gen: int, new_gen: int, *, changed: Sequence[str], removed: Sequence[str]
+    ) -> None:
+        """After a write (under lock): patch the index when it was fresh, else leave it stale."""
+        raw = self._read_index_arrays(old_gen)
+        rows = None if raw is None else _rows_from_arrays(raw)
+        if rows is None:
+            return
+        gone = set(changed) | set(removed)
+        rows = [r for r in rows if r.id not in gone]
+        try:
+            rows.extend(self._row(eid) for eid in changed)
+        except (MemoryStoreError, OSError, ValueError):
+            return
+        self._write_index(rows, new_gen)
+
+    def index(self) -> MemoryIndex:
+        """Global descriptors of all live entries (cached on disk, rebuilt only when stale)."""
+        with self._rlock:
+            gen = self.generation()
+            if self._index_cache is not None and self._index_cache[0] == gen:
+                return self._index_cache[1]
+            raw = self._read_index_arrays(gen)
+            if raw is None:
+                try:
+                    with self._write_lock():
+                        gen = self.generation()
+                        raw = self._read_index_arrays(gen)
+                        if raw is None:
+                            raw = self._write_index(self._rows(), gen)
+                except OSError as exc:  # a read-only store: build in memory only
+                    if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                        raise
+                    gen = self.generation()
+                    raw, _ = _assemble(self._rows(), gen)
+            idx = _index_from_arrays(raw)
+            self._index_cache = (gen, idx, raw)
+            return idx
+
+    def index_gaps(self) -> dict[str, dict[str, str]]:
+        """Entries whose index row is zero, with the reason:
+        ``{"visual": {id: reason}, "text": {id: reason}}`` (see "Mixed backbones" above)."""
+        idx = self.index()
+        with self._rlock:
+            assert self._index_cache is not None
+            raw = self._index_cache[2]
+        out: dict[str, dict[str, str]] = {"visual": {}, "text": {}}
+        for kind, model in (("visual", idx.feature_model), ("text", idx.text_model)):
+            for eid, st in zip(idx.ids, raw[f"{kind}_status"], strict=True):
+                if st == _ABSENT:
+                    out[kind][eid] = "no features" if kind == "visual" else "no task embedding"
+                elif st == _MISMATCH:
+                    out[kind][eid] = f"from another model than {model}"
+        return out
+
+    # -- checking ------------------------------------------------------------------------------
+
+    def _check_dir(self, d: Path, *, all_revisions: bool) -> tuple[list[str], MemoryEntry | None]:
+        label = f"{d.parent.name}/{d.name}"
+        try:
+            check_entry_id(d.name)
+        except InputError:
+            return [f"{label}: not a valid entry id (stray file or folder)"], None
+        if not d.is_dir():
+            return [f"{label}: a file where an entry folder should be"], None
+        try:
+            head = self._head(d)
+        except MemoryStoreError as exc:
+            return [str(exc)], None
+        problems: list[str] = []
+        current: MemoryEntry | None = None
+        revs = range(1, head + 1) if all_revisions else range(head, head + 1)
+        for k in revs:
+            try:
+                e = self._load(d, k)
+            except (MemoryStoreError, OSError) as exc:
+                problems.append(str(exc))
+                continue
+            if k == head:
+                current = e
+        return problems, current
+
+    def problems(self) -> list[str]:
+        """What readers skip or ignore right now: corrupt or partial live entries (current
+        revision checked fully, with checksums) and leftovers of interrupted writes."""
+        out: list[str] = []
+        if self._entries.is_dir():
+            for d in sorted(self._entries.iterdir()):
+                out.extend(self._check_dir(d, all_revisions=False)[0])
+        out.extend(self._leftovers())
+        return out
+
+    def _leftovers(self) -> list[str]:
+        out = []
+        for tmp in sorted(self.root.glob(_TMP_PREFIX + "*")):
+            out.append(f"{tmp.name}: temp file of an interrupted write (removed by the next write)")
+        if self._staging.is_dir():
+            for stage in sorted(self._staging.iterdir()):
+                state = (
+                    "committed, completed by the next write"
+                    if (stage / _COMMITTED).is_file()
+                    else "uncommitted, removed by the next write"
+                )
+                out.append(f"staging/{stage.name}: interrupted write ({state})")
+        for base in (self._entries, self._trash):
+            if not base.is_dir():
+                continue
+            for d in sorted(base.iterdir()):
+                head = self._head_or_none(d) if d.is_dir() else None
+                if head is None:
+                    continue
+                for f in sorted(d.iterdir()):
+                    m = _REV_ANY.match(f.name)
+                    if f.name.startswith(_TMP_PREFIX) or (m and int(m.group(1)) > head):
+                        out.append(
+                            f"{base.name}/{d.name}/{f.name}: left by an interrupted write "
+                            "(removed by the next write to this entry)"
+                        )
+        return out
+
+    def verify(self, *, recover: bool = True) -> list[str]:
+        """Check everything; an empty list means the store is consistent.
+
+        Checks ``store.json``; every revision of every live and trashed entry (metadata schema,
+        ids, HEAD, checksums, arrays, a valid :class:`MemoryEntry`); that no id is both live and
+        in the trash; and that the index equals a recomputation from the entries' features.
+        With ``recover`` (default) leftovers of killed writers are cleaned first (see
+        :meth:`recover`); without it, a committed but unfinished write is reported.
+        """
+        problems: list[str] = []
+        try:
+            self._read_store_json()
+        except MemoryStoreError as exc:
+            return [str(exc)]
+        if recover:
+            try:
+                self.recover()
+            except OSError as exc:
+                if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                    raise
+                log.warning("cannot recover a read-only store: %s", exc)
+        elif self._staging.is_dir():
+            for stage in sorted(self._staging.iterdir()):
+                if (stage / _COMMITTED).is_file():
+                    problems.append(f"staging/{stage.name}: a committed write is unfinished")
+        live: dict[str, MemoryEntry] = {}
+        for base in (self._entries, self._trash):
+            if not base.is_dir():
+                continue
+            for d in sorted(base.iterdir()):
+                probs, cur = self._check_dir(d, all_revisions=True)
+                problems.extend(probs)
+                if cur is not None and base == self._entries:
+                    live[d.name] = cur
+        both = set(self.ids()) & set(self.deleted_ids())
+        for eid in sorted(both):
+            problems.append(f"{eid}: is both live and in the trash")
+        problems.extend(self._check_index(live))
+        return problems
+
+    def _check_index(self, live: dict[str, MemoryEntry]) -> list[str]:
+        try:
+            idx = self.index()
+        except (MemoryStoreError, OSError) as exc:
+            return [f"index: cannot be built ({exc})"]
+        rows = []
+        for _eid, e in sorted(live.items()):
+            gv = None if e.cloud.features is None else normalized(e.cloud.mean_feature())
+            emb = None if e.task_embedding is None else normalized(e.task_embedding)
+            rows.append(
+                _Row(
+                    e.id,
+                    e.object_name,
+                    e.task,
+                    e.source,
+                    e.revision,
+                    e.feature_model,
+                    gv,
+                    e.text_model,
+                    emb,
+                )
+            )
+        expect = _index_from_arrays(_assemble(rows, 0)[0])
+        out = []
+        if idx.ids != expect.ids:
+            extra = sorted(set(idx.ids) - set(expect.ids))
+            lack = sorted(set(expect.ids) - set(idx.ids))
+            return [f"index: ids differ from the entries (extra {extra[:5]}, missing {lack[:5]})"]
+        for name in ("object_names", "tasks", "sources", "feature_model", "text_model"):
+            if getattr(idx, name) != getattr(expect, name):
+                out.append(f"index: {name} differ from the entries")
+        for name in ("visual", "task_embeddings"):
+            a, b = getattr(idx, name), getattr(expect, name)
+            if a.shape != b.shape or not np.allclose(a, b, atol=1e-5):
+                out.append(f"index: {name} differ from a recomputation from the entries")
+        return out
