@@ -25,6 +25,7 @@ def make_entry(
     feature_model: str | None = "test-backbone",
     text_model: str | None = "test-text",
     source: str = "expert_demo",
+    created: str = "2024-01-01T00:00:00+00:00",
 ) -> MemoryEntry:
     """A valid entry whose every array is a function of ``seed``."""
     rng = np.random.default_rng(seed)
@@ -58,6 +59,7 @@ def make_entry(
         ),
         grasp=Grasp(pose, float(rng.uniform(0.02, 0.08))),
         source=source,  # type: ignore[arg-type]
+        created=created,
         provenance=f"synthetic test entry, seed {seed}",
         task_embedding=emb,
         text_model=text_model,

@@ -1,0 +1,340 @@
+"""``grim-studio memory ...``: inspect and edit a memory store, and share bundles of it.
+
+Sub-commands: ``list``, ``show``, ``add``, ``export``, ``import``, ``verify``, ``revisions``,
+``delete``, ``restore``. Every error GRIM raises on purpose is one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import importlib
+import importlib.util
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from grim.errors import GrimError, InputError
+from grim.memory import ON_CONFLICT, MemoryStore, export_bundle, import_bundle, read_bundle
+from grim.types import SOURCES, FeatureCloud, Grasp, MemoryEntry
+from grim_studio.commands._common import echo_json, memory_option
+
+GRASP_FORMATS = ("internal", "taskgrasp", "graspnet", "acronym")
+
+
+class _MemoryGroup(click.Group):
+    """Turns GrimError/OSError into one clear line (also when this group runs on its own)."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except (GrimError, OSError) as exc:
+            raise click.ClickException(str(exc)) from exc
+
+
+def _open(memory_dir: Path, *, create: bool) -> MemoryStore:
+    return MemoryStore(memory_dir, create=create)
+
+
+def featurize_entry_inputs(
+    cloud: FeatureCloud, task: str
+) -> tuple[FeatureCloud, np.ndarray | None, str | None]:
+    """Featurize a new entry's cloud and task text with the default models.
+
+    The seam for the features package: when ``grim.features`` provides
+    ``featurize_entry_inputs(cloud, task) -> (cloud_with_features, task_embedding, text_model)``
+    it is used; until then the cloud is stored as given (its features, if the file had any) and
+    without a task embedding, as the foundation issue allows.
+    """
+    if importlib.util.find_spec("grim.features") is None:
+        return cloud, None, None
+    impl = getattr(importlib.import_module("grim.features"), "featurize_entry_inputs", None)
+    if impl is None:
+        return cloud, None, None
+    out: tuple[FeatureCloud, np.ndarray | None, str | None] = impl(cloud, task)
+    return out
+
+
+def _split_ids(values: Sequence[str]) -> list[str] | None:
+    ids = [p.strip() for v in values for p in v.split(",") if p.strip()]
+    return ids or None
+
+
+def _entry_json(entry: MemoryEntry, n_revisions: int) -> dict[str, Any]:
+    c = entry.cloud
+    return {
+        "id": entry.id,
+        "object_name": entry.object_name,
+        "task": entry.task,
+        "source": entry.source,
+        "revision": entry.revision,
+        "revisions": n_revisions,
+        "created": entry.created,
+        "provenance": entry.provenance,
+        "n_points": len(c),
+        "has_colors": c.colors is not None,
+        "has_normals": c.normals is not None,
+        "feature_model": entry.feature_model,
+        "feature_dim": c.feature_dim,
+        "filled_points": None if c.feature_filled is None else int(c.feature_filled.sum()),
+        "text_model": entry.text_model,
+        "task_embedding_dim": None if entry.task_embedding is None else len(entry.task_embedding),
+        "grasp": {"pose": entry.grasp.pose.tolist(), "width": entry.grasp.width},
+    }
+
+
+@click.group("memory", cls=_MemoryGroup)
+def memory() -> None:
+    """Inspect and edit the memory store; export and import bundles."""
+
+
+@memory.command("list")
+@memory_option
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def list_cmd(memory_dir: Path, as_json: bool) -> None:
+    """List the entries of the memory."""
+    store = _open(memory_dir, create=False)
+    rows = store.summaries()
+    skipped = len(store.ids()) - len(rows)
+    if skipped:
+        click.echo(f"warning: {skipped} unreadable entries skipped (run `memory verify`)", err=True)
+    if as_json:
+        echo_json([dataclasses.asdict(s) for s in rows])
+        return
+    if not rows:
+        click.echo(f"(no entries in {memory_dir})")
+        return
+    table = [("ID", "OBJECT", "TASK", "SOURCE", "REV", "POINTS", "FEATURES", "CREATED")]
+    for s in rows:
+        table.append(
+            (
+                s.id,
+                s.object_name,
+                s.task,
+                s.source,
+                str(s.revision),
+                str(s.n_points),
+                s.feature_model or "-",
+                s.created,
+            )
+        )
+    widths = [max(len(r[i]) for r in table) for i in range(len(table[0]))]
+    for r in table:
+        click.echo("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip())
+    click.echo(f"{len(rows)} entries")
+
+
+@memory.command("show")
+@click.argument("entry_id", metavar="ID")
+@memory_option
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+@click.option("--revision", type=click.IntRange(min=1), default=None, help="An older revision.")
+def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | None) -> None:
+    """Show one entry (its current revision unless --revision)."""
+    store = _open(memory_dir, create=False)
+    entry = store.get(entry_id, revision)
+    doc = _entry_json(entry, len(store.revisions(entry_id)))
+    if as_json:
+        echo_json(doc)
+        return
+    pose = doc.pop("grasp")
+    for key, val in doc.items():
+        click.echo(f"{key + ':':<20}{'-' if val is None else val}")
+    click.echo(f"{'grasp width:':<20}{pose['width']:.4f} m")
+    click.echo("grasp pose (T_object_from_gripper, +x approach, +y closing):")
+    for row in pose["pose"]:
+        click.echo("  " + "  ".join(f"{v:+.6f}" for v in row))
+
+
+@memory.command("add")
+@click.option(
+    "--cloud",
+    "cloud_path",
+    required=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Object point cloud (.ply, .pcd, .npy, .npz).",
+)
+@click.option(
+    "--grasp",
+    "grasp_path",
+    required=True,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="One grasp: a 4x4 .npy pose, or a graspnet row (17 floats).",
+)
+@click.option("--task", required=True, help="Task text, e.g. 'pour'.")
+@click.option("--object", "object_name", required=True, help="Object name, e.g. 'mug'.")
+@click.option(
+    "--source",
+    type=click.Choice(SOURCES),
+    default="import",
+    show_default=True,
+    help="Where the example came from.",
+)
+@click.option(
+    "--grasp-format",
+    type=click.Choice(GRASP_FORMATS),
+    default="internal",
+    show_default=True,
+    help="Convention of --grasp.",
+)
+@click.option("--provenance", default=None, help="Notes on where the data came from.")
+@memory_option
+def add_cmd(
+    cloud_path: Path,
+    grasp_path: Path,
+    task: str,
+    object_name: str,
+    source: str,
+    grasp_format: str,
+    provenance: str | None,
+    memory_dir: Path,
+) -> None:
+    """Add an entry from a cloud file and a grasp file; prints the new id."""
+    from grim.io import load_cloud, load_grasps  # open3d is slow to import: only when needed
+
+    if not task.strip() or not object_name.strip():
+        raise InputError("--task and --object must not be empty")
+    cloud = load_cloud(cloud_path)
+    grasps = load_grasps(grasp_path, grasp_format)
+    if len(grasps) != 1:
+        raise InputError(
+            f"{grasp_path}: holds {len(grasps)} grasps; `memory add` needs exactly one"
+        )
+    grasp = Grasp(grasps.poses()[0], float(grasps.widths[0]))
+    cloud, task_embedding, text_model = featurize_entry_inputs(cloud, task)
+    store = _open(memory_dir, create=True)
+    entry = MemoryEntry(
+        id=store.new_id(object_name),
+        object_name=object_name,
+        task=task,
+        cloud=cloud,
+        grasp=grasp,
+        source=source,  # type: ignore[arg-type]
+        provenance=provenance
+        if provenance is not None
+        else f"added by `grim-studio memory add` from {cloud_path.name} and "
+        f"{grasp_path.name} ({grasp_format} grasp)",
+        task_embedding=task_embedding,
+        text_model=text_model,
+    )
+    click.echo(store.add(entry).id)
+
+
+@memory.command("export")
+@click.option(
+    "--out",
+    "out_path",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Bundle file to write (.zip).",
+)
+@click.option(
+    "--ids", "ids", multiple=True, help="Entry ids (comma-separated or repeated); default all."
+)
+@click.option("--task", default=None, help="Only entries with exactly this task.")
+@click.option("--object", "object_name", default=None, help="Only entries of this object.")
+@click.option("--source", type=click.Choice(SOURCES), default=None, help="Only this source.")
+@memory_option
+def export_cmd(
+    out_path: Path,
+    ids: tuple[str, ...],
+    task: str | None,
+    object_name: str | None,
+    source: str | None,
+    memory_dir: Path,
+) -> None:
+    """Export a selection of entries to one bundle (.zip)."""
+    store = _open(memory_dir, create=False)
+    manifest = export_bundle(
+        store, out_path, ids=_split_ids(ids), object_name=object_name, task=task, source=source
+    )
+    c = manifest.counts
+    click.echo(
+        f"exported {c['entries']} entries ({c['objects']} objects, {c['tasks']} tasks, "
+        f"{c['bytes']} bytes) to {out_path}"
+    )
+
+
+@memory.command("import")
+@click.argument("bundle_path", metavar="FILE.zip", type=click.Path(path_type=Path))
+@click.option(
+    "--on-conflict",
+    type=click.Choice(ON_CONFLICT),
+    default="new-id",
+    show_default=True,
+    help="What to do with ids the memory already uses.",
+)
+@memory_option
+def import_cmd(bundle_path: Path, on_conflict: str, memory_dir: Path) -> None:
+    """Import a bundle: everything is checked first, then written all-or-nothing."""
+    bundle = read_bundle(bundle_path)  # validate before the store is even created
+    store = _open(memory_dir, create=True)
+    ids = import_bundle(store, bundle, on_conflict=on_conflict)  # type: ignore[arg-type]
+    skipped = len(bundle.entries) - len(ids)
+    click.echo(
+        f"imported {len(ids)} entries into {memory_dir}"
+        + (f" ({skipped} skipped: ids already present)" if skipped else "")
+    )
+    for eid in ids:
+        click.echo(eid)
+
+
+@memory.command("verify")
+@memory_option
+def verify_cmd(memory_dir: Path) -> None:
+    """Check every entry, revision and the index; exit 0 only when all are consistent."""
+    store = _open(memory_dir, create=False)
+    try:
+        notes = store.recover()
+    except OSError as exc:
+        if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise
+        notes = ["read-only store: leftovers of interrupted writes were not cleaned"]
+    for note in notes:
+        click.echo(f"note: {note}", err=True)
+    problems = store.verify(recover=False)
+    if problems:
+        for p in problems:
+            click.echo(f"problem: {p}")
+        raise click.ClickException(f"{memory_dir}: {len(problems)} problem(s) found")
+    summaries = store.summaries()
+    click.echo(
+        f"ok: {len(summaries)} entries ({sum(s.revision for s in summaries)} revisions), "
+        f"{len(store.deleted_ids())} in the trash, index consistent "
+        f"(generation {store.generation()})"
+    )
+
+
+@memory.command("revisions")
+@click.argument("entry_id", metavar="ID")
+@memory_option
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def revisions_cmd(entry_id: str, memory_dir: Path, as_json: bool) -> None:
+    """List the revisions of one entry, oldest first."""
+    revs = _open(memory_dir, create=False).revisions(entry_id)
+    if as_json:
+        echo_json([dataclasses.asdict(s) for s in revs])
+        return
+    for s in revs:
+        click.echo(f"{s.revision:>4}  {s.created}  {s.object_name}  {s.task}  ({s.source})")
+
+
+@memory.command("delete")
+@click.argument("entry_id", metavar="ID")
+@memory_option
+def delete_cmd(entry_id: str, memory_dir: Path) -> None:
+    """Move an entry to the trash (`memory restore ID` brings it back)."""
+    _open(memory_dir, create=False).delete(entry_id)
+    click.echo(f"deleted {entry_id} (moved to the trash)")
+
+
+@memory.command("restore")
+@click.argument("entry_id", metavar="ID")
+@memory_option
+def restore_cmd(entry_id: str, memory_dir: Path) -> None:
+    """Bring a deleted entry back from the trash."""
+    _open(memory_dir, create=False).restore(entry_id)
+    click.echo(f"restored {entry_id}")
