@@ -332,18 +332,53 @@ def split_path(root: Path | str, mode: str, fold: int, part: str = "test") -> Pa
     return Path(root) / SPLIT_DIR / mode / str(fold) / f"{part}_split.txt"
 
 
+def name_words(name: str) -> tuple[str, ...]:
+    """``name`` as lower-case words, ``_`` and ``-`` read as spaces (``"Frying_pan"`` ->
+    ``("frying", "pan")``)."""
+    return tuple(str(name).lower().replace("_", " ").replace("-", " ").split())
+
+
+def _contains_run(words: tuple[str, ...], run: tuple[str, ...]) -> bool:
+    n = len(run)
+    return n > 0 and any(words[i : i + n] == run for i in range(len(words) - n + 1))
+
+
 @dataclass(frozen=True)
 class HeldOut:
     """What the memory must not contain while one pair is evaluated.
 
     Attributes:
-        object_names: object names to exclude (lower-case; empty = none), see
+        object_names: names of the held-out object class (lower-case; empty = none), see
             :meth:`TaskGraspMisc.class_aliases`.
         tasks: task texts to exclude (empty = none).
     """
 
     object_names: frozenset[str] = field(default_factory=frozenset)
     tasks: frozenset[str] = field(default_factory=frozenset)
+
+    def excludes_object(self, object_name: str) -> bool:
+        """True when a memory entry named ``object_name`` belongs to the held-out class: one
+        of :attr:`object_names` occurs in it as whole words (``"ceramic coffee mug"`` is a
+        ``"mug"``; ``"saucepan"`` is not a ``"pan"``). Matching whole words rather than whole
+        names errs towards holding out more, which keeps the setting honest."""
+        words = name_words(object_name)
+        return any(_contains_run(words, name_words(n)) for n in self.object_names)
+
+    def excludes_task(self, task: str) -> bool:
+        """True when a memory entry's task text contains a held-out task as whole words
+        (``"pour water"`` is a ``"pour"``), case and spacing ignored."""
+        words = name_words(task)
+        return any(_contains_run(words, name_words(t)) for t in self.tasks)
+
+    def excluded_names(
+        self, object_names: Iterable[str], tasks: Iterable[str]
+    ) -> tuple[list[str], list[str]]:
+        """The memory's own object names and task texts (``object_names`` / ``tasks``, one per
+        entry) that the held-out setting removes, ready to pass as exact-match exclusions to
+        retrieval (``exclude_objects`` / ``exclude_tasks``)."""
+        objs = sorted({n for n in object_names if self.excludes_object(n)})
+        tsks = sorted({t for t in tasks if self.excludes_task(t)} | set(self.tasks))
+        return objs, tsks
 
 
 @dataclass(frozen=True)
