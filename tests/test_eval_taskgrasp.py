@@ -143,3 +143,17 @@ def test_scan_folders_hold_object_centred_grasps(tree) -> None:
         assert np.linalg.norm(g[:3, 3]) < np.linalg.norm(centred, axis=1).max() + 0.05
     with pytest.raises(LoadError, match="scan folder"):
         ds.scan_dir("999_nothing")
+
+
+def test_held_out_class_matches_free_text_names_by_whole_words(tree) -> None:
+    ds = tg.TaskGraspDataset.open(tree.root)
+    held = ds.held_out("o", ("003_pan", "pour"))
+    names = ["Frying_Pan", "cast-iron skillet", "pan", "saucepan", "mug", "big  PAN"]
+    tasks = ["pour", "pour water", "handover"]
+    objs, tsks = held.excluded_names(names, tasks)
+    assert objs == sorted(["Frying_Pan", "cast-iron skillet", "pan", "big  PAN"])
+    assert tsks == []  # a class hold-out removes no task
+    held_t = ds.held_out("t", ("003_pan", "pour"))
+    objs, tsks = held_t.excluded_names(names, tasks)
+    assert objs == [] and tsks == ["pour", "pour water"]
+    assert not held_t.excludes_task("pouring")
