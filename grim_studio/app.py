@@ -1,0 +1,363 @@
+"""The studio application: one viser server, one guarded memory store, one session per browser.
+
+:func:`create_app` builds and starts everything and returns a :class:`StudioApp`; tests call it
+directly (``port=0`` picks a free port), the ``grim-studio serve`` command calls it and waits.
+
+Threads: viser runs ``def`` callbacks on a thread pool, so
+
+* the memory store is shared by every browser tab behind one lock (:class:`SharedMemory`); a
+  write wakes a watcher thread that refreshes every tab's memory list, and the same thread polls
+  ``MemoryStore.generation()`` so entries written by another process (the CLI) appear too;
+* the models (image backbone, text encoder) are loaded once, lazily, and used under a lock
+  (:class:`Models`);
+* all state of one browser tab lives in its :class:`~grim_studio.panels.session.ClientSession`,
+  whose callbacks run one at a time under the session's own lock.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import viser
+
+from grim.errors import InputError, MemoryStoreError
+from grim.memory import MemoryStore
+
+log = logging.getLogger("grim_studio")
+
+T = TypeVar("T")
+
+DEFAULT_EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples" / "scenes"
+
+
+@dataclass(frozen=True)
+class StudioConfig:
+    """Settings of one studio server.
+
+    Attributes:
+        memory_dir: the memory store folder.
+        scene: a cloud (or RGB-D folder) to load in every new tab, or ``None``.
+        task: the task text pre-filled in the query panel.
+        read_only: hide every control that writes to the memory.
+        examples_dir: folder of example scenes offered in the scene panel (may be empty).
+        backbone: image backbone id used to featurize scene objects.
+        text_model: text encoder id used to embed task texts.
+        max_display_points: clouds above this are drawn from a subset (display only).
+        poll_interval_s: how often the memory store is checked for writes by other processes.
+    """
+
+    memory_dir: Path
+    scene: Path | None = None
+    task: str = ""
+    read_only: bool = False
+    examples_dir: Path = DEFAULT_EXAMPLES_DIR
+    backbone: str | None = None
+    text_model: str | None = None
+    max_display_points: int = 100_000
+    poll_interval_s: float = 1.0
+
+
+class SharedMemory:
+    """The one :class:`~grim.memory.MemoryStore` of a server, shared by all tabs.
+
+    Every access goes through :meth:`read` or :meth:`write`, which hold one re-entrant lock, so
+    two tabs saving at once are serialised (the store's own file lock also guards against other
+    processes). A write wakes the server's watcher, which refreshes every tab.
+    """
+
+    def __init__(self, root: Path, *, read_only: bool) -> None:
+        self.root = Path(root)
+        self.read_only = read_only
+        if read_only and not self.root.is_dir():
+            raise MemoryStoreError(f"memory folder {self.root} does not exist (read-only mode)")
+        self._lock = threading.RLock()
+        self._store = MemoryStore(self.root, create=not read_only)
+        self.changed = threading.Event()
+
+    def read(self, fn: Callable[[MemoryStore], T]) -> T:
+        """Run ``fn(store)`` under the lock and return its result."""
+        with self._lock:
+            return fn(self._store)
+
+    def write(self, fn: Callable[[MemoryStore], T]) -> T:
+        """Run a writing ``fn(store)`` under the lock; refused in read-only mode."""
+        if self.read_only:
+            raise InputError("the studio runs with --read-only: the memory cannot be changed")
+        with self._lock:
+            try:
+                return fn(self._store)
+            finally:
+                self.changed.set()
+
+    def generation(self) -> Any:
+        """The store's generation marker (changes on every write, by any process)."""
+        with self._lock:
+            return self._store.generation()
+
+
+class Models:
+    """The image backbone and the text encoder, loaded once on first use and shared by every
+    tab; inference runs under :attr:`lock` (two shared cores, and models are not re-entrant)."""
+
+    def __init__(self, backbone: str | None, text_model: str | None) -> None:
+        self.backbone_name = backbone
+        self.text_model_name = text_model
+        self.lock = threading.RLock()
+        self._backbone: Any = None
+        self._text: Any = None
+
+    def backbone(self) -> Any:
+        from grim.features import get_backbone
+
+        with self.lock:
+            if self._backbone is None:
+                self._backbone = (
+                    get_backbone()
+                    if self.backbone_name is None
+                    else get_backbone(self.backbone_name)
+                )
+            return self._backbone
+
+    def text_encoder(self) -> Any:
+        from grim.features import get_text_encoder
+
+        with self.lock:
+            if self._text is None:
+                self._text = (
+                    get_text_encoder()
+                    if self.text_model_name is None
+                    else get_text_encoder(self.text_model_name)
+                )
+            return self._text
+
+
+@dataclass
+class _Timings:
+    """Server-side timings (seconds) gathered by sessions, for the README and benchmarks."""
+
+    samples: dict[str, list[float]] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, name: str, seconds: float) -> None:
+        with self.lock:
+            self.samples.setdefault(name, []).append(seconds)
+
+    def get(self, name: str) -> list[float]:
+        with self.lock:
+            return list(self.samples.get(name, []))
+
+
+class StudioApp:
+    """A running studio: the viser server, the shared memory, the models and the sessions.
+
+    Build it with :func:`create_app`; :meth:`stop` shuts the server down.
+    """
+
+    def __init__(
+        self, config: StudioConfig, server: viser.ViserServer, memory: SharedMemory
+    ) -> None:
+        from grim_studio.panels.session import ClientSession
+
+        self.config = config
+        self.server = server
+        self.memory = memory
+        self.models = Models(config.backbone, config.text_model)
+        self.timings = _Timings()
+        self._session_cls = ClientSession
+        self._sessions: dict[int, ClientSession] = {}
+        self._sessions_lock = threading.Lock()
+        self._session_added = threading.Condition(self._sessions_lock)
+        self._stopping = threading.Event()
+        self._refresh_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="grim-refresh")
+        self._last_generation = memory.generation()
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        self._watcher = threading.Thread(
+            target=self._watch_memory, name="grim-memory-watch", daemon=True
+        )
+        self._watcher.start()
+
+    # ---- addresses -----------------------------------------------------------------------
+
+    @property
+    def host(self) -> str:
+        return self.server.get_host()
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    # ---- sessions ------------------------------------------------------------------------
+
+    def sessions(self) -> dict[int, Any]:
+        """A copy of ``client_id -> ClientSession`` for the connected tabs."""
+        with self._sessions_lock:
+            return dict(self._sessions)
+
+    def wait_for_session(self, timeout: float = 30.0, *, exclude: tuple[int, ...] = ()) -> Any:
+        """The newest connected session not in ``exclude``, waiting up to ``timeout`` s for one
+        to connect and finish building its panels."""
+        deadline = time.monotonic() + timeout
+        with self._session_added:
+            while True:
+                ready = [s for cid, s in self._sessions.items() if cid not in exclude and s.ready]
+                if ready:
+                    return max(ready, key=lambda s: s.client.client_id)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no browser session connected within {timeout} s")
+                self._session_added.wait(min(left, 0.2))
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        t0 = time.perf_counter()
+        try:
+            session = self._session_cls(self, client)
+            session.build()
+        except Exception:
+            log.exception("could not build the studio for client %s", client.client_id)
+            client.add_notification(
+                "The studio could not start for this tab",
+                "See the server log; reload the page to retry.",
+                color="red",
+            )
+            return
+        with self._session_added:
+            self._sessions[client.client_id] = session
+            self._session_added.notify_all()
+        self.timings.add("session_build", time.perf_counter() - t0)
+        log.info(
+            "client %s connected (%.0f ms to build)",
+            client.client_id,
+            1e3 * (time.perf_counter() - t0),
+        )
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._sessions_lock:
+            session = self._sessions.pop(client.client_id, None)
+        if session is not None:
+            session.close()
+
+    # ---- memory watcher ------------------------------------------------------------------
+
+    def _watch_memory(self) -> None:
+        """Refresh every tab after a write (this server's or another process's)."""
+        while not self._stopping.is_set():
+            woke = self.memory.changed.wait(self.config.poll_interval_s)
+            if self._stopping.is_set():
+                return
+            if woke:
+                self.memory.changed.clear()
+            try:
+                gen = self.memory.generation()
+            except Exception:
+                log.exception("could not read the memory store's generation")
+                continue
+            if gen == self._last_generation:
+                continue
+            self._last_generation = gen
+            for session in self.sessions().values():
+                self._refresh_pool.submit(session.memory_changed)
+
+    # ---- lifecycle -----------------------------------------------------------------------
+
+    def stop(self) -> None:
+        """Stop the server and the watcher (idempotent)."""
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        self.memory.changed.set()
+        for session in self.sessions().values():
+            session.close()
+        self.server.stop()
+        self._refresh_pool.shutdown(wait=False, cancel_futures=True)
+        self._watcher.join(timeout=5)
+
+    def wait(self) -> None:
+        """Block until interrupted (Ctrl-C), then stop."""
+        try:
+            while not self._stopping.is_set():
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()
+
+    def __enter__(self) -> StudioApp:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def create_app(
+    memory_dir: str | Path,
+    *,
+    scene: str | Path | None = None,
+    task: str = "",
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    read_only: bool = False,
+    examples_dir: str | Path | None = None,
+    backbone: str | None = None,
+    text_model: str | None = None,
+    max_display_points: int = 100_000,
+    poll_interval_s: float = 1.0,
+    verbose: bool = False,
+) -> StudioApp:
+    """Start a studio server and return it (running; call :meth:`StudioApp.stop`).
+
+    Args:
+        memory_dir: the memory store folder (created unless ``read_only``).
+        scene: a scene cloud (``.ply/.pcd/.npz/.npy``) or RGB-D folder loaded in every new tab.
+        task: task text pre-filled in the query panel.
+        host: interface to bind; ``127.0.0.1`` keeps the studio local to this machine.
+        port: TCP port; ``0`` picks a free one (see :attr:`StudioApp.port`).
+        read_only: hide every control that writes to the memory.
+        examples_dir: example scenes folder (default ``examples/scenes`` of the checkout).
+        backbone: image backbone id (default: GRIM's offline default).
+        text_model: text encoder id (default: GRIM's offline default).
+        max_display_points: display-only downsampling threshold.
+        poll_interval_s: how often to look for writes by other processes.
+        verbose: let viser print its banner.
+
+    Raises:
+        InputError: a bad argument (port, missing scene file).
+        MemoryStoreError: the memory folder cannot be opened.
+    """
+    if not isinstance(port, int) or not 0 <= port <= 65535:
+        raise InputError(f"port: must be an integer in 0..65535, got {port!r}")
+    scene_path = None if scene is None else Path(scene)
+    if scene_path is not None and not scene_path.exists():
+        raise InputError(f"scene: {scene_path} does not exist")
+    config = StudioConfig(
+        memory_dir=Path(memory_dir),
+        scene=scene_path,
+        task=task,
+        read_only=read_only,
+        examples_dir=DEFAULT_EXAMPLES_DIR if examples_dir is None else Path(examples_dir),
+        backbone=backbone,
+        text_model=text_model,
+        max_display_points=int(max_display_points),
+        poll_interval_s=float(poll_interval_s),
+    )
+    memory = SharedMemory(config.memory_dir, read_only=read_only)
+    server = viser.ViserServer(host=host, port=port, label="GRIM Studio", verbose=verbose)
+    try:
+        server.gui.configure_theme(
+            show_share_button=False, control_width="large", brand_color=(34, 110, 180)
+        )
+        return StudioApp(config, server, memory)
+    except Exception:
+        server.stop()
+        raise

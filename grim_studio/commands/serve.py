@@ -1,0 +1,94 @@
+"""``grim-studio serve``: start the studio (a viser web UI) on a memory store."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+import click
+
+from grim_studio.commands._common import memory_option
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@click.command("serve")
+@memory_option
+@click.option(
+    "--scene",
+    type=click.Path(exists=True, path_type=Path),
+    default=None,
+    help="Scene cloud (.ply/.pcd/.npz/.npy) or RGB-D frame folder to open in every new tab.",
+)
+@click.option("--task", default="", help="Task text pre-filled in the Query tab.")
+@click.option(
+    "--host",
+    default="127.0.0.1",
+    show_default=True,
+    help="Interface to bind (the studio has no login).",
+)
+@click.option(
+    "--port",
+    type=click.IntRange(0, 65535),
+    default=8080,
+    show_default=True,
+    help="TCP port (0: any free).",
+)
+@click.option("--read-only", is_flag=True, help="Hide every control that writes to the memory.")
+@click.option(
+    "--examples",
+    "examples_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Folder of example scenes for the Scene tab [default: examples/scenes].",
+)
+@click.option(
+    "--backbone",
+    default=None,
+    help="Image backbone for scene features [default: GRIM's offline default].",
+)
+@click.option(
+    "--text-model", default=None, help="Task text encoder [default: GRIM's offline default]."
+)
+def serve(
+    memory_dir: Path,
+    scene: Path | None,
+    task: str,
+    host: str,
+    port: int,
+    read_only: bool,
+    examples_dir: Path | None,
+    backbone: str | None,
+    text_model: str | None,
+) -> None:
+    """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
+    from grim_studio.app import create_app
+
+    if not _is_loopback(host):
+        click.echo(
+            f"warning: binding {host}: anyone who can reach this machine can use the studio"
+            + ("" if read_only else " and change the memory (consider --read-only)"),
+            err=True,
+        )
+    app = create_app(
+        memory_dir,
+        scene=scene,
+        task=task,
+        host=host,
+        port=port,
+        read_only=read_only,
+        examples_dir=examples_dir,
+        backbone=backbone,
+        text_model=text_model,
+    )
+    click.echo(
+        f"GRIM Studio: {app.url}  (memory {memory_dir}{', read-only' if read_only else ''}; Ctrl-C stops)"
+    )
+    app.wait()

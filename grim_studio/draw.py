@@ -1,0 +1,256 @@
+"""Pure drawing and picking helpers of the studio (no viser server, no state).
+
+Everything here maps GRIM's records to what the viewer draws -- poses to (wxyz, position) pairs,
+scores to colours, grasps to gripper meshes -- and back from what the viewer reports (a click
+ray) to a point of a cloud. None of it is part of the algorithm: the studio draws what
+:mod:`grim` computed and never re-computes it.
+
+Frames: the viewer's world frame is the frame of the loaded scene cloud. Viser cameras follow
+the OpenCV convention (``x`` right, ``y`` down, ``z`` forward) with ``wxyz``/``position`` being
+``T_world_from_camera``.
+"""
+
+from __future__ import annotations
+
+import html
+from collections.abc import Sequence
+
+import numpy as np
+import viser.transforms as vtf
+from numpy.typing import ArrayLike
+
+from grim.gripper import DEFAULT_GRIPPER, GripperModel
+
+MAX_DISPLAY_POINTS = 100_000
+"""Clouds larger than this are drawn from a fixed random subset (display only)."""
+
+# Viridis at 9 anchors (matplotlib's table, sampled evenly), interpolated linearly.
+_VIRIDIS = np.array(
+    [
+        [68, 1, 84],
+        [71, 44, 122],
+        [59, 81, 139],
+        [44, 113, 142],
+        [33, 144, 141],
+        [39, 173, 129],
+        [92, 200, 99],
+        [170, 220, 50],
+        [253, 231, 37],
+    ],
+    dtype=np.float64,
+)
+
+TRANSFERRED_COLOR = (230, 0, 180)
+"""Magenta: the memory grasp mapped into the scene (``G_S = T_scene_from_memory · G_M``)."""
+CHOSEN_COLOR = (230, 40, 30)
+"""Red: the grasp GRIM chose (best ``S_final``)."""
+MEMORY_GRASP_COLOR = (255, 140, 0)
+"""Orange: a memory entry's own grasp, drawn on the memory cloud."""
+DEMO_COLOR = (20, 160, 255)
+"""Blue: the gripper of a demonstration being placed."""
+MEMORY_CLOUD_TINT = (255, 140, 0)
+"""Orange tint for a memory cloud without colours."""
+
+
+def display_indices(
+    n_points: int, max_points: int = MAX_DISPLAY_POINTS, seed: int = 0
+) -> np.ndarray:
+    """Indices of the points to draw: all of them, or a fixed sorted random subset of
+    ``max_points`` when the cloud is larger (the data itself is never downsampled)."""
+    if n_points <= max_points:
+        return np.arange(n_points)
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(n_points, size=max_points, replace=False))
+
+
+def cloud_colors(
+    colors: np.ndarray | None, n_points: int, tint: Sequence[int] = (150, 150, 150)
+) -> np.ndarray:
+    """``(N, 3)`` uint8 colours to draw: the cloud's own, or a flat ``tint``."""
+    if colors is not None:
+        return np.asarray(colors, dtype=np.uint8)
+    return np.tile(np.asarray(tint, dtype=np.uint8), (n_points, 1))
+
+
+def point_size_for(points: np.ndarray) -> float:
+    """A point size (metres) that makes a cloud look solid: ~1/120 of its diameter, clamped."""
+    if len(points) == 0:
+        return 0.003
+    ext = np.ptp(np.asarray(points, dtype=np.float64), axis=0)
+    diameter = float(np.linalg.norm(ext))
+    return float(np.clip(diameter / 120.0, 0.0015, 0.02))
+
+
+# ---- poses -----------------------------------------------------------------------------------
+
+
+def pose_to_wxyz_position(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A rigid 4x4 as viser's ``(wxyz, position)`` (scalar-first quaternion, translation)."""
+    T = np.asarray(T, dtype=np.float64)
+    wxyz = vtf.SO3.from_matrix(T[:3, :3]).wxyz
+    return np.asarray(wxyz, dtype=np.float64), T[:3, 3].copy()
+
+
+def wxyz_position_to_pose(wxyz: ArrayLike, position: ArrayLike) -> np.ndarray:
+    """Viser's ``(wxyz, position)`` as a rigid 4x4 (rotation re-orthonormalised)."""
+    q = np.asarray(wxyz, dtype=np.float64)
+    q = q / np.linalg.norm(q)
+    T = np.eye(4)
+    T[:3, :3] = vtf.SO3(q).as_matrix()
+    T[:3, 3] = np.asarray(position, dtype=np.float64)
+    return T
+
+
+def rotations_to_wxyz(rotations: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotations as ``(N, 4)`` wxyz quaternions (batched)."""
+    rot = np.asarray(rotations, dtype=np.float64)
+    if len(rot) == 0:
+        return np.zeros((0, 4))
+    return np.asarray(vtf.SO3.from_matrix(rot).wxyz, dtype=np.float64).reshape(-1, 4)
+
+
+# ---- scores ----------------------------------------------------------------------------------
+
+
+def score_colors(
+    values: np.ndarray, vmin: float | None = None, vmax: float | None = None
+) -> np.ndarray:
+    """``(N, 3)`` uint8 viridis colours for scores (low = purple, high = yellow)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    lo = float(np.min(v)) if vmin is None else float(vmin)
+    hi = float(np.max(v)) if vmax is None else float(vmax)
+    t = np.zeros_like(v) if hi <= lo else np.clip((v - lo) / (hi - lo), 0.0, 1.0)
+    pos = t * (len(_VIRIDIS) - 1)
+    i0 = np.minimum(np.floor(pos).astype(int), len(_VIRIDIS) - 2)
+    frac = (pos - i0)[:, None]
+    rgb = _VIRIDIS[i0] * (1.0 - frac) + _VIRIDIS[i0 + 1] * frac
+    return np.round(rgb).astype(np.uint8)
+
+
+def colorbar_html(label: str, vmin: float, vmax: float) -> str:
+    """An HTML colour bar for :func:`score_colors` between ``vmin`` and ``vmax``."""
+    stops = ", ".join(
+        f"rgb({r},{g},{b}) {100 * i / (len(_VIRIDIS) - 1):.0f}%"
+        for i, (r, g, b) in enumerate(_VIRIDIS.astype(int))
+    )
+    return (
+        '<div style="font-size:0.8em;padding:0 0.5em">'
+        f"<div>{html.escape(label)}</div>"
+        f'<div style="height:12px;border-radius:3px;background:linear-gradient(to right, {stops})">'
+        "</div>"
+        '<div style="display:flex;justify-content:space-between">'
+        f"<span>{vmin:.3f}</span><span>{vmax:.3f}</span></div></div>"
+    )
+
+
+# ---- gripper ---------------------------------------------------------------------------------
+
+
+def gripper_mesh(
+    width: float | None = None, gripper: GripperModel = DEFAULT_GRIPPER
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (V,3) float32, faces (F,3) uint32)`` of the gripper in its own frame."""
+    mesh = gripper.mesh(width)
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32)
+
+
+def default_demo_frame(inward_normal: np.ndarray, view_right: np.ndarray) -> np.ndarray:
+    """A ``(3, 3)`` gripper rotation approaching along ``inward_normal`` (the ``x`` column),
+    closing along the part of ``view_right`` orthogonal to it (``y``), ``z = x × y``.
+
+    ``view_right`` is the camera's right vector, so the fingers open across the screen and
+    both stay visible; any vector not parallel to the normal works."""
+    x = np.asarray(inward_normal, dtype=np.float64)
+    x = x / np.linalg.norm(x)
+    y = np.asarray(view_right, dtype=np.float64)
+    y = y - (y @ x) * x
+    if np.linalg.norm(y) < 1e-6:  # the view's right vector is along the normal
+        helper = np.eye(3)[int(np.argmin(np.abs(x)))]
+        y = helper - (helper @ x) * x
+    y = y / np.linalg.norm(y)
+    z = np.cross(x, y)
+    return np.stack([x, y, z], axis=1)
+
+
+# ---- picking ---------------------------------------------------------------------------------
+
+
+def pick_point(
+    points: np.ndarray,
+    ray_origin: ArrayLike,
+    ray_direction: ArrayLike,
+    tolerance_rad: float,
+) -> int | None:
+    """Index of the cloud point a click ray hits, or ``None``.
+
+    A point is under the cursor when it lies in front of the camera and its angle to the ray is
+    below ``tolerance_rad`` (a few pixels' worth of the camera's field of view); of those the
+    nearest along the ray wins, so a click lands on the visible front surface. Vectorised over
+    the points."""
+    pts = np.asarray(points, dtype=np.float64)
+    o = np.asarray(ray_origin, dtype=np.float64)
+    d = np.asarray(ray_direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    rel = pts - o
+    along = rel @ d
+    perp = np.linalg.norm(rel - along[:, None] * d, axis=1)
+    ok = (along > 1e-6) & (perp <= np.tan(tolerance_rad) * np.maximum(along, 1e-6))
+    if not np.any(ok):
+        return None
+    idx = np.flatnonzero(ok)
+    # Front-most within the cone, but tolerate the cloud's own thickness: among points within
+    # 5 mm of the nearest depth pick the one closest to the ray.
+    near = along[idx]
+    front = idx[near <= near.min() + 0.005]
+    return int(front[np.argmin(perp[front])])
+
+
+def pixel_tolerance_rad(fov_rad: float, image_height: int, pixels: float = 6.0) -> float:
+    """The angle spanned by ``pixels`` pixels at the centre of a camera image."""
+    h = max(int(image_height), 1)
+    return float(np.arctan(pixels * 2.0 * np.tan(fov_rad / 2.0) / h))
+
+
+def world_to_pixel(
+    point: ArrayLike,
+    camera_wxyz: ArrayLike,
+    camera_position: ArrayLike,
+    fov_rad: float,
+    width: int,
+    height: int,
+) -> tuple[float, float] | None:
+    """Pixel ``(u, v)`` (from the top-left corner) where a world point appears in a viser camera
+    with vertical field of view ``fov_rad`` and an image of ``width × height``; ``None`` when the
+    point is behind the camera."""
+    T = wxyz_position_to_pose(camera_wxyz, camera_position)
+    p_cam = T[:3, :3].T @ (np.asarray(point, dtype=np.float64) - T[:3, 3])
+    if p_cam[2] <= 1e-9:
+        return None
+    f = (height / 2.0) / np.tan(fov_rad / 2.0)
+    return (
+        float(width / 2.0 + f * p_cam[0] / p_cam[2]),
+        float(height / 2.0 + f * p_cam[1] / p_cam[2]),
+    )
+
+
+# ---- tables ----------------------------------------------------------------------------------
+
+
+def html_table(
+    headers: Sequence[str], rows: Sequence[Sequence[object]], highlight: int | None = None
+) -> str:
+    """A compact HTML table (every cell escaped); row ``highlight`` is shaded."""
+    head = "".join(
+        f'<th style="text-align:left;padding:2px 6px">{html.escape(str(h))}</th>' for h in headers
+    )
+    body = []
+    for i, row in enumerate(rows):
+        style = ' style="background:rgba(34,139,230,0.15)"' if i == highlight else ""
+        cells = "".join(f'<td style="padding:2px 6px">{html.escape(str(c))}</td>' for c in row)
+        body.append(f"<tr{style}>{cells}</tr>")
+    return (
+        '<table style="border-collapse:collapse;font-size:0.8em;width:100%">'
+        f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+    )

@@ -1,0 +1,2 @@
+"""The studio's panels, one module each, built per browser tab by
+:class:`~grim_studio.panels.session.ClientSession`."""

@@ -1,0 +1,342 @@
+"""Demonstration panel: teach GRIM a grasp by clicking on the scene object.
+
+Arm the click mode and click the object: the click ray picks the nearest cloud point under the
+cursor (:func:`grim_studio.draw.pick_point`), a gripper appears there approaching along the
+inward surface normal (normals from :func:`grim.candidates.estimate_normals`, turned to face the
+camera), and a transform gizmo adjusts it. *Save as new entry* stores the scene object's cloud
+and features with the grasp (source ``expert_demo``); *Save correction* stores the grasp as a new
+revision of the retrieved entry, mapped into that entry's frame with the alignment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from grim.errors import InputError
+from grim.gripper import DEFAULT_GRIPPER
+from grim.types import Grasp, MemoryEntry, utc_now
+from grim_studio.draw import (
+    DEMO_COLOR,
+    default_demo_frame,
+    gripper_mesh,
+    pick_point,
+    pose_to_wxyz_position,
+    wxyz_position_to_pose,
+)
+from grim_studio.panels.session import setv
+
+if TYPE_CHECKING:
+    from grim_studio.panels.session import ClientSession
+
+GIZMO_NODE = "/demo/gizmo"
+GRIPPER_NODE = "/demo/gizmo/gripper"
+MARKER_NODE = "/demo/clicked"
+
+
+class DemoPanel:
+    """Controls of the *Teach* tab."""
+
+    def __init__(self, session: ClientSession) -> None:
+        self.session = session
+        self.armed = False
+        self.clicked_point: np.ndarray | None = None
+        self.clicked_index: int | None = None
+        self.pose: np.ndarray | None = None
+        self.saved: list[MemoryEntry] = []
+        self._normals: tuple[int, np.ndarray] | None = None
+        self._gizmo: viser.TransformControlsHandle | None = None
+        self._gripper: viser.MeshHandle | None = None
+        gui = session.client.gui
+        cb = session.callback
+        ro = session.read_only
+
+        self.info = gui.add_markdown(
+            "Read-only studio: demonstrations cannot be saved."
+            if ro
+            else "Arm the click mode, then click the scene object."
+        )
+        self.arm_button = gui.add_button(
+            "Click on the object to place a gripper",
+            icon=viser.Icon.POINTER,
+            disabled=True,
+            visible=not ro,
+        )
+        self.width = gui.add_slider(
+            "Width (m)",
+            0.0,
+            DEFAULT_GRIPPER.max_width,
+            0.001,
+            DEFAULT_GRIPPER.max_width,
+            visible=not ro,
+        )
+        self.depth = gui.add_slider(
+            "Depth past the surface (m)", -0.02, 0.04, 0.001, 0.0, visible=not ro
+        )
+        self.task = gui.add_text("Task", session.app.config.task, visible=not ro)
+        self.object_name = gui.add_text("Object name", "", visible=not ro)
+        self.save_new = gui.add_button(
+            "Save as new entry", icon=viser.Icon.DEVICE_FLOPPY, disabled=True, visible=not ro
+        )
+        self.save_correction = gui.add_button(
+            "Save correction of the retrieved entry", disabled=True, visible=not ro
+        )
+        self.clear_button = gui.add_button("Remove the gripper", disabled=True, visible=not ro)
+
+        self.arm_button.on_click(cb(lambda _: self.set_armed(not self.armed)))
+        self.width.on_update(cb(lambda _: self._redraw_gripper()))
+        self.depth.on_update(cb(lambda _: self._apply_depth()))
+        self.save_new.on_click(cb(lambda _: self.save_as_new()))
+        self.save_correction.on_click(cb(lambda _: self.save_as_correction()))
+        self.clear_button.on_click(cb(lambda _: self._clear()))
+
+    # ---- state changes from other panels ------------------------------------------------------
+
+    def scene_changed(self) -> None:
+        self._clear()
+        self._normals = None
+        self.arm_button.disabled = self.session.scene is None or self.session.read_only
+        scene = self.session.scene
+        if scene is not None and not self.object_name.value:
+            setv(self.object_name, scene.name.rsplit(".", 1)[0])
+        self.query_changed()
+
+    def query_changed(self) -> None:
+        q = self.session.query
+        has_entry = q is not None and q.entry is not None and q.alignment is not None
+        self.save_correction.disabled = not (has_entry and self.pose is not None)
+        if q is not None:
+            setv(self.task, q.task)
+            if q.entry is not None:
+                setv(self.object_name, q.entry.object_name)
+
+    def refresh(self) -> None:
+        """The memory changed elsewhere: nothing to redraw here."""
+
+    # ---- clicking --------------------------------------------------------------------------
+
+    def set_armed(self, on: bool) -> None:
+        if on and self.session.scene is None:
+            raise InputError("load a scene first (Scene tab)")
+        self.armed = on
+        self.arm_button.label = (
+            "Cancel clicking" if on else "Click on the object to place a gripper"
+        )
+        self.arm_button.color = "orange" if on else None
+        if on:
+            self.info.content = "Click on the scene object where the fingers should close."
+        self.session.update_click_mode()
+
+    def _object_normals(self) -> np.ndarray:
+        from grim.candidates import estimate_normals
+
+        scene = self.session.scene
+        assert scene is not None
+        obj = scene.object_cloud
+        key = id(scene.object_index)
+        if self._normals is None or self._normals[0] != key:
+            normals = obj.normals if obj.normals is not None else estimate_normals(obj.points)
+            self._normals = (key, np.asarray(normals, dtype=np.float64))
+        return self._normals[1]
+
+    def handle_click(self, event: viser.SceneClickEvent) -> None:
+        """A click in click mode: place the gripper at the picked surface point."""
+        scene = self.session.scene
+        if scene is None:
+            return
+        obj = scene.object_cloud
+        hit = pick_point(
+            obj.points, event.ray_origin, event.ray_direction, self.session.pick_tolerance()
+        )
+        if hit is None:
+            self.session.notify(
+                "Missed the object",
+                "Click on a point of the scene object.",
+                color="yellow",
+                seconds=3,
+            )
+            return
+        self.place_at(hit, np.asarray(event.ray_origin, dtype=np.float64))
+        self.set_armed(False)
+
+    def place_at(self, index: int, eye: np.ndarray) -> np.ndarray:
+        """Put the gripper on object point ``index``, approaching along the inward normal as
+        seen from ``eye`` (the camera position); returns the pose."""
+        scene = self.session.scene
+        assert scene is not None
+        p = scene.object_cloud.points[index].astype(np.float64)
+        n = self._object_normals()[index]
+        if float(n @ (eye - p)) < 0:  # the outward normal faces the camera
+            n = -n
+        cam_R = wxyz_position_to_pose(
+            self.session.client.camera.wxyz, self.session.client.camera.position
+        )[:3, :3]
+        R = default_demo_frame(-n, cam_R[:, 0])
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = p + float(self.depth.value) * R[:, 0]
+        self.clicked_point = p
+        self.clicked_index = int(index)
+        self.pose = T
+        self._draw_gizmo()
+        self._update_info()
+        return T
+
+    # ---- the gizmo -------------------------------------------------------------------------
+
+    def _draw_gizmo(self) -> None:
+        assert self.pose is not None
+        scn = self.session.client.scene
+        wxyz, pos = pose_to_wxyz_position(self.pose)
+        if self._gizmo is None:
+            self._gizmo = scn.add_transform_controls(
+                GIZMO_NODE, scale=0.08, line_width=3.0, wxyz=wxyz, position=pos, depth_test=False
+            )
+            self._gizmo.on_update(self.session.callback(self._on_gizmo))
+        else:
+            with self.session.client.atomic():
+                self._gizmo.wxyz = wxyz
+                self._gizmo.position = pos
+        self._redraw_gripper()
+        if self.clicked_point is not None:
+            scn.add_icosphere(
+                MARKER_NODE, radius=0.003, color=(255, 255, 0), position=self.clicked_point
+            )
+        self.save_new.disabled = False
+        self.clear_button.disabled = False
+        self.query_changed()
+
+    def _redraw_gripper(self) -> None:
+        if self._gizmo is None:
+            return
+        verts, faces = gripper_mesh(float(self.width.value))
+        self._gripper = self.session.client.scene.add_mesh_simple(
+            GRIPPER_NODE, verts, faces, color=DEMO_COLOR, opacity=0.9
+        )
+
+    def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
+        assert self._gizmo is not None
+        self.pose = wxyz_position_to_pose(self._gizmo.wxyz, self._gizmo.position)
+        self._update_info()
+
+    def _apply_depth(self) -> None:
+        if self.pose is None or self.clicked_point is None:
+            return
+        self.pose = self.pose.copy()
+        self.pose[:3, 3] = self.clicked_point + float(self.depth.value) * self.pose[:3, 0]
+        self._draw_gizmo()
+
+    def _update_info(self) -> None:
+        if self.pose is None or self.clicked_point is None:
+            return
+        c = self.pose[:3, 3]
+        d = float(np.linalg.norm(c - self.clicked_point))
+        a = self.pose[:3, 0]
+        self.info.content = (
+            f"Clicked point ({', '.join(f'{v:.3f}' for v in self.clicked_point)}) m · gripper centre "
+            f"{1e3 * d:.1f} mm from it · approach ({', '.join(f'{v:.2f}' for v in a)})  \n"
+            "Drag the gizmo to adjust, then save."
+        )
+
+    def _clear(self) -> None:
+        if self._gizmo is not None:
+            self._gizmo.remove()
+        self._gizmo = None
+        self._gripper = None
+        handle = self.session.client.scene.get_handle_by_name(MARKER_NODE)
+        if handle is not None:
+            handle.remove()
+        self.pose = None
+        self.clicked_point = None
+        self.clicked_index = None
+        self.save_new.disabled = True
+        self.save_correction.disabled = True
+        self.clear_button.disabled = True
+
+    # ---- saving ----------------------------------------------------------------------------
+
+    def current_grasp(self) -> Grasp:
+        if self.pose is None:
+            raise InputError("place a gripper first: arm the click mode and click the object")
+        return Grasp(self.pose, float(self.width.value))
+
+    def _texts(self) -> tuple[str, str]:
+        task, obj = self.task.value.strip(), self.object_name.value.strip()
+        if not task:
+            raise InputError("task: type what this grasp is for")
+        if not obj:
+            raise InputError("object name: type what the object is")
+        return task, obj
+
+    def save_as_new(self) -> MemoryEntry:
+        """Store the scene object (cloud + features) with the placed grasp as a new entry."""
+        session = self.session
+        grasp = self.current_grasp()
+        task, obj = self._texts()
+        scene = session.scene
+        assert scene is not None
+        cloud = session.features_panel.ensure_featurized()
+        enc = session.app.models.text_encoder()
+        with session.app.models.lock:
+            emb = enc.encode([task])[0]
+
+        def add(store: object) -> MemoryEntry:
+            entry = MemoryEntry(
+                id=store.new_id(obj),  # type: ignore[attr-defined]
+                object_name=obj,
+                task=task,
+                cloud=cloud,
+                grasp=grasp,
+                source="expert_demo",
+                provenance=f"expert demonstration in GRIM Studio on scene {scene.name!r} ({utc_now()})",
+                task_embedding=emb,
+                text_model=enc.id,
+            )
+            return store.add(entry)  # type: ignore[attr-defined,no-any-return]
+
+        saved = session.app.memory.write(add)
+        self.saved.append(saved)
+        session.notify(
+            "Demonstration saved", f"new entry {saved.id}: {obj} · {task}", color="green", seconds=5
+        )
+        session.memory_panel.refresh()
+        return saved
+
+    def save_as_correction(self) -> MemoryEntry:
+        """Store the placed grasp as a new revision of the retrieved entry (in its frame)."""
+        session = self.session
+        q = session.query
+        if q is None or q.entry is None or q.alignment is None:
+            raise InputError("run a query first: a correction revises the retrieved entry")
+        grasp_scene = self.current_grasp()
+        task, obj = self._texts()
+        T_memory_from_scene = np.linalg.inv(q.alignment.T_scene_from_memory)
+        grasp_memory = Grasp(T_memory_from_scene @ grasp_scene.pose, grasp_scene.width)
+        entry = q.entry
+        note = f"[grasp corrected in GRIM Studio on scene {session.scene.name if session.scene else '?'!r} ({utc_now()})]"
+        changes: dict[str, Any] = {
+            "grasp": grasp_memory,
+            "provenance": f"{entry.provenance}\n{note}" if entry.provenance else note,
+        }
+        if obj != entry.object_name:
+            changes["object_name"] = obj
+        if task != entry.task:
+            enc = session.app.models.text_encoder()
+            with session.app.models.lock:
+                changes["task_embedding"] = enc.encode([task])[0]
+            changes["task"] = task
+            changes["text_model"] = enc.id
+        saved = session.app.memory.write(lambda s: s.correct(entry.id, **changes))
+        q.entry = saved
+        self.saved.append(saved)
+        session.notify(
+            "Correction saved",
+            f"{saved.id} is now revision {saved.revision}",
+            color="green",
+            seconds=5,
+        )
+        session.memory_panel.refresh()
+        return dataclasses.replace(saved)

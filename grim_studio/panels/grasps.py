@@ -1,0 +1,244 @@
+"""Grasps panel: the candidate grasps drawn as gripper meshes coloured by a score (S_final,
+S_task or S_geo, with a colour bar), the transferred grasp (magenta) and the chosen grasp (red)
+drawn distinctly, a click on a gripper shows its score components, and a top-k table."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from grim.errors import InputError
+from grim.gripper import DEFAULT_GRIPPER
+from grim_studio.draw import (
+    CHOSEN_COLOR,
+    TRANSFERRED_COLOR,
+    colorbar_html,
+    gripper_mesh,
+    html_table,
+    pose_to_wxyz_position,
+    rotations_to_wxyz,
+    score_colors,
+)
+from grim_studio.panels.session import setv
+
+if TYPE_CHECKING:
+    from grim_studio.panels.query import QueryResult
+    from grim_studio.panels.session import ClientSession
+
+SCORES = {"S_final": "s_final", "S_task": "s_task", "S_geo": "s_geo"}
+CANDIDATES_NODE = "/grasps/candidates"
+TRANSFERRED_NODE = "/grasps/transferred"
+CHOSEN_NODE = "/grasps/chosen"
+TOP_K = 10
+
+
+class GraspsPanel:
+    """Controls of the *Grasps* tab."""
+
+    def __init__(self, session: ClientSession) -> None:
+        self.session = session
+        self.ranked: Any = None
+        self._shown = np.zeros(0, dtype=int)
+        self.clicked: int | None = None
+        self._nodes: dict[str, Any] = {}
+        gui = session.client.gui
+        cb = session.callback
+        self.info = gui.add_markdown("Run a query (Query tab) to see the candidate grasps.")
+        self.score = gui.add_dropdown("Colour by", tuple(SCORES), initial_value="S_final")
+        self.count = gui.add_slider("Candidates shown (best first)", 1, 500, 1, 50, disabled=True)
+        self.colorbar = gui.add_html("")
+        self.show_candidates = gui.add_checkbox("Show candidates", True)
+        self.show_transferred = gui.add_checkbox("Show the transferred grasp (magenta)", True)
+        self.show_chosen = gui.add_checkbox("Show the chosen grasp (red)", True)
+        self.show_memory = gui.add_checkbox("Show the memory cloud", True)
+        self.clicked_info = gui.add_markdown("")
+        self.table = gui.add_html("")
+        self.score.on_update(cb(lambda _: self._draw_candidates()))
+        self.count.on_update(cb(lambda _: self._draw_candidates()))
+        self.show_candidates.on_update(cb(lambda _: self._visibility()))
+        self.show_transferred.on_update(cb(lambda _: self._visibility()))
+        self.show_chosen.on_update(cb(lambda _: self._visibility()))
+        self.show_memory.on_update(cb(lambda _: self._visibility()))
+
+    # ---- results ---------------------------------------------------------------------------
+
+    def set_result(self, q: QueryResult) -> None:
+        """Draw the re-ranked candidates of a query."""
+        self.ranked = q.ranked
+        self.clicked = None
+        self.clicked_info.content = ""
+        grasps = self.ranked_grasps()
+        n = len(grasps)
+        if n == 0:
+            self.info.content = "No candidate grasp was found on the scene object."
+            self._remove_all()
+            return
+        with self.session.client.atomic():
+            self.count.max = max(n, 2)
+            setv(self.count, min(int(self.count.value), n))
+            self.count.disabled = False
+            self.info.content = (
+                f"**{n} candidates** re-ranked by S = 0.95·S_task + 0.05·S_geo "
+                f"(S_task = approach·approach_S + exp(−‖t−t_S‖²/(2σ²))). "
+                "Magenta: the transferred grasp G_S; red: the chosen grasp. Click a gripper for its scores."
+            )
+        self._draw_special()
+        self._draw_candidates()
+        self._table()
+
+    def ranked_grasps(self) -> Any:
+        """The candidates best first (a :class:`~grim.types.GraspSet` with score fields)."""
+        if self.ranked is None:
+            raise InputError("run a query first")
+        return self.ranked.grasps
+
+    def clear(self) -> None:
+        self.ranked = None
+        self._remove_all()
+        self.info.content = "Run a query (Query tab) to see the candidate grasps."
+        self.table.content = ""
+        self.colorbar.content = ""
+        self.clicked_info.content = ""
+        self.count.disabled = True
+
+    def _remove_all(self) -> None:
+        for h in self._nodes.values():
+            h.remove()
+        self._nodes.clear()
+
+    # ---- drawing ---------------------------------------------------------------------------
+
+    def score_values(self) -> np.ndarray:
+        grasps = self.ranked_grasps()
+        key = SCORES[self.score.value]
+        if key not in grasps.fields:
+            raise InputError(
+                f"the candidates have no {self.score.value} (fields: {', '.join(grasps.fields)})"
+            )
+        return np.asarray(grasps.fields[key], dtype=np.float64)
+
+    def _draw_candidates(self) -> None:
+        if self.ranked is None:
+            return
+        grasps = self.ranked_grasps()
+        k = int(min(int(self.count.value), len(grasps)))
+        self._shown = np.arange(k)
+        vals = self.score_values()
+        shown_vals = vals[self._shown]
+        lo, hi = float(shown_vals.min()), float(shown_vals.max())
+        colors = score_colors(shown_vals, lo, hi)
+        verts, faces = gripper_mesh(DEFAULT_GRIPPER.max_width)
+        old = self._nodes.pop("candidates", None)
+        if old is not None:
+            old.remove()
+        handle = self.session.client.scene.add_batched_meshes_simple(
+            CANDIDATES_NODE,
+            verts,
+            faces,
+            batched_wxyzs=rotations_to_wxyz(grasps.rotations[self._shown]),
+            batched_positions=grasps.translations[self._shown],
+            batched_colors=colors,
+            opacity=0.9,
+            visible=bool(self.show_candidates.value),
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        handle.on_click(self.session.callback(self._on_click))
+        self._nodes["candidates"] = handle
+        self.colorbar.content = colorbar_html(
+            f"{self.score.value} of the {k} shown candidates", lo, hi
+        )
+
+    def _draw_special(self) -> None:
+        scn = self.session.client.scene
+        for key in ("transferred", "chosen"):
+            old = self._nodes.pop(key, None)
+            if old is not None:
+                old.remove()
+        transferred = self.ranked.transferred
+        verts, faces = gripper_mesh(transferred.width)
+        wxyz, pos = pose_to_wxyz_position(transferred.pose)
+        self._nodes["transferred"] = scn.add_mesh_simple(
+            TRANSFERRED_NODE,
+            verts,
+            faces,
+            color=TRANSFERRED_COLOR,
+            wxyz=wxyz,
+            position=pos,
+            opacity=0.75,
+            visible=bool(self.show_transferred.value),
+        )
+        grasps = self.ranked_grasps()
+        best = grasps.take(0)
+        verts, faces = gripper_mesh(float(best.widths[0]))
+        wxyz, pos = pose_to_wxyz_position(best.poses()[0])
+        self._nodes["chosen"] = scn.add_mesh_simple(
+            CHOSEN_NODE,
+            verts,
+            faces,
+            color=CHOSEN_COLOR,
+            wxyz=wxyz,
+            position=pos,
+            scale=1.08,
+            visible=bool(self.show_chosen.value),
+        )
+
+    def _visibility(self) -> None:
+        for key, box in (
+            ("candidates", self.show_candidates),
+            ("transferred", self.show_transferred),
+            ("chosen", self.show_chosen),
+        ):
+            if key in self._nodes:
+                self._nodes[key].visible = bool(box.value)
+        mv = self.session.memory_view
+        if mv.handle is not None:
+            mv.handle.visible = bool(self.show_memory.value)
+
+    # ---- inspection ------------------------------------------------------------------------
+
+    def _on_click(self, event: viser.SceneNodePointerEvent) -> None:
+        idx = event.instance_index
+        if idx is None or not 0 <= idx < len(self._shown):
+            return
+        self.inspect(int(self._shown[idx]))
+
+    def inspect(self, i: int) -> dict[str, float]:
+        """Show (and return) the score components of candidate ``i`` (0 = best)."""
+        grasps = self.ranked_grasps()
+        if not 0 <= i < len(grasps):
+            raise InputError(f"candidate {i} is outside 0..{len(grasps) - 1}")
+        self.clicked = i
+        comps = {k: float(v[i]) for k, v in grasps.fields.items()}
+        t = grasps.translations[i]
+        d = float(np.linalg.norm(t - self.ranked.transferred.pose[:3, 3]))
+        main = " · ".join(
+            f"{label} **{comps[key]:.3f}**" for label, key in SCORES.items() if key in comps
+        )
+        rest = ", ".join(f"{k} {v:.3g}" for k, v in comps.items() if k not in SCORES.values())
+        self.clicked_info.content = (
+            f"Candidate **#{i + 1}** · {main}  \n"
+            f"{1e3 * d:.1f} mm from the transferred grasp · width {1e3 * grasps.widths[i]:.1f} mm"
+            + (f"  \n{rest}" if rest else "")
+        )
+        return comps
+
+    def _table(self) -> None:
+        grasps = self.ranked_grasps()
+        f = grasps.fields
+        t_s = self.ranked.transferred.pose[:3, 3]
+        rows = []
+        for i in range(min(TOP_K, len(grasps))):
+            rows.append(
+                (
+                    i + 1,
+                    *(f"{f[key][i]:.3f}" if key in f else "-" for key in SCORES.values()),
+                    f"{1e3 * np.linalg.norm(grasps.translations[i] - t_s):.1f}",
+                    f"{1e3 * grasps.widths[i]:.0f}",
+                )
+            )
+        self.table.content = html_table(
+            ("#", "S_final", "S_task", "S_geo", "mm to G_S", "width mm"), rows, highlight=0
+        )

@@ -1,0 +1,259 @@
+"""Memory panel: browse and filter the entries, show one beside the scene with its grasp, edit
+its task / object text (a new revision), delete (to the trash) and restore."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import viser
+
+from grim.errors import InputError
+from grim.types import MemoryEntry
+from grim_studio.draw import html_table
+from grim_studio.panels.session import setv
+
+if TYPE_CHECKING:
+    from grim_studio.panels.session import ClientSession
+
+ALL = "(all)"
+NONE = "(memory is empty)"
+TABLE_ROWS = 40
+
+
+def entry_label(summary: Any) -> str:
+    """The dropdown label of an entry summary: ``id · object · task``."""
+    return f"{summary.id} · {summary.object_name} · {summary.task}"
+
+
+class MemoryPanel:
+    """Controls of the *Memory* tab."""
+
+    def __init__(self, session: ClientSession) -> None:
+        self.session = session
+        self.summaries: list[Any] = []
+        self.filtered: list[Any] = []
+        self.deleted: list[str] = []
+        self.shown_id: str | None = None
+        gui = session.client.gui
+        cb = session.callback
+
+        self.counts = gui.add_markdown("")
+        with gui.add_folder("Filter"):
+            self.f_object = gui.add_dropdown("Object", (ALL,))
+            self.f_task = gui.add_dropdown("Task", (ALL,))
+            self.f_source = gui.add_dropdown("Source", (ALL,))
+        self.table = gui.add_html("")
+        with gui.add_folder("Entry"):
+            self.entry = gui.add_dropdown("Entry", (NONE,), disabled=True)
+            self.entry_info = gui.add_markdown("")
+            self.show_button = gui.add_button("Show beside the scene", disabled=True)
+            self.hide_button = gui.add_button("Hide", disabled=True)
+            self.edit_object = gui.add_text("Object name", "", visible=not session.read_only)
+            self.edit_task = gui.add_text("Task", "", visible=not session.read_only)
+            self.save_edit = gui.add_button(
+                "Save edit (new revision)", disabled=True, visible=not session.read_only
+            )
+            self.delete_button = gui.add_button(
+                "Delete (to the trash)",
+                color="red",
+                icon=viser.Icon.TRASH,
+                disabled=True,
+                visible=not session.read_only,
+            )
+        with gui.add_folder("Trash", expand_by_default=False, visible=not session.read_only):
+            self.trash = gui.add_dropdown("Deleted entry", ("(trash is empty)",), disabled=True)
+            self.restore_button = gui.add_button("Restore", icon=viser.Icon.RESTORE, disabled=True)
+
+        for f in (self.f_object, self.f_task, self.f_source):
+            f.on_update(cb(lambda _: self._apply_filter()))
+        self.entry.on_update(cb(lambda _: self._entry_selected()))
+        self.show_button.on_click(cb(lambda _: self.show_selected()))
+        self.hide_button.on_click(cb(lambda _: self._hide()))
+        self.save_edit.on_click(cb(lambda _: self._save_edit()))
+        self.delete_button.on_click(cb(lambda _: self._delete()))
+        self.restore_button.on_click(cb(lambda _: self._restore()))
+        self.refresh()
+
+    # ---- listing ---------------------------------------------------------------------------
+
+    def refresh(self) -> None:
+        """Re-read the summaries (cheap: metadata only) and redraw the lists."""
+        mem = self.session.app.memory
+        self.summaries, self.deleted = mem.read(lambda s: (s.summaries(), s.deleted_ids()))
+        with self.session.client.atomic():
+            for handle, key in (
+                (self.f_object, "object_name"),
+                (self.f_task, "task"),
+                (self.f_source, "source"),
+            ):
+                values = sorted({getattr(s, key) for s in self.summaries})
+                options = (ALL, *values)
+                current = handle.value if handle.value in options else ALL
+                handle.options = options
+                setv(handle, current)
+            self._apply_filter()
+            if self.deleted:
+                self.trash.options = tuple(self.deleted)
+                self.trash.disabled = False
+                self.restore_button.disabled = False
+            else:
+                self.trash.options = ("(trash is empty)",)
+                self.trash.disabled = True
+                self.restore_button.disabled = True
+
+    def _apply_filter(self) -> None:
+        def ok(s: Any) -> bool:
+            return (
+                self.f_object.value in (ALL, s.object_name)
+                and self.f_task.value in (ALL, s.task)
+                and self.f_source.value in (ALL, s.source)
+            )
+
+        self.filtered = [s for s in self.summaries if ok(s)]
+        n, k = len(self.summaries), len(self.filtered)
+        by_source: dict[str, int] = {}
+        for s in self.summaries:
+            by_source[s.source] = by_source.get(s.source, 0) + 1
+        src = ", ".join(f"{v} {k_}" for k_, v in sorted(by_source.items()))
+        objects = len({s.object_name for s in self.summaries})
+        tasks = len({s.task for s in self.summaries})
+        self.counts.content = (
+            f"**{n} entries** ({objects} objects, {tasks} tasks{'; ' + src if src else ''}) · "
+            f"showing {k} · {len(self.deleted)} in the trash"
+        )
+        rows = [
+            (s.id, s.object_name, s.task, s.source, s.revision, f"{s.n_points:,}")
+            for s in self.filtered[:TABLE_ROWS]
+        ]
+        more = (
+            f"<div style='font-size:0.8em'>… and {k - TABLE_ROWS} more</div>"
+            if k > TABLE_ROWS
+            else ""
+        )
+        self.table.content = (
+            html_table(("id", "object", "task", "source", "rev", "points"), rows) + more
+            if rows
+            else ""
+        )
+        labels = tuple(entry_label(s) for s in self.filtered)
+        if labels:
+            current = self.entry.value if self.entry.value in labels else labels[0]
+            self.entry.options = labels
+            setv(self.entry, current)
+            self.entry.disabled = False
+        else:
+            self.entry.options = (NONE if not self.summaries else "(no entry matches)",)
+            self.entry.disabled = True
+        self._entry_selected()
+
+    def selected_summary(self) -> Any | None:
+        labels = [entry_label(s) for s in self.filtered]
+        if self.entry.value in labels:
+            return self.filtered[labels.index(self.entry.value)]
+        return None
+
+    def _entry_selected(self) -> None:
+        s = self.selected_summary()
+        has = s is not None
+        for h in (self.show_button, self.save_edit, self.delete_button):
+            h.disabled = not has
+        if s is None:
+            self.entry_info.content = ""
+            return
+        self.entry_info.content = (
+            f"`{s.id}` rev {s.revision} · {s.source} · {s.n_points:,} points · "
+            f"features {s.feature_model or 'none'} · text {s.text_model or 'none'} · {s.created}"
+        )
+        setv(self.edit_object, s.object_name)
+        setv(self.edit_task, s.task)
+
+    # ---- showing ---------------------------------------------------------------------------
+
+    def show_selected(self) -> MemoryEntry:
+        s = self.selected_summary()
+        if s is None:
+            raise InputError("choose an entry first")
+        entry = self.session.app.memory.read(lambda st: st.get(s.id))
+        self.show_entry(entry)
+        return entry
+
+    def show_entry(self, entry: MemoryEntry) -> None:
+        """Draw ``entry`` beside the scene object (to its +x side), with its grasp."""
+        T = beside_pose(
+            entry, self.session.scene.object_cloud.points if self.session.scene else None
+        )
+        self.session.memory_view.show(
+            entry, T, colors=self.session.features_panel.memory_colors(entry)
+        )
+        self.session.memory_view.show_grasp(True)
+        self.shown_id = entry.id
+        self.hide_button.disabled = False
+
+    def _hide(self) -> None:
+        self.session.memory_view.hide()
+        self.shown_id = None
+        self.hide_button.disabled = True
+
+    # ---- writing ---------------------------------------------------------------------------
+
+    def _save_edit(self) -> None:
+        s = self.selected_summary()
+        if s is None:
+            raise InputError("choose an entry first")
+        obj, task = self.edit_object.value.strip(), self.edit_task.value.strip()
+        if not obj or not task:
+            raise InputError("object name and task must not be empty")
+        changes: dict[str, Any] = {}
+        if obj != s.object_name:
+            changes["object_name"] = obj
+        if task != s.task:
+            changes["task"] = task
+            enc = self.session.app.models.text_encoder()
+            with self.session.app.models.lock:
+                changes["task_embedding"] = enc.encode([task])[0]
+            changes["text_model"] = enc.id
+        if not changes:
+            raise InputError("nothing changed: edit the object name or the task first")
+        new = self.session.app.memory.write(lambda st: st.correct(s.id, **changes))
+        self.session.notify("Entry updated", f"{new.id} is now revision {new.revision}", seconds=4)
+        self.refresh()
+
+    def _delete(self) -> None:
+        s = self.selected_summary()
+        if s is None:
+            raise InputError("choose an entry first")
+        self.session.app.memory.write(lambda st: st.delete(s.id))
+        if self.shown_id == s.id:
+            self._hide()
+        self.session.notify(
+            "Entry deleted",
+            f"{s.id} moved to the trash (Trash → Restore brings it back)",
+            seconds=5,
+        )
+        self.refresh()
+
+    def _restore(self) -> None:
+        eid = self.trash.value
+        if eid not in self.deleted:
+            raise InputError("choose a deleted entry first")
+        self.session.app.memory.write(lambda st: st.restore(eid))
+        self.session.notify("Entry restored", eid, seconds=4)
+        self.refresh()
+
+
+def beside_pose(entry: MemoryEntry, scene_object: np.ndarray | None) -> np.ndarray:
+    """``T_world_from_memory`` that puts the entry's cloud next to the scene object (+x side),
+    centroids level, a gap of a quarter of the larger object between them."""
+    mem = entry.cloud.points.astype(np.float64)
+    mlo, mhi = mem.min(axis=0), mem.max(axis=0)
+    T = np.eye(4)
+    if scene_object is None or len(scene_object) == 0:
+        T[:3, 3] = -(mlo + mhi) / 2.0
+        return T
+    slo, shi = scene_object.min(axis=0), scene_object.max(axis=0)
+    size = max(float(np.max(shi - slo)), float(np.max(mhi - mlo)))
+    target_centre = (slo + shi) / 2.0
+    target_centre[0] = shi[0] + 0.25 * size + (mhi[0] - mlo[0]) / 2.0
+    T[:3, 3] = target_centre - (mlo + mhi) / 2.0
+    return T

@@ -1,0 +1,119 @@
+"""The memory cloud node: one memory entry's cloud and grasp, drawn at a pose in the scene.
+
+The cloud is sent once per entry at ``/memory/cloud``; its grasp is a child mesh, so moving the
+node (browsing beside the scene, stepping the alignment) moves both with one pose update and
+never re-sends the cloud.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import viser
+
+from grim.types import MemoryEntry
+from grim_studio.draw import (
+    MEMORY_CLOUD_TINT,
+    MEMORY_GRASP_COLOR,
+    cloud_colors,
+    display_indices,
+    gripper_mesh,
+    point_size_for,
+    pose_to_wxyz_position,
+)
+
+if TYPE_CHECKING:
+    from grim_studio.panels.session import ClientSession
+
+MEMORY_NODE = "/memory/cloud"
+MEMORY_GRASP_NODE = "/memory/cloud/grasp"
+
+
+class MemoryView:
+    """Shows at most one memory entry in the 3D view."""
+
+    def __init__(self, session: ClientSession) -> None:
+        self.session = session
+        self.entry: MemoryEntry | None = None
+        self.handle: viser.PointCloudHandle | None = None
+        self._grasp: viser.MeshHandle | None = None
+        self._display_idx: np.ndarray | None = None
+        self.pose = np.eye(4)
+
+    def show(
+        self, entry: MemoryEntry, T_world_from_memory: np.ndarray, colors: np.ndarray | None = None
+    ) -> None:
+        """Draw ``entry`` at a pose (re-sends the cloud only when the entry changes)."""
+        if (
+            self.entry is None
+            or self.entry.id != entry.id
+            or self.entry.revision != entry.revision
+            or self.handle is None
+        ):
+            self.entry = entry
+            cloud = entry.cloud
+            self._display_idx = display_indices(
+                len(cloud), self.session.app.config.max_display_points
+            )
+            cols = (
+                cloud_colors(cloud.colors, len(cloud), MEMORY_CLOUD_TINT)
+                if colors is None
+                else colors
+            )
+            wxyz, pos = pose_to_wxyz_position(T_world_from_memory)
+            self.handle = self.session.add_cloud(
+                MEMORY_NODE,
+                cloud.points[self._display_idx],
+                cols[self._display_idx],
+                point_size=point_size_for(cloud.points),
+                point_shape="circle",
+                wxyz=wxyz,
+                position=pos,
+            )
+            verts, faces = gripper_mesh(entry.grasp.width)
+            gw, gp = pose_to_wxyz_position(entry.grasp.pose)
+            self._grasp = self.session.client.scene.add_mesh_simple(
+                MEMORY_GRASP_NODE,
+                verts,
+                faces,
+                color=MEMORY_GRASP_COLOR,
+                wxyz=gw,
+                position=gp,
+                opacity=0.85,
+            )
+            self.pose = np.asarray(T_world_from_memory, dtype=np.float64).copy()
+        else:
+            self.set_pose(T_world_from_memory)
+        self.handle.visible = True
+
+    def set_pose(self, T_world_from_memory: np.ndarray) -> None:
+        """Move the shown entry (one orientation + one position message; no cloud sent)."""
+        if self.handle is None:
+            return
+        wxyz, pos = pose_to_wxyz_position(T_world_from_memory)
+        with self.session.client.atomic():
+            self.handle.wxyz = wxyz
+            self.handle.position = pos
+        self.pose = np.asarray(T_world_from_memory, dtype=np.float64).copy()
+
+    def recolor(self, colors: np.ndarray | None) -> None:
+        """Re-send only the point colours (``None``: the entry's own colours)."""
+        if self.handle is None or self.entry is None or self._display_idx is None:
+            return
+        cloud = self.entry.cloud
+        cols = (
+            cloud_colors(cloud.colors, len(cloud), MEMORY_CLOUD_TINT) if colors is None else colors
+        )
+        self.handle.colors = cols[self._display_idx]
+
+    def show_grasp(self, visible: bool) -> None:
+        if self._grasp is not None:
+            self._grasp.visible = visible
+
+    def hide(self) -> None:
+        if self.handle is not None:
+            self.handle.remove()
+        self.handle = None
+        self._grasp = None
+        self.entry = None

@@ -1,0 +1,406 @@
+"""Scene panel: load a scene cloud (path, upload, example, RGB-D frame) and pick the target
+object (plane removal + clustering then a click on a cluster, and/or a crop box).
+
+The scene cloud is drawn at ``/scene/cloud`` in its own frame (the viewer's world frame). Clouds
+over ``max_display_points`` are drawn from a fixed subset; every computation uses all points.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import viser
+
+from grim.errors import InputError, LoadError
+from grim.types import FeatureCloud
+from grim_studio.draw import (
+    cloud_colors,
+    display_indices,
+    pick_point,
+    point_size_for,
+    wxyz_position_to_pose,
+)
+from grim_studio.panels.session import SceneState, setv
+
+if TYPE_CHECKING:
+    from grim_studio.panels.session import ClientSession
+
+CLOUD_SUFFIXES = (".ply", ".pcd", ".npz", ".npy")
+"""File types the loaders read (and the upload button accepts)."""
+
+MAX_UPLOAD_BYTES = 200 * 1024 * 1024
+
+SCENE_NODE = "/scene/cloud"
+CROP_NODE = "/scene/crop"
+
+# Distinct colours for clusters (tab10).
+_PALETTE = np.array(
+    [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [188, 189, 34],
+        [23, 190, 207],
+        [127, 127, 127],
+    ],
+    dtype=np.uint8,
+)
+_FADED = np.array([205, 205, 205], dtype=np.uint8)
+
+
+def list_examples(folder: Path) -> list[Path]:
+    """Example scenes in ``folder``: cloud files and RGB-D frame folders, sorted; ``[]`` when the
+    folder is missing or empty."""
+    if not folder.is_dir():
+        return []
+    out = []
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith("."):
+            continue
+        if (p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES) or p.is_dir():
+            out.append(p)
+    return out
+
+
+class ScenePanel:
+    """Controls of the *Scene* tab."""
+
+    def __init__(self, session: ClientSession) -> None:
+        self.session = session
+        self.picking = False
+        self._display_idx: np.ndarray | None = None
+        self._cloud_handle: viser.PointCloudHandle | None = None
+        self._crop: viser.TransformControlsHandle | None = None
+        self._crop_box: viser.BoxHandle | None = None
+        gui = session.client.gui
+        cb = session.callback
+        self.examples = list_examples(session.app.config.examples_dir)
+
+        with gui.add_folder("Load a scene"):
+            names = [p.name for p in self.examples] or ["(no example scenes yet)"]
+            self.example = gui.add_dropdown("Example", names, disabled=not self.examples)
+            self.load_example = gui.add_button("Load example", disabled=not self.examples)
+            self.path = gui.add_text(
+                "Path",
+                "",
+                hint="A .ply/.pcd/.npz/.npy cloud, or an RGB-D frame folder, on the server",
+            )
+            self.load_path_button = gui.add_button("Load path")
+            self.upload = gui.add_upload_button(
+                "Upload a cloud",
+                mime_type=",".join(CLOUD_SUFFIXES),
+                hint="A .ply/.pcd/.npz/.npy file from your computer",
+            )
+        with gui.add_folder("RGB-D frame", expand_by_default=False):
+            self.rgb_path = gui.add_text("Colour image", "", hint="PNG/JPEG, on the server")
+            self.depth_path = gui.add_text("Depth", "", hint=".npy or 16-bit .png, on the server")
+            self.intrinsics = gui.add_text(
+                "Intrinsics", "", hint="fx, fy, cx, cy -- or a path to a 3x3 .npy"
+            )
+            self.depth_scale = gui.add_number("Metres per depth unit", 0.001, min=1e-6, step=0.0001)
+            self.load_rgbd_button = gui.add_button("Load RGB-D frame")
+        with gui.add_folder("Target object"):
+            self.object_info = gui.add_markdown("Load a scene first.")
+            self.segment_button = gui.add_button(
+                "Find objects (remove plane, cluster)", disabled=True
+            )
+            self.pick_button = gui.add_button("Click a cluster to pick it", disabled=True)
+            self.crop_toggle = gui.add_checkbox("Crop box", False, disabled=True)
+            self.crop_size = gui.add_vector3(
+                "Box size (m)",
+                (0.2, 0.2, 0.2),
+                min=(0.005, 0.005, 0.005),
+                step=0.005,
+                visible=False,
+            )
+            self.apply_crop = gui.add_button("Keep points in the box", visible=False)
+            self.whole_button = gui.add_button("Use the whole cloud", disabled=True)
+
+        self.load_example.on_click(
+            cb(lambda _: self.load_path(self.examples[self._example_index()]))
+        )
+        self.load_path_button.on_click(cb(lambda _: self.load_path(Path(self.path.value.strip()))))
+        self.upload.on_upload(cb(self._on_upload))
+        self.load_rgbd_button.on_click(cb(self._on_load_rgbd))
+        self.segment_button.on_click(cb(self._on_segment))
+        self.pick_button.on_click(cb(self._on_pick_toggle))
+        self.crop_toggle.on_update(cb(self._on_crop_toggle))
+        self.crop_size.on_update(cb(self._on_crop_size))
+        self.apply_crop.on_click(cb(self._on_apply_crop))
+        self.whole_button.on_click(cb(self._on_whole))
+
+    # ---- loading ---------------------------------------------------------------------------
+
+    def _example_index(self) -> int:
+        names = [p.name for p in self.examples]
+        return names.index(self.example.value)
+
+    def load_path(self, path: Path) -> None:
+        """Load a cloud file or an RGB-D frame folder from the server's disk."""
+        from grim.io import load_cloud, load_rgbd, rgbd_to_cloud
+
+        if not str(path):
+            raise InputError("path: type the path of a cloud file or an RGB-D frame folder")
+        if not path.exists():
+            raise LoadError(f"{path}: no such file or folder")
+        if path.is_dir():
+            cloud = rgbd_to_cloud(load_rgbd(path))
+        else:
+            cloud = load_cloud(path)
+        self.set_cloud(cloud, path.name)
+
+    def _on_upload(self, event: viser.GuiEvent) -> None:
+        from grim.io import load_cloud_bytes
+
+        file = self.upload.value
+        name = Path(file.name).name
+        if Path(name).suffix.lower() not in CLOUD_SUFFIXES:
+            raise InputError(f"upload {name!r}: expected one of {', '.join(CLOUD_SUFFIXES)}")
+        if len(file.content) > MAX_UPLOAD_BYTES:
+            raise InputError(
+                f"upload {name!r}: {len(file.content)} bytes is over the {MAX_UPLOAD_BYTES} byte limit"
+            )
+        cloud = load_cloud_bytes(file.content, name)
+        self.set_cloud(cloud, name)
+
+    def _on_load_rgbd(self, _: viser.GuiEvent) -> None:
+        from grim.io import load_rgbd, rgbd_to_cloud
+
+        rgb, depth = Path(self.rgb_path.value.strip()), Path(self.depth_path.value.strip())
+        K = self._parse_intrinsics(self.intrinsics.value.strip())
+        view = load_rgbd(rgb, depth, K, depth_scale=float(self.depth_scale.value))
+        self.set_cloud(rgbd_to_cloud(view), rgb.stem)
+
+    @staticmethod
+    def _parse_intrinsics(text: str) -> np.ndarray:
+        if not text:
+            raise InputError(
+                "intrinsics: give fx, fy, cx, cy (four numbers) or the path of a 3x3 .npy"
+            )
+        if text.endswith(".npy"):
+            K = np.load(text, allow_pickle=False)
+            if K.shape != (3, 3):
+                raise InputError(f"intrinsics {text}: expected a 3x3 matrix, got shape {K.shape}")
+            return K.astype(np.float64)
+        try:
+            vals = [float(v) for v in text.replace(",", " ").split()]
+        except ValueError as exc:
+            raise InputError(f"intrinsics {text!r}: not four numbers fx, fy, cx, cy") from exc
+        if len(vals) != 4:
+            raise InputError(
+                f"intrinsics {text!r}: expected four numbers fx, fy, cx, cy, got {len(vals)}"
+            )
+        fx, fy, cx, cy = vals
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    def set_cloud(self, cloud: FeatureCloud, name: str) -> None:
+        """Make ``cloud`` this tab's scene (the whole cloud is the target object until picked)."""
+        session = self.session
+        session.scene = SceneState(cloud=cloud, name=name, object_index=np.arange(len(cloud)))
+        self._display_idx = display_indices(len(cloud), session.app.config.max_display_points)
+        self._remove_crop()
+        setv(self.crop_toggle, False)
+        self.picking = False
+        self._draw_cloud()
+        self._frame_camera(cloud.points)
+        for h in (self.segment_button, self.pick_button, self.crop_toggle, self.whole_button):
+            h.disabled = False
+        self.pick_button.disabled = True
+        self._update_info()
+        session.scene_changed()
+        session.notify("Scene loaded", f"{name}: {len(cloud):,} points", seconds=3)
+
+    # ---- drawing ---------------------------------------------------------------------------
+
+    def display_colors(self) -> np.ndarray:
+        """Colours of the displayed points: segmentation colours, the target object highlighted,
+        or the features panel's PCA colours."""
+        scene = self.session.scene
+        assert scene is not None and self._display_idx is not None
+        n = len(scene.cloud)
+        base = self.session.features_panel.scene_colors()
+        if base is None:
+            base = cloud_colors(scene.cloud.colors, n)
+        colors = np.array(base, dtype=np.uint8, copy=True)
+        if scene.labels is not None and len(scene.object_index) == n:
+            lab = scene.labels
+            colors = np.where(
+                lab[:, None] >= 0, _PALETTE[np.maximum(lab, 0) % len(_PALETTE)], _FADED
+            )
+        elif len(scene.object_index) < n:
+            keep = np.zeros(n, dtype=bool)
+            keep[scene.object_index] = True
+            colors[~keep] = (0.35 * colors[~keep] + 0.65 * _FADED).astype(np.uint8)
+        return colors[self._display_idx]
+
+    def _draw_cloud(self) -> None:
+        scene = self.session.scene
+        assert scene is not None and self._display_idx is not None
+        pts = scene.cloud.points[self._display_idx]
+        self._cloud_handle = self.session.add_cloud(
+            SCENE_NODE,
+            pts,
+            self.display_colors(),
+            point_size=point_size_for(scene.cloud.points),
+            point_shape="circle",
+        )
+
+    def recolor(self) -> None:
+        """Re-send only the colours of the scene cloud (its points stay)."""
+        if self._cloud_handle is not None and self.session.scene is not None:
+            self._cloud_handle.colors = self.display_colors()
+
+    def _frame_camera(self, points: np.ndarray) -> None:
+        cam = self.session.client.camera
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        centre = (lo + hi) / 2.0
+        diameter = float(np.linalg.norm(hi - lo)) or 0.3
+        direction = np.array([1.0, -1.2, 0.9])
+        direction /= np.linalg.norm(direction)
+        cam.look_at = centre
+        cam.position = centre + 1.6 * diameter * direction
+        cam.look_at = centre
+
+    def _update_info(self) -> None:
+        scene = self.session.scene
+        if scene is None:
+            self.object_info.content = "Load a scene first."
+            return
+        n, m = len(scene.cloud), len(scene.object_index)
+        shown = len(self._display_idx) if self._display_idx is not None else n
+        lines = [
+            f"Scene **{scene.name}**: {n:,} points" + (f" (drawing {shown:,})" if shown < n else "")
+        ]
+        if m == n:
+            lines.append("Target object: **the whole cloud**")
+        else:
+            lines.append(f"Target object: **{m:,} points**")
+        if scene.labels is not None:
+            k = int(scene.labels.max()) + 1 if scene.labels.size and scene.labels.max() >= 0 else 0
+            lines.append(f"{k} clusters found; click *Click a cluster* then a coloured cluster")
+        self.object_info.content = "  \n".join(lines)
+
+    # ---- picking the target object -----------------------------------------------------------
+
+    def _on_segment(self, _: viser.GuiEvent) -> None:
+        from grim.geometry import segment_objects
+
+        scene = self._need_scene()
+        with self.session.busy("Finding objects", "removing the dominant plane and clustering"):
+            labels = np.asarray(segment_objects(scene.cloud), dtype=int)
+        if labels.shape != (len(scene.cloud),):
+            raise InputError(
+                f"segmentation returned {labels.shape} labels for {len(scene.cloud)} points"
+            )
+        scene.object_index = np.arange(len(scene.cloud))
+        scene.labels = labels
+        scene.featurized = None
+        if labels.max(initial=-1) < 0:
+            self.session.notify(
+                "No objects found", "Everything was plane or noise; try a crop box.", color="yellow"
+            )
+        self.pick_button.disabled = labels.max(initial=-1) < 0
+        self.recolor()
+        self._update_info()
+        self.session.scene_changed()
+
+    def _on_pick_toggle(self, _: viser.GuiEvent) -> None:
+        self.set_picking(not self.picking)
+
+    def set_picking(self, on: bool) -> None:
+        self.picking = on
+        self.pick_button.label = "Cancel picking" if on else "Click a cluster to pick it"
+        self.session.update_click_mode()
+
+    def handle_click(self, event: viser.SceneClickEvent) -> None:
+        """A click in picking mode: the cluster under the cursor becomes the target object."""
+        scene = self._need_scene()
+        if scene.labels is None:
+            return
+        hit = pick_point(
+            scene.cloud.points, event.ray_origin, event.ray_direction, self.session.pick_tolerance()
+        )
+        if hit is None or scene.labels[hit] < 0:
+            self.session.notify(
+                "Nothing picked", "Click on a coloured cluster.", color="yellow", seconds=3
+            )
+            return
+        label = int(scene.labels[hit])
+        self.select_object(np.flatnonzero(scene.labels == label))
+        self.set_picking(False)
+
+    def select_object(self, index: np.ndarray) -> None:
+        """Make the scene points ``index`` the target object."""
+        scene = self._need_scene()
+        index = np.asarray(index, dtype=int)
+        if index.size < 10:
+            raise InputError(f"the selection has {index.size} points; an object needs at least 10")
+        scene.object_index = index
+        scene.labels = None
+        scene.featurized = None
+        self.pick_button.disabled = True
+        self.recolor()
+        self._update_info()
+        self.session.scene_changed()
+
+    def _on_whole(self, _: viser.GuiEvent) -> None:
+        scene = self._need_scene()
+        scene.labels = None
+        self.select_object(np.arange(len(scene.cloud)))
+
+    # ---- crop box --------------------------------------------------------------------------
+
+    def _on_crop_toggle(self, _: viser.GuiEvent) -> None:
+        on = bool(self.crop_toggle.value)
+        self.crop_size.visible = on
+        self.apply_crop.visible = on
+        if not on:
+            self._remove_crop()
+            return
+        scene = self._need_scene()
+        pts = scene.object_cloud.points
+        centre = (pts.min(axis=0) + pts.max(axis=0)) / 2.0
+        size = np.maximum(np.ptp(pts, axis=0) * 1.05, 0.01)
+        setv(self.crop_size, (float(size[0]), float(size[1]), float(size[2])))
+        scn = self.session.client.scene
+        self._crop = scn.add_transform_controls(
+            CROP_NODE, scale=float(max(size.max(), 0.05)), position=centre, disable_rotations=False
+        )
+        self._crop_box = scn.add_box(
+            CROP_NODE + "/box", color=(255, 80, 0), dimensions=size, wireframe=True
+        )
+
+    def _on_crop_size(self, _: viser.GuiEvent) -> None:
+        if self._crop_box is not None:
+            w, d, h = self.crop_size.value
+            self._crop_box.dimensions = (float(w), float(d), float(h))
+
+    def _on_apply_crop(self, _: viser.GuiEvent) -> None:
+        scene = self._need_scene()
+        if self._crop is None:
+            raise InputError("turn the crop box on first")
+        T = wxyz_position_to_pose(self._crop.wxyz, self._crop.position)
+        half = np.asarray(self.crop_size.value, dtype=np.float64) / 2.0
+        local = (scene.cloud.points.astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+        inside = np.all(np.abs(local) <= half, axis=1)
+        base = np.zeros(len(scene.cloud), dtype=bool)
+        base[scene.object_index] = True
+        setv(self.crop_toggle, False)
+        self.select_object(np.flatnonzero(inside & base))
+
+    def _remove_crop(self) -> None:
+        if self._crop is not None:
+            self._crop.remove()
+            self._crop = None
+            self._crop_box = None
+
+    def _need_scene(self) -> SceneState:
+        if self.session.scene is None:
+            raise InputError("load a scene first (Scene tab)")
+        return self.session.scene
