@@ -33,9 +33,11 @@ Consistency rules
   :meth:`MemoryStore.generation` lets a UI notice changes made by other processes.
 * Files are written atomically: a temp file in the same folder, fsync, ``os.replace``, fsync of
   the folder. New entries are assembled completely in ``staging/`` (arrays, then metadata, then
-  HEAD), a ``COMMITTED`` marker is written, and only then are the entry folders renamed into
-  ``entries/``. A correction writes arrays, then metadata, then HEAD (HEAD is the commit point).
-  Readers therefore never see half-written entries.
+  HEAD, all fsynced) and then renamed into ``entries/`` (for a batch, a ``COMMITTED`` marker
+  written first makes the renames one commit). A correction writes arrays, then metadata, then
+  HEAD (HEAD is the commit point). Readers therefore never see half-written entries. The index
+  files are a cache validated by their generation stamp, so they are replaced atomically but not
+  fsynced (a power cut can only cost a rebuild).
 * Recovery runs at the start of every write (and in :meth:`MemoryStore.recover`): staging folders
   with a ``COMMITTED`` marker are rolled forward, those without are removed; temp files and
   revisions above HEAD left by a killed writer are removed. Entries that are corrupt anyway
@@ -142,17 +144,23 @@ def _write_synced(path: Path, data: bytes) -> None:
         os.fsync(fh.fileno())
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, replace)."""
+def atomic_write(path: Path, data: bytes, *, durable: bool = True) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, replace,
+    fsync of the folder). ``durable=False`` skips the fsyncs: for caches that are validated
+    on read (the index), where losing the newest version to a power cut only costs a rebuild."""
     tmp = path.parent / f"{_TMP_PREFIX}{os.getpid()}-{secrets.token_hex(4)}-{path.name}"
     try:
-        _write_synced(tmp, data)
+        if durable:
+            _write_synced(tmp, data)
+        else:
+            tmp.write_bytes(data)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
-    _fsync_dir(path.parent)
+    if durable:
+        _fsync_dir(path.parent)
 
 
 def _slug(text: str) -> str:
@@ -224,6 +232,10 @@ def _assemble(
                 )
         out[kind] = mat
         out[f"{kind}_status"] = status
+        out[f"{kind}_row_models"] = np.array([k[0] if k else "" for k in keys], dtype=str).reshape(
+            m
+        )
+        out[f"{kind}_row_dims"] = np.array([k[1] if k else 0 for k in keys], dtype=np.int64)
         out[f"{kind}_model"] = np.array("" if chosen is None else chosen[0])
         info[f"{kind}_model"] = None if chosen is None else chosen[0]
         info[f"{kind}_missing"] = missing
@@ -298,9 +310,13 @@ _INDEX_KEYS = frozenset(
         "visual",
         "visual_status",
         "visual_model",
+        "visual_row_models",
+        "visual_row_dims",
         "text",
         "text_status",
         "text_model",
+        "text_row_models",
+        "text_row_dims",
     }
 )
 
@@ -732,10 +748,11 @@ class MemoryStore:
                 _pause_point("after-metadata")
                 _write_synced(d / "HEAD", b"1\n")
                 _fsync_dir(d)
-            _fsync_dir(stage)
             _pause_point("before-commit")
-            _write_synced(stage / _COMMITTED, b"")
-            _fsync_dir(stage)
+            if len(plan) > 1:  # several renames: a marker makes them one commit
+                _fsync_dir(stage)
+                _write_synced(stage / _COMMITTED, b"")
+                _fsync_dir(stage)
             for i, e in enumerate(plan):
                 os.rename(stage / e.id, self._entries / e.id)
                 if i == 0:
@@ -926,8 +943,8 @@ class MemoryStore:
         raw, summary = _assemble(rows, generation)
         buf = io.BytesIO()
         np.savez(buf, **raw)  # type: ignore[arg-type]
-        atomic_write(self.root / "index.npz", buf.getvalue())
-        atomic_write(self.root / "index.json", dumps_meta(summary))
+        atomic_write(self.root / "index.npz", buf.getvalue(), durable=False)
+        atomic_write(self.root / "index.json", dumps_meta(summary), durable=False)
         return raw
 
     def _refresh_index(
@@ -978,11 +995,17 @@ class MemoryStore:
             raw = self._index_cache[2]
         out: dict[str, dict[str, str]] = {"visual": {}, "text": {}}
         for kind, model in (("visual", idx.feature_model), ("text", idx.text_model)):
-            for eid, st in zip(idx.ids, raw[f"{kind}_status"], strict=True):
+            what = "features" if kind == "visual" else "embedding"
+            dim = raw[kind].shape[1]
+            for i, eid in enumerate(idx.ids):
+                st = raw[f"{kind}_status"][i]
                 if st == _ABSENT:
                     out[kind][eid] = "no features" if kind == "visual" else "no task embedding"
                 elif st == _MISMATCH:
-                    out[kind][eid] = f"from another model than {model}"
+                    out[kind][eid] = (
+                        f"{what} from {raw[f'{kind}_row_models'][i]} "
+                        f"({raw[f'{kind}_row_dims'][i]}-d); the index uses {model} ({dim}-d)"
+                    )
         return out
 
     # -- checking ------------------------------------------------------------------------------
@@ -1091,38 +1114,43 @@ class MemoryStore:
         return problems
 
     def _check_index(self, live: dict[str, MemoryEntry]) -> list[str]:
+        """Compare the index with the readable live entries (``live``). Entries that cannot be
+        read are reported by the caller; the index may or may not still hold their rows."""
         try:
             idx = self.index()
         except (MemoryStoreError, OSError) as exc:
             return [f"index: cannot be built ({exc})"]
-        rows = []
-        for _eid, e in sorted(live.items()):
-            gv = None if e.cloud.features is None else normalized(e.cloud.mean_feature())
-            emb = None if e.task_embedding is None else normalized(e.task_embedding)
-            rows.append(
-                _Row(
-                    e.id,
-                    e.object_name,
-                    e.task,
-                    e.source,
-                    e.revision,
-                    e.feature_model,
-                    gv,
-                    e.text_model,
-                    emb,
-                )
-            )
-        expect = _index_from_arrays(_assemble(rows, 0)[0])
         out = []
-        if idx.ids != expect.ids:
-            extra = sorted(set(idx.ids) - set(expect.ids))
-            lack = sorted(set(expect.ids) - set(idx.ids))
-            return [f"index: ids differ from the entries (extra {extra[:5]}, missing {lack[:5]})"]
-        for name in ("object_names", "tasks", "sources", "feature_model", "text_model"):
-            if getattr(idx, name) != getattr(expect, name):
-                out.append(f"index: {name} differ from the entries")
-        for name in ("visual", "task_embeddings"):
-            a, b = getattr(idx, name), getattr(expect, name)
-            if a.shape != b.shape or not np.allclose(a, b, atol=1e-5):
-                out.append(f"index: {name} differ from a recomputation from the entries")
+        present = set(self.ids())
+        extra = sorted(set(idx.ids) - present)
+        lacking = sorted(set(live) - set(idx.ids))
+        if extra or lacking:
+            out.append(f"index: lists non-entries {extra[:5]} and lacks entries {lacking[:5]}")
+        for i, eid in enumerate(idx.ids):
+            e = live.get(eid)
+            if e is None:
+                continue
+            if (idx.object_names[i], idx.tasks[i], idx.sources[i]) != (
+                e.object_name,
+                e.task,
+                e.source,
+            ):
+                out.append(f"index: object/task/source of {eid} differ from the entry")
+            for kind, vec, model, mat, idx_model in (
+                (
+                    "visual",
+                    e.cloud.mean_feature() if e.cloud.features is not None else None,
+                    e.feature_model,
+                    idx.visual,
+                    idx.feature_model,
+                ),
+                ("task", e.task_embedding, e.text_model, idx.task_embeddings, idx.text_model),
+            ):
+                fits = vec is not None and model == idx_model and len(vec) == mat.shape[1]
+                expect = normalized(vec) if fits and vec is not None else np.zeros(mat.shape[1])
+                if not np.allclose(mat[i], expect, atol=1e-5):
+                    out.append(f"index: {kind} descriptor of {eid} differs from its entry")
+        rows = [r for r in self._rows() if r.id in live]
+        if live and _assemble(rows, 0)[1]["feature_model"] != idx.feature_model:
+            out.append("index: feature_model is not the most common backbone of the entries")
         return out

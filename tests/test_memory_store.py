@@ -1,0 +1,586 @@
+"""grim.memory.store: layout, revisions, trash, index, corruption handling, and real concurrent
+and killed writer processes."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from memory_fixtures import make_entry, same_entry, tree_hash
+
+from grim.errors import InputError, MemoryStoreError
+from grim.memory import MemoryStore
+from grim.memory.store import PAUSE_ENV
+from grim.types import Grasp
+from grim_studio.cli import main as cli_main
+from grim_studio.commands.memory import memory as memory_cli
+
+TESTS = Path(__file__).resolve().parent
+ROOT = TESTS.parent
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), str(ROOT), env.get("PYTHONPATH", "")])
+    env.update(extra)
+    return env
+
+
+def _brute_force_index(store: MemoryStore) -> dict[str, tuple[np.ndarray | None, str | None]]:
+    out = {}
+    for e in store.entries():
+        if e.cloud.features is None:
+            out[e.id] = (None, None)
+        else:
+            m = e.cloud.features.astype(np.float64).mean(axis=0)
+            out[e.id] = (m / np.linalg.norm(m), e.feature_model)
+    return out
+
+
+# ---- basics ------------------------------------------------------------------------------------
+
+
+def test_a_new_store_has_the_documented_layout(tmp_path):
+    store = MemoryStore(tmp_path / "mem")
+    assert len(store) == 0 and store.generation() == 0
+    meta = json.loads((tmp_path / "mem" / "store.json").read_text())
+    assert meta["schema"] == "grim-memory" and meta["version"] == 1
+    e = store.add(make_entry(0))
+    d = tmp_path / "mem" / "entries" / e.id
+    assert sorted(p.name for p in d.iterdir()) == ["HEAD", "rev-1.json", "rev-1.npz"]
+    assert (d / "HEAD").read_text() == "1\n"
+    rev = json.loads((d / "rev-1.json").read_text())
+    assert rev["grasp"]["pose"] == e.grasp.pose.tolist()
+    assert rev["feature_model"] == "test-backbone" and rev["text_model"] == "test-text"
+    with np.load(d / "rev-1.npz", allow_pickle=False) as npz:
+        assert set(npz.files) >= {"points", "colors", "normals", "features", "task_embedding"}
+    assert (tmp_path / "mem" / "index.npz").is_file()
+    assert json.loads((tmp_path / "mem" / "index.json").read_text())["ids"] == [e.id]
+
+
+def test_get_returns_the_entry_that_was_added(tmp_path):
+    store = MemoryStore(tmp_path)
+    entry = make_entry(3)
+    assert same_entry(store.add(entry), entry)
+    assert same_entry(store.get(entry.id), entry)
+    assert same_entry(MemoryStore(tmp_path, create=False).get(entry.id), entry)
+
+
+def test_entry_without_features_or_embedding_round_trips(tmp_path):
+    store = MemoryStore(tmp_path)
+    entry = make_entry(1, feature_model=None, text_model=None)
+    store.add(entry)
+    got = store.get(entry.id)
+    assert same_entry(got, entry) and got.cloud.features is None and got.task_embedding is None
+
+
+def test_add_refuses_an_id_that_exists_live_or_in_the_trash(tmp_path):
+    store = MemoryStore(tmp_path)
+    store.add(make_entry(0))
+    with pytest.raises(MemoryStoreError, match="already in"):
+        store.add(make_entry(0))
+    store.delete(make_entry(0).id)
+    with pytest.raises(MemoryStoreError, match="already in"):
+        store.add(make_entry(0))
+
+
+def test_new_ids_are_unique_and_named_after_the_object(tmp_path):
+    store = MemoryStore(tmp_path)
+    ids = {store.new_id("Coffee Mug!") for _ in range(200)}
+    assert len(ids) == 200
+    assert all(i.startswith("coffee-mug-") and len(i) == len("coffee-mug-") + 8 for i in ids)
+
+
+def test_summaries_and_entries_filter_by_object_task_and_source(tmp_path):
+    store = MemoryStore(tmp_path)
+    for i in range(8):
+        store.add(make_entry(i, source="human_demo" if i < 2 else "expert_demo"))
+    assert {s.id for s in store.summaries(object_name="mug")} == {"mug-00000000", "mug-00000004"}
+    assert [s.task for s in store.summaries(task="cut")] == ["cut", "cut"]
+    assert {e.id for e in store.entries(source="human_demo")} == {"mug-00000000", "knife-00000001"}
+    assert store.summaries(object_name="mug", task="cut") == []
+    s = store.summaries(object_name="pan")[0]
+    assert (s.n_points, s.revision, s.feature_model) == (64, 1, "test-backbone")
+    with pytest.raises(InputError, match="not one of"):
+        store.summaries(source="youtube")
+
+
+def test_opening_refuses_missing_foreign_and_newer_stores(tmp_path):
+    with pytest.raises(MemoryStoreError, match="not a memory store"):
+        MemoryStore(tmp_path / "absent", create=False)
+    assert not (tmp_path / "absent").exists()
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "thesis.tex").write_text("keep me")
+    with pytest.raises(MemoryStoreError, match="not empty"):
+        MemoryStore(tmp_path / "busy")
+    MemoryStore(tmp_path / "new")
+    meta = json.loads((tmp_path / "new" / "store.json").read_text())
+    meta["version"] = 99
+    (tmp_path / "new" / "store.json").write_text(json.dumps(meta))
+    with pytest.raises(MemoryStoreError, match="newer than this grim"):
+        MemoryStore(tmp_path / "new")
+
+
+def test_a_folder_with_only_dotfiles_becomes_a_store(tmp_path):
+    (tmp_path / ".gitkeep").write_text("")
+    MemoryStore(tmp_path).add(make_entry(0))
+    assert MemoryStore(tmp_path, create=False).ids() == ["mug-00000000"]
+
+
+# ---- revisions, trash --------------------------------------------------------------------------
+
+
+def test_correction_keeps_the_previous_revision_readable(tmp_path):
+    store = MemoryStore(tmp_path)
+    original = store.add(make_entry(0))
+    new_pose = np.eye(4)
+    new_pose[:3, 3] = [0.01, 0.02, 0.03]
+    fixed = store.correct(original.id, grasp=Grasp(new_pose, 0.05), provenance="pose fixed")
+    assert fixed.revision == 2 and np.array_equal(fixed.grasp.pose, new_pose)
+    assert same_entry(store.get(original.id, revision=1), original)
+    assert same_entry(store.get(original.id), fixed)
+    assert [s.revision for s in store.revisions(original.id)] == [1, 2]
+    # a correction that changes no array references the earlier arrays file
+    rev2 = json.loads((tmp_path / "entries" / original.id / "rev-2.json").read_text())
+    assert rev2["arrays"]["file"] == "rev-1.npz" and rev2["corrects_revision"] == 1
+    # a new task without a new embedding drops the stale embedding, and writes new arrays
+    third = store.correct(original.id, task="hand over")
+    assert third.revision == 3 and third.task_embedding is None and third.text_model is None
+    assert (tmp_path / "entries" / original.id / "rev-3.npz").is_file()
+    assert store.get(original.id, revision=2).task_embedding is not None
+    assert store.verify() == []
+
+
+def test_correcting_nothing_or_a_missing_entry_is_refused(tmp_path):
+    store = MemoryStore(tmp_path)
+    e = store.add(make_entry(0))
+    with pytest.raises(InputError, match="nothing to change"):
+        store.correct(e.id)
+    with pytest.raises(MemoryStoreError, match="no entry 'ghost'"):
+        store.correct("ghost", task="x")
+    with pytest.raises(MemoryStoreError, match="revisions 1..1"):
+        store.get(e.id, revision=2)
+
+
+def test_delete_moves_to_the_trash_and_restore_brings_every_revision_back(tmp_path):
+    store = MemoryStore(tmp_path)
+    e = store.add(make_entry(0))
+    other = store.add(make_entry(1))
+    store.correct(e.id, task="stir")
+    store.delete(e.id)
+    assert store.ids() == [other.id] and store.deleted_ids() == [e.id]
+    assert store.index().ids == (other.id,)
+    with pytest.raises(MemoryStoreError, match="in the trash"):
+        store.get(e.id)
+    restored = store.restore(e.id)
+    assert restored.revision == 2 and restored.task == "stir"
+    assert same_entry(store.get(e.id, revision=1), e)
+    assert store.deleted_ids() == [] and store.index().ids == tuple(sorted([e.id, other.id]))
+    with pytest.raises(MemoryStoreError, match="no entry"):
+        store.restore(e.id)
+    store.delete(e.id)
+    store.purge(e.id)
+    assert store.deleted_ids() == [] and store.verify() == []
+
+
+# ---- index -------------------------------------------------------------------------------------
+
+
+def test_index_equals_a_brute_force_recomputation(tmp_path):
+    store = MemoryStore(tmp_path)
+    for i in range(7):
+        store.add(make_entry(i))
+    store.add(make_entry(50, feature_model=None, text_model=None))
+    store.correct("mug-00000000", task="drink from")
+    idx = store.index()
+    brute = _brute_force_index(store)
+    assert idx.ids == tuple(sorted(brute))
+    assert idx.feature_model == "test-backbone" and idx.text_model == "test-text"
+    for i, eid in enumerate(idx.ids):
+        vec, _ = brute[eid]
+        if vec is None:
+            assert not idx.visual[i].any()
+        else:
+            np.testing.assert_allclose(idx.visual[i], vec, atol=1e-6)
+        e = store.get(eid)
+        assert idx.tasks[i] == e.task and idx.object_names[i] == e.object_name
+        if e.task_embedding is None:
+            assert not idx.task_embeddings[i].any()
+        else:
+            t = e.task_embedding.astype(np.float64)
+            np.testing.assert_allclose(idx.task_embeddings[i], t / np.linalg.norm(t), atol=1e-6)
+    assert store.index_gaps()["text"] == {
+        "mug-00000000": "no task embedding",
+        "pan-00000050": "no task embedding",
+    }
+
+
+def test_index_is_patched_by_writes_and_read_back_from_one_file(tmp_path):
+    store = MemoryStore(tmp_path)
+    for i in range(4):
+        store.add(make_entry(i))
+    on_disk = np.load(tmp_path / "index.npz", allow_pickle=False)
+    assert int(on_disk["generation"]) == store.generation() == 4
+    assert len(on_disk["ids"]) == 4
+    # a fresh object answers from index.npz alone: entry arrays are not touched
+    for p in (tmp_path / "entries").glob("*/rev-1.npz"):
+        p.chmod(0)
+    try:
+        idx = MemoryStore(tmp_path, create=False).index()
+    finally:
+        for p in (tmp_path / "entries").glob("*/rev-1.npz"):
+            p.chmod(0o644)
+    assert len(idx) == 4
+
+
+def test_a_stale_or_damaged_index_is_rebuilt(tmp_path):
+    store = MemoryStore(tmp_path)
+    for i in range(3):
+        store.add(make_entry(i))
+    expect = store.index()
+    (tmp_path / "index.npz").write_bytes(b"garbage")
+    again = MemoryStore(tmp_path).index()
+    assert again.ids == expect.ids and np.allclose(again.visual, expect.visual)
+    assert store.verify() == []
+
+
+def test_mixed_backbones_index_the_most_common_and_report_the_rest(tmp_path):
+    store = MemoryStore(tmp_path)
+    for i in range(3):
+        store.add(make_entry(i, feature_model="efficientnet-lite0", feature_dim=8))
+    store.add(make_entry(10, feature_model="dinov2-s", feature_dim=12))
+    idx = store.index()
+    assert idx.feature_model == "efficientnet-lite0" and idx.visual.shape == (4, 8)
+    row = idx.ids.index("pan-00000010")
+    assert not idx.visual[row].any()
+    assert "dinov2-s" in store.index_gaps()["visual"]["pan-00000010"]
+    # the majority flips when more dinov2 entries arrive; the index follows
+    for i in range(11, 14):
+        store.add(make_entry(i, feature_model="dinov2-s", feature_dim=12))
+    assert store.index().feature_model == "dinov2-s" and store.index().visual.shape == (7, 12)
+    assert store.verify() == []
+
+
+def test_generation_lets_a_second_store_object_notice_changes(tmp_path):
+    a, b = MemoryStore(tmp_path), MemoryStore(tmp_path)
+    g = b.generation()
+    assert len(b.index()) == 0
+    a.add(make_entry(0))
+    assert b.generation() == g + 1
+    assert b.index().ids == ("mug-00000000",)
+
+
+# ---- corruption --------------------------------------------------------------------------------
+
+
+def test_a_corrupt_entry_is_reported_and_skipped_never_fatal(tmp_path):
+    store = MemoryStore(tmp_path)
+    for i in range(3):
+        store.add(make_entry(i))
+    npz = tmp_path / "entries" / "knife-00000001" / "rev-1.npz"
+    data = bytearray(npz.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    npz.write_bytes(bytes(data))
+    (tmp_path / "entries" / "pan-00000002" / "HEAD").write_text("7\n")
+    fresh = MemoryStore(tmp_path)
+    assert [e.id for e in fresh.entries()] == ["mug-00000000"]
+    assert [s.id for s in fresh.summaries()] == ["knife-00000001", "mug-00000000"]
+    # the cached index still lists what was committed; retrieval callers skip failed gets
+    assert set(fresh.index().ids) == {"knife-00000001", "mug-00000000", "pan-00000002"}
+    probs = fresh.problems()
+    assert any("knife-00000001" in p and "sha256" in p for p in probs)
+    assert any("pan-00000002" in p and "revision 7" in p for p in probs)
+    with pytest.raises(MemoryStoreError, match="sha256"):
+        fresh.get("knife-00000001")
+    assert len(fresh.verify()) == 2
+    before = tree_hash(tmp_path / "entries")
+    fresh.add(make_entry(3))  # writing still works, and leaves the damaged entries alone
+    after = {p.name for p in (tmp_path / "entries").iterdir()}
+    assert {"knife-00000001", "pan-00000002", "spatula-00000003"} <= after
+    assert before != tree_hash(tmp_path / "entries")
+
+
+def test_a_pickled_array_in_an_entry_is_reported_not_loaded(tmp_path):
+    store = MemoryStore(tmp_path)
+    e = store.add(make_entry(0))
+    d = tmp_path / "entries" / e.id
+    import hashlib
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, points=np.array([{"evil": 1}], dtype=object))
+    data = buf.getvalue()
+    (d / "rev-1.npz").write_bytes(data)
+    meta = json.loads((d / "rev-1.json").read_text())
+    meta["arrays"].update(sha256=hashlib.sha256(data).hexdigest(), size=len(data))
+    (d / "rev-1.json").write_text(json.dumps(meta))
+    with pytest.raises(MemoryStoreError, match="pickled Python objects"):
+        store.get(e.id)
+    assert any("pickled" in p for p in store.verify())
+
+
+def test_a_held_lock_times_out_with_a_clear_error(tmp_path):
+    store = MemoryStore(tmp_path, lock_timeout=0.3)
+    fd = os.open(tmp_path / ".lock", os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(MemoryStoreError, match="locked by another writer"):
+            store.add(make_entry(0))
+        assert time.monotonic() - t0 < 5
+        assert store.ids() == []
+    finally:
+        os.close(fd)
+    store.add(make_entry(0))
+    assert store.ids() == ["mug-00000000"]
+
+
+def test_threads_adding_at_once_through_one_store_object_lose_nothing(tmp_path):
+    store = MemoryStore(tmp_path)
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda i: store.add(make_entry(i)), range(12)))
+    assert len(store) == 12 and len(store.index()) == 12 and store.verify() == []
+
+
+# ---- real processes ----------------------------------------------------------------------------
+# Writers are real processes forked from one pre-imported Python server (so each costs
+# milliseconds, not a fresh interpreter start). A child opens its own store, so it has its own
+# file descriptors and flock; SIGKILL kills it like any other process.
+
+_SERVER = r"""
+import json, os, sys, time, traceback
+from pathlib import Path
+from memory_fixtures import make_entry
+from grim.memory import MemoryStore
+import grim.memory.store
+
+def run(op, a):
+    store = MemoryStore(a["root"])
+    if op == "add_range":
+        Path(a["ready"]).write_text("ready")
+        while not Path(a["go"]).exists():
+            time.sleep(0.002)
+        t0 = time.time()
+        for i in range(a["start"], a["start"] + a["count"]):
+            store.add(make_entry(i))
+        Path(a["times"]).write_text(f"{t0} {time.time()}")
+    elif op == "add":
+        store.add(make_entry(100))
+    elif op == "add_many":
+        store.add_many([make_entry(i) for i in (101, 102, 103)])
+    elif op == "correct":
+        store.correct("mug-00000000", task="drink from")
+    elif op == "delete":
+        store.delete("mug-00000000")
+    elif op == "loop":
+        for i in range(10_000):
+            store.add(make_entry(i))
+            Path(a["progress"]).write_text(str(i + 1))
+
+for line in sys.stdin:
+    cmd = json.loads(line)
+    if "wait" in cmd:
+        _, status = os.waitpid(cmd["wait"], 0)
+        code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+        print(json.dumps({"pid": cmd["wait"], "code": code}), flush=True)
+        continue
+    pid = os.fork()
+    if pid == 0:
+        os.environ.update(cmd.get("env", {}))
+        try:
+            run(cmd["op"], cmd["args"])
+            os._exit(0)
+        except BaseException:
+            traceback.print_exc()
+            os._exit(1)
+    print(json.dumps({"pid": pid}), flush=True)
+"""
+
+
+class _Forker:
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _SERVER],
+            env=_env(OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1"),
+            cwd=ROOT,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+
+    def _ask(self, cmd: dict) -> dict:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps(cmd) + "\n")
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def start(self, op: str, env: dict[str, str] | None = None, **args: object) -> int:
+        return int(self._ask({"op": op, "args": args, "env": env or {}})["pid"])
+
+    def wait(self, pid: int) -> int:
+        return int(self._ask({"wait": pid})["code"])
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def forker():
+    f = _Forker()
+    yield f
+    f.close()
+
+
+def _wait_for(path: Path, what: str, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.002)
+
+
+def test_two_processes_adding_50_entries_each_leave_exactly_100_valid_entries(tmp_path, forker):
+    root = tmp_path / "mem"
+    MemoryStore(root)
+    go = tmp_path / "go"
+    pids, readies, times = [], [], []
+    for k, start in enumerate((0, 1000)):
+        readies.append(tmp_path / f"ready{k}")
+        times.append(tmp_path / f"times{k}")
+        pids.append(
+            forker.start(
+                "add_range",
+                root=str(root),
+                start=start,
+                count=50,
+                ready=str(readies[-1]),
+                go=str(go),
+                times=str(times[-1]),
+            )
+        )
+    assert len(set(pids)) == 2 and os.getpid() not in pids
+    for r in readies:
+        _wait_for(r, "the writers to start")
+    go.write_text("go")
+    assert [forker.wait(pid) for pid in pids] == [0, 0]
+    (a0, a1), (b0, b1) = (map(float, t.read_text().split()) for t in times)
+    assert a0 < b1 and b0 < a1, "the two writers did not overlap in time"
+    store = MemoryStore(root, create=False)
+    expected = [make_entry(i) for i in (*range(50), *range(1000, 1050))]
+    assert store.ids() == sorted(e.id for e in expected)
+    for e in expected:
+        assert same_entry(store.get(e.id), e)
+    assert store.generation() == 100 and len(store.index()) == 100
+    result = CliRunner().invoke(cli_main, ["memory", "verify", "--memory", str(root)])
+    assert result.exit_code == 0, result.output
+    assert "ok: 100 entries" in result.output
+
+
+# (operation, pause point, ids after recovery)
+_BASE = ["knife-00000001", "mug-00000000", "pan-00000002"]
+_KILLS = {
+    "add/after-arrays": ("add", "after-arrays", _BASE),
+    "add/after-metadata": ("add", "after-metadata", _BASE),
+    "add_many/before-commit": ("add_many", "before-commit", _BASE),
+    "add_many/mid-commit": (
+        "add_many",
+        "mid-commit",
+        sorted([*_BASE, "knife-00000101", "pan-00000102", "spatula-00000103"]),
+    ),
+    "correct/after-metadata": ("correct", "after-metadata", _BASE),
+    "delete/after-generation": ("delete", "after-generation", _BASE),
+}
+
+
+@pytest.mark.parametrize("case", list(_KILLS))
+def test_a_writer_killed_mid_write_leaves_a_store_that_verifies(tmp_path, forker, case):
+    op, point, ids_after = _KILLS[case]
+    root = tmp_path / "mem"
+    store = MemoryStore(root)
+    base = [store.add(make_entry(i)) for i in range(3)]
+    marker = tmp_path / "paused"
+    pid = forker.start(op, env={PAUSE_ENV: f"{point}:{marker}"}, root=str(root))
+    _wait_for(marker, f"the writer to reach {point}")
+    assert int(marker.read_text()) == pid
+    os.kill(pid, signal.SIGKILL)
+    assert forker.wait(pid) == -signal.SIGKILL
+    # readers see only committed entries, intact, while the leftovers are still there
+    reader = MemoryStore(root, create=False)
+    if point != "mid-commit":
+        assert reader.ids() == _BASE
+    if point in ("after-arrays", "after-metadata", "before-commit", "mid-commit"):
+        assert any("interrupted write" in p for p in reader.problems())
+    for e in base:
+        assert same_entry(reader.get(e.id), e)
+    # `memory verify` (the CLI) recovers and passes
+    result = CliRunner().invoke(memory_cli, ["verify", "--memory", str(root)])
+    assert result.exit_code == 0, result.output
+    assert reader.ids() == ids_after and reader.problems() == []
+    assert not any((root / "staging").iterdir())
+    for e in base:
+        assert same_entry(reader.get(e.id), e)
+    assert reader.get("mug-00000000").revision == 1
+    # the kernel released the dead writer's lock: writing works again
+    reader.add(make_entry(200))
+    assert reader.verify() == [] and len(reader.index()) == len(ids_after) + 1
+
+
+def test_a_writer_killed_at_a_random_moment_keeps_every_completed_entry(tmp_path, forker):
+    root = tmp_path / "mem"
+    MemoryStore(root)
+    progress = tmp_path / "progress"
+    pid = forker.start("loop", root=str(root), progress=str(progress))
+    deadline = time.monotonic() + 120
+    while not (progress.exists() and int(progress.read_text() or 0) >= 8):
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    time.sleep(0.013)  # land somewhere inside a later add
+    os.kill(pid, signal.SIGKILL)
+    assert forker.wait(pid) == -signal.SIGKILL
+    done = int(progress.read_text() or 0)
+    store = MemoryStore(root, create=False)
+    assert store.verify() == []
+    ids = store.ids()
+    assert done <= len(ids) <= done + 1
+    for i in range(len(ids)):
+        assert same_entry(store.get(make_entry(i).id), make_entry(i))
+
+
+def test_a_reader_never_sees_a_half_written_entry(tmp_path):
+    root = tmp_path / "mem"
+    writer = MemoryStore(root)
+    stop = threading.Event()
+    seen_bad: list[str] = []
+
+    def read_loop() -> None:
+        reader = MemoryStore(root, create=False)
+        while not stop.is_set():
+            for eid in reader.ids():
+                try:
+                    reader.get(eid)
+                except MemoryStoreError as exc:  # pragma: no cover - the failure we test for
+                    seen_bad.append(str(exc))
+            time.sleep(0.001)
+
+    t = threading.Thread(target=read_loop)
+    t.start()
+    try:
+        for i in range(6):
+            writer.add(make_entry(i))
+            writer.correct(make_entry(i).id, task=f"task {i}")
+    finally:
+        stop.set()
+        t.join()
+    assert seen_bad == []
