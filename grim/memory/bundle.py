@@ -34,6 +34,7 @@ import json
 import os
 import secrets
 import stat
+import struct
 import zipfile
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -386,6 +387,19 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, limit: int) -> byte
     return bytes(out)
 
 
+def _ends_with_end_record(data: bytes) -> bool:
+    """True when a zip end-of-central-directory record (plus its comment) ends ``data``."""
+    start = max(0, len(data) - (22 + 0xFFFF))
+    pos = data.rfind(b"PK\x05\x06", start)
+    while pos != -1:
+        if pos + 22 <= len(data):
+            (comment_len,) = struct.unpack_from("<H", data, pos + 20)
+            if pos + 22 + comment_len == len(data):
+                return True
+        pos = data.rfind(b"PK\x05\x06", start, pos)
+    return False
+
+
 def read_bundle(
     source: Path | str | bytes,
     *,
@@ -427,6 +441,9 @@ def read_bundle(
         raise BundleError(
             f"bundle {label} is not a zip file, or is truncated (no zip directory found)"
         )
+    if not _ends_with_end_record(data):
+        # zipfile would happily read the directory of an .npz stored inside a cut-off bundle
+        raise BundleError(f"bundle {label} is truncated (its zip end record is not at the end)")
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
         infos = zf.infolist()
