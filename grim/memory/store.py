@@ -91,7 +91,15 @@ from grim.memory._codec import (
     sha256_hex,
     summary_from_meta,
 )
-from grim.types import SOURCES, Grasp, MemoryEntry, MemoryIndex, check_entry_id, utc_now
+from grim.types import (
+    SOURCES,
+    FeatureCloud,
+    Grasp,
+    MemoryEntry,
+    MemoryIndex,
+    check_entry_id,
+    utc_now,
+)
 
 log = logging.getLogger(__name__)
 
@@ -770,7 +778,7 @@ class MemoryStore:
         task: str | None = None,
         object_name: str | None = None,
         grasp: Grasp | None = None,
-        cloud: Any = None,
+        cloud: FeatureCloud | None = None,
         provenance: str | None = None,
         task_embedding: np.ndarray | None = None,
         text_model: str | None = None,
@@ -1121,8 +1129,8 @@ class MemoryStore:
         except (MemoryStoreError, OSError) as exc:
             return [f"index: cannot be built ({exc})"]
         out = []
-        present = set(self.ids())
-        extra = sorted(set(idx.ids) - present)
+        present = {p.name for p in self._entries.iterdir()} if self._entries.is_dir() else set()
+        extra = sorted(set(idx.ids) - present)  # damaged entries are reported by the caller
         lacking = sorted(set(live) - set(idx.ids))
         if extra or lacking:
             out.append(f"index: lists non-entries {extra[:5]} and lacks entries {lacking[:5]}")
