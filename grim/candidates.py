@@ -111,6 +111,8 @@ class SamplerConfig:
             grasps for positive values); every roll is tried at every depth.
         partners_per_seed: contact partners kept per seed point.
         seeds_per_round: seed points per round.
+        passes: at most this many sweeps over all sample points as seeds (a later sweep
+            draws fresh partners and rolls; objects with few feasible grasps use them).
         oversample: run NMS once ``oversample · n_candidates`` grasps are collision-free.
         min_points_between: fewest collision-cloud points inside the closing region.
         clearance_cap: clearance at or beyond this counts as full (score 1).
@@ -135,11 +137,12 @@ class SamplerConfig:
     min_contact_distance: float = 0.002
     width_margin: float = 0.01
     max_fill: float = 0.98
-    n_rolls: int = 8
+    n_rolls: int = 12
     roll_jitter: bool = True
     depths: tuple[float, ...] = (0.0,)
     partners_per_seed: int = 2
     seeds_per_round: int = 256
+    passes: int = 2
     oversample: float = 2.0
     min_points_between: int = 5
     clearance_cap: float = 0.01
@@ -175,6 +178,7 @@ class SamplerConfig:
             "n_rolls",
             "partners_per_seed",
             "seeds_per_round",
+            "passes",
             "min_points_between",
             "chunk_entries",
         ):
@@ -592,14 +596,15 @@ def _sample(
     max_distance = cfg.max_fill * gripper.max_width
     n_sample = len(clouds.sample)
 
-    seed_order = rng.permutation(n_sample)
+    # each pass visits every sample point once as a seed (fresh partners and rolls each time)
+    seed_order = np.concatenate([rng.permutation(n_sample) for _ in range(cfg.passes)])
     target = int(math.ceil(cfg.oversample * n_candidates))
     found: list[dict[str, np.ndarray]] = []
     n_found = 0
     kept = np.zeros(0, dtype=np.int64)
     cat: dict[str, np.ndarray] = {}
     s_geo = np.zeros(0)
-    for start in range(0, n_sample, cfg.seeds_per_round):
+    for start in range(0, len(seed_order), cfg.seeds_per_round):
         seeds = seed_order[start : start + cfg.seeds_per_round]
         i, j, anti = _antipodal_pairs(
             clouds.sample, clouds.normals, seeds, max_distance=max_distance, config=cfg, rng=rng
@@ -610,7 +615,7 @@ def _sample(
             if len(got["t"]):
                 found.append(got)
                 n_found += len(got["t"])
-        last_round = start + cfg.seeds_per_round >= n_sample
+        last_round = start + cfg.seeds_per_round >= len(seed_order)
         if n_found == 0 or (n_found < target and not last_round):
             continue
         cat = {k: np.concatenate([f[k] for f in found]) for k in found[0]}
