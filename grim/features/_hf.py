@@ -1,0 +1,59 @@
+"""Helpers shared by the model loaders: devices, local-vs-hub sources, error messages."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+from grim.errors import InputError, ModelUnavailableError
+
+_HUB_ID = re.compile(r"[A-Za-z0-9][\w.-]*(/[A-Za-z0-9][\w.-]*)?")
+
+
+def check_device(device: str) -> str:
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"device: {device!r} is not a torch device ({exc})") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ModelUnavailableError(f"device {device!r}: CUDA is not available here; use 'cpu'")
+    return str(dev)
+
+
+def hf_error(kind: str, source: str, exc: Exception) -> ModelUnavailableError:
+    return ModelUnavailableError(
+        f"{kind}: cannot load {source!r} ({type(exc).__name__}: {exc}). Pass a local folder "
+        "that holds the model (config.json + weights), or a Hugging Face hub id if this machine "
+        "may download it"
+    )
+
+
+def resolve_hf_source(weights: str | Path | None, default_hub_id: str) -> tuple[str, bool, str]:
+    """Return (source for from_pretrained, local_files_only, short name for the id)."""
+    if weights is None:
+        # No explicit choice: only what is already on disk (the HF cache), never the network.
+        return default_hub_id, True, default_hub_id
+    text = str(weights).strip()
+    path = Path(text).expanduser()
+    if path.is_dir():
+        return str(path), True, path.resolve().name
+    if path.exists():
+        raise ModelUnavailableError(f"{text}: expected a model folder, got a file")
+    if not _HUB_ID.fullmatch(text):
+        raise ModelUnavailableError(f"{text}: no such model folder (and not a hub id)")
+    # A hub id, named by the user: downloading (if not cached) is their choice.
+    return text, False, text
+
+
+def hf_cached(hub_id: str) -> bool:
+    """Whether ``hub_id`` has a config in the local Hugging Face cache (no network)."""
+    try:
+        from huggingface_hub import try_to_load_from_cache
+
+        hit: Any = try_to_load_from_cache(hub_id, "config.json")
+    except Exception:
+        return False
+    return isinstance(hit, str)

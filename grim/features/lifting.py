@@ -1,0 +1,654 @@
+"""Lifting dense image features onto 3-D points, from real or rendered RGB-D views.
+
+The pipeline for one cloud:
+
+1. **Views.** Real RGB-D views with intrinsics and a camera pose (``RGBDView``), or -- for a
+   cloud with no images -- virtual views rendered here by :func:`render_views` (software
+   z-buffered point splatting in NumPy; no GPU, no display).
+2. **Visibility.** Each point is projected into each view; it counts as seen by the view when it
+   lands inside the image and the view's depth image, within one pixel of the projection,
+   holds a depth within ``depth_tolerance`` of the point's own depth (a depth test; for
+   rendered views the depth image is the z-buffer).
+3. **Crop and extract.** By default the backbone sees an object-centred square crop of each
+   view (the bounding square of the visible points plus a margin, resized to ``crop_size``):
+   the object then spans many feature cells instead of a few (at stride 16 a whole 640x480
+   frame gives a mug about a dozen cells across).
+4. **Sample and average.** The feature map is sampled bilinearly at each visible point
+   (``torch.nn.functional.grid_sample``), L2-normalised per view, averaged over the views that
+   saw the point, and normalised again: lifted features are unit vectors.
+5. **Fill.** Points no view saw take the feature of the nearest seen point and are flagged.
+
+:func:`recover_camera_pose` recovers the pose of a TaskGrasp view (not stored in the dataset) by
+registering the view's back-projected depth to its segmented world-frame cloud.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from grim._validate import as_array, readonly
+from grim.errors import InputError, PipelineError
+from grim.features.backbones import ImageBackbone
+from grim.types import FeatureCloud, RGBDView
+
+__all__ = [
+    "LiftResult",
+    "camera_from_world",
+    "correspondence_share",
+    "featurize_cloud",
+    "lift_features",
+    "recover_camera_pose",
+    "render_views",
+    "visible_in_view",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class LiftResult:
+    """Per-point features lifted from a set of views.
+
+    Attributes:
+        features: ``(N, C)`` float32 unit-length features.
+        seen_count: ``(N,)`` int32, how many views saw each point (passed the depth test).
+        filled: ``(N,)`` bool, True where ``seen_count == 0`` and the feature was copied from
+            the nearest seen point.
+        feature_model: the backbone id.
+    """
+
+    features: np.ndarray
+    seen_count: np.ndarray
+    filled: np.ndarray
+    feature_model: str
+
+    def __post_init__(self) -> None:
+        for name in ("features", "seen_count", "filled"):
+            object.__setattr__(self, name, readonly(np.asarray(getattr(self, name))))
+
+    @property
+    def seen_share(self) -> float:
+        """Share of points seen by at least one view."""
+        return float(np.mean(self.seen_count > 0))
+
+
+# ---- projection ------------------------------------------------------------------------------
+
+
+def camera_from_world(view: RGBDView) -> np.ndarray:
+    """``(4, 4)`` ``T_camera_from_world`` of a view (identity when its pose is unknown)."""
+    if view.T_world_from_camera is None:
+        return np.eye(4)
+    T = np.asarray(view.T_world_from_camera, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def _project(points_world: np.ndarray, view: RGBDView) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates ``(N, 2)`` (u, v; pixel centres at integers) and depths ``(N,)``."""
+    T = camera_from_world(view)
+    p = points_world @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    safe = np.where(z > 1e-9, z, 1.0)
+    K = view.K
+    u = K[0, 0] * p[:, 0] / safe + K[0, 1] * p[:, 1] / safe + K[0, 2]
+    v = K[1, 1] * p[:, 1] / safe + K[1, 2]
+    return np.stack([u, v], axis=1), z
+
+
+def visible_in_view(
+    points_world: np.ndarray, view: RGBDView, *, depth_tolerance: float = 0.01
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which points a view sees, by a depth test against its depth image.
+
+    A point is visible when it lies in front of the camera, projects inside the image, and some
+    valid depth pixel in the 3x3 neighbourhood of its projection is within ``depth_tolerance``
+    metres of the point's depth (the neighbourhood absorbs sub-pixel projection error at
+    silhouettes). Returns ``(visible (N,) bool, uv (N, 2) float64)``.
+    """
+    pts = as_array(points_world, "points", shape=(None, 3))
+    uv, z = _project(pts, view)
+    h, w = view.shape
+    ui = np.round(uv[:, 0]).astype(np.int64)
+    vi = np.round(uv[:, 1]).astype(np.int64)
+    inside = (z > 1e-6) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    visible = np.zeros(len(pts), dtype=bool)
+    idx = np.nonzero(inside)[0]
+    if len(idx) == 0:
+        return visible, uv
+    depth = view.depth
+    best = np.full(len(idx), np.inf)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            uu = np.clip(ui[idx] + du, 0, w - 1)
+            vv = np.clip(vi[idx] + dv, 0, h - 1)
+            d = depth[vv, uu].astype(np.float64)
+            diff = np.where(d > 0, np.abs(d - z[idx]), np.inf)
+            best = np.minimum(best, diff)
+    visible[idx] = best <= float(depth_tolerance)
+    return visible, uv
+
+
+# ---- cropping and sampling -------------------------------------------------------------------
+
+
+def _crop_square(
+    uv_visible: np.ndarray, shape: tuple[int, int], margin: float
+) -> tuple[float, float, float]:
+    """Left, top (continuous pixel edges) and side of a square around the visible points."""
+    h, w = shape
+    lo = uv_visible.min(axis=0) - 0.5
+    hi = uv_visible.max(axis=0) + 0.5
+    centre = (lo + hi) / 2.0
+    side = float(max(hi - lo)) * (1.0 + 2.0 * margin)
+    side = max(side, 16.0)
+    side = min(side, float(max(h, w)) * 1.5)
+    return float(centre[0] - side / 2.0), float(centre[1] - side / 2.0), side
+
+
+def _warp_crop(color: np.ndarray, left: float, top: float, side: float, size: int) -> np.ndarray:
+    """The square ``[left, left+side) x [top, top+side)`` of ``color`` resized to ``size``."""
+    import cv2
+
+    s = size / side
+    # dst + 0.5 = s * (src + 0.5 - edge)  (pixel centres at integers on both sides)
+    M = np.array(
+        [[s, 0.0, s * (0.5 - left) - 0.5], [0.0, s, s * (0.5 - top) - 0.5]], dtype=np.float64
+    )
+    interp = cv2.INTER_AREA if s < 1.0 else cv2.INTER_LINEAR
+    return cv2.warpAffine(
+        np.ascontiguousarray(color),
+        M,
+        (size, size),
+        flags=interp,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+
+
+def _sample(fmap: np.ndarray, uv: np.ndarray, width: float, height: float) -> np.ndarray:
+    """Bilinear samples ``(M, C)`` of a ``(C, h, w)`` map covering a ``width x height`` image."""
+    import torch
+    import torch.nn.functional as F
+
+    gx = (uv[:, 0] + 0.5) / width * 2.0 - 1.0
+    gy = (uv[:, 1] + 0.5) / height * 2.0 - 1.0
+    grid = torch.from_numpy(np.stack([gx, gy], axis=1).astype(np.float32)).view(1, 1, -1, 2)
+    fm = torch.from_numpy(np.ascontiguousarray(fmap, dtype=np.float32))[None]
+    out = F.grid_sample(fm, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[0, :, 0, :].T.numpy()
+
+
+def _nn_fill(points: np.ndarray, features: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    out = features.copy()
+    miss = ~seen
+    if np.any(miss):
+        tree = cKDTree(points[seen])
+        _, nn = tree.query(points[miss], k=1)
+        out[miss] = features[seen][nn]
+    return out
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return x / np.maximum(n, 1e-12)
+
+
+def lift_features(
+    points: np.ndarray,
+    views: Sequence[RGBDView],
+    backbone: ImageBackbone,
+    *,
+    depth_tolerance: float = 0.01,
+    crop_size: int | None = 448,
+    crop_margin: float = 0.15,
+    batch_size: int = 4,
+) -> LiftResult:
+    """Lift ``backbone`` features from ``views`` onto ``points``.
+
+    Args:
+        points: ``(N, 3)`` points in the world frame of the views' ``T_world_from_camera``
+            (a view without a pose is taken to be in that frame already).
+        views: one or more RGB-D views.
+        backbone: an :class:`~grim.features.backbones.ImageBackbone`.
+        depth_tolerance: metres; the depth test's tolerance (see :func:`visible_in_view`).
+        crop_size: side of the object-centred square crop the backbone sees; ``None`` feeds
+            each whole image instead.
+        crop_margin: margin around the visible points' bounding square, as a share of its side.
+        batch_size: crops per backbone call.
+
+    Raises :class:`PipelineError` when no view sees any point (the frames do not agree).
+    """
+    pts = as_array(points, "points", shape=(None, 3), min_rows=1)
+    views = list(views)
+    if not views:
+        raise InputError("views: need at least one RGB-D view")
+    for i, v in enumerate(views):
+        if not isinstance(v, RGBDView):
+            raise InputError(f"views[{i}]: expected an RGBDView, got {type(v).__name__}")
+    if not float(depth_tolerance) > 0:
+        raise InputError(f"depth_tolerance: must be > 0 metres, got {depth_tolerance}")
+    if crop_size is not None and int(crop_size) < 32:
+        raise InputError(f"crop_size: must be >= 32 pixels or None, got {crop_size}")
+    if not 0.0 <= float(crop_margin) <= 2.0:
+        raise InputError(f"crop_margin: must be in [0, 2], got {crop_margin}")
+
+    n = len(pts)
+    acc = np.zeros((n, int(backbone.feature_dim)), dtype=np.float64)
+    count = np.zeros(n, dtype=np.int32)
+
+    # (visible indices, uv in the backbone's input image, input image, input size)
+    jobs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for view in views:
+        vis, uv = visible_in_view(pts, view, depth_tolerance=depth_tolerance)
+        idx = np.nonzero(vis)[0]
+        if len(idx) == 0:
+            continue
+        if crop_size is None:
+            jobs.append((idx, uv[idx], np.asarray(view.color)))
+        else:
+            left, top, side = _crop_square(uv[idx], view.shape, crop_margin)
+            s = int(crop_size) / side
+            crop = _warp_crop(view.color, left, top, side, int(crop_size))
+            uv_c = (uv[idx] + 0.5 - np.array([left, top])) * s - 0.5
+            jobs.append((idx, uv_c, crop))
+    if not jobs:
+        raise PipelineError(
+            f"none of the {n} points is visible in any of the {len(views)} views: check that "
+            "the points and the views' camera poses share one frame"
+        )
+
+    def consume(batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
+        fmaps = backbone.extract_batch([img for _, _, img in batch])
+        for (idx, uv_in, img), fmap in zip(batch, fmaps, strict=True):
+            h, w = img.shape[:2]
+            f = _unit_rows(_sample(fmap, uv_in, float(w), float(h)).astype(np.float64))
+            acc[idx] += f
+            count[idx] += 1
+
+    if crop_size is None:
+        for job in jobs:  # whole images may differ in size: one at a time
+            consume([job])
+    else:
+        step = max(1, int(batch_size))
+        for start in range(0, len(jobs), step):
+            consume(jobs[start : start + step])
+
+    seen = count > 0
+    feats = np.zeros_like(acc)
+    feats[seen] = acc[seen] / count[seen, None]
+    feats = _unit_rows(_nn_fill(pts, feats, seen)).astype(np.float32)
+    return LiftResult(
+        features=feats, seen_count=count, filled=~seen, feature_model=str(backbone.id)
+    )
+
+
+# ---- virtual views ---------------------------------------------------------------------------
+
+
+def _fibonacci_directions(n: int) -> np.ndarray:
+    """``n`` roughly uniform unit directions (deterministic)."""
+    i = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``T_world_from_camera`` for an OpenCV camera at ``eye`` looking at ``target``."""
+    z = target - eye
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(z, up)  # image right; image down = z x x
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def _point_spacing(points: np.ndarray) -> float:
+    from scipy.spatial import cKDTree
+
+    sample = points[:: max(1, len(points) // 2000)]
+    d, _ = cKDTree(points).query(sample, k=2)
+    spacing = float(np.median(d[:, 1]))
+    return spacing if spacing > 0 else 1e-3
+
+
+def _estimate_normals(points: np.ndarray, spacing: float) -> np.ndarray:
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    pc.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(radius=max(4 * spacing, 1e-3), max_nn=30)
+    )
+    return np.asarray(pc.normals, dtype=np.float64)
+
+
+def render_views(
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    *,
+    normals: np.ndarray | None = None,
+    n_views: int = 6,
+    image_size: int = 448,
+    fov_deg: float = 40.0,
+    splat_radius: int | None = None,
+    background: tuple[int, int, int] = (255, 255, 255),
+) -> list[RGBDView]:
+    """Render ``n_views`` RGB-D views of a point cloud by z-buffered point splatting.
+
+    Cameras sit on a Fibonacci sphere around the centroid, looking at it, far enough that the
+    whole cloud fits the field of view. Each point is splatted as a square of side
+    ``2 * splat_radius + 1`` pixels at its own depth (radius chosen from the point spacing when
+    ``None``); the nearest splat wins each pixel.
+
+    Colour: the point colours when given. A colourless cloud is shaded by its normals (estimated
+    when not given, oriented towards each camera): grey ``0.25 + 0.75 * max(0, n . l)`` with the
+    light at the camera (a headlight) -- a plaster-cast rendering that shows the shape (edges,
+    handles, concavities) to the backbone rather than a flat silhouette.
+
+    Returns views with ``T_world_from_camera`` set, in the points' frame; ``depth`` is the
+    z-buffer (0 = background).
+    """
+    pts = as_array(points, "points", shape=(None, 3), min_rows=1)
+    n = len(pts)
+    cols = None if colors is None else as_array(colors, "colors", shape=(n, 3), dtype=None)
+    if cols is not None:
+        if cols.dtype.kind == "f":
+            cols = np.round(np.clip(cols * (255.0 if cols.max() <= 1.0 else 1.0), 0, 255))
+        cols = cols.astype(np.uint8)
+    nrm = None if normals is None else as_array(normals, "normals", shape=(n, 3))
+    if isinstance(n_views, bool) or int(n_views) < 1:
+        raise InputError(f"n_views: must be >= 1, got {n_views}")
+    if int(image_size) < 32:
+        raise InputError(f"image_size: must be >= 32 pixels, got {image_size}")
+    if not 5.0 <= float(fov_deg) <= 120.0:
+        raise InputError(f"fov_deg: must be in [5, 120], got {fov_deg}")
+    size = int(image_size)
+
+    centre = pts.mean(axis=0)
+    radius = float(np.max(np.linalg.norm(pts - centre, axis=1)))
+    radius = max(radius, 1e-3)
+    half = math.radians(float(fov_deg)) / 2.0
+    dist = radius / math.sin(half) * 1.05
+    f = (size / 2.0) / math.tan(half)
+    K = np.array([[f, 0.0, (size - 1) / 2.0], [0.0, f, (size - 1) / 2.0], [0.0, 0.0, 1.0]])
+    spacing = _point_spacing(pts)
+    if splat_radius is None:
+        footprint = f * spacing / dist  # pixels between neighbouring points at the centre depth
+        rad = int(np.clip(math.ceil(0.6 * footprint), 1, 6))
+    else:
+        rad = int(splat_radius)
+        if rad < 0:
+            raise InputError(f"splat_radius: must be >= 0, got {splat_radius}")
+    if cols is None and nrm is None:
+        nrm = _estimate_normals(pts, spacing)
+
+    offs = np.arange(-rad, rad + 1)
+    du, dv = (a.ravel() for a in np.meshgrid(offs, offs))
+    bg = np.asarray(background, dtype=np.uint8)
+    views: list[RGBDView] = []
+    for i, direction in enumerate(_fibonacci_directions(int(n_views))):
+        eye = centre + dist * direction
+        T_world_from_camera = _look_at(eye, centre)
+        R, t = T_world_from_camera[:3, :3], T_world_from_camera[:3, 3]
+        p_cam = (pts - t) @ R  # = R^T (p - t)
+        z = p_cam[:, 2]
+        front = z > 1e-6
+        u = np.round(f * p_cam[:, 0] / np.where(front, z, 1.0) + K[0, 2]).astype(np.int64)
+        v = np.round(f * p_cam[:, 1] / np.where(front, z, 1.0) + K[1, 2]).astype(np.int64)
+        if cols is not None:
+            shade_rgb = cols
+        else:
+            assert nrm is not None
+            to_cam = eye - pts
+            to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
+            lam = np.abs(np.sum(nrm * to_cam, axis=1))  # normals oriented towards the camera
+            grey = np.round(255.0 * (0.25 + 0.75 * lam)).astype(np.uint8)
+            shade_rgb = np.repeat(grey[:, None], 3, axis=1)
+        # every (point, offset) pair; keep the nearest per pixel
+        uu = (u[:, None] + du[None, :]).ravel()
+        vv = (v[:, None] + dv[None, :]).ravel()
+        src = np.repeat(np.arange(n), len(du))
+        ok = np.repeat(front, len(du)) & (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
+        uu, vv, src = uu[ok], vv[ok], src[ok]
+        pix = vv * size + uu
+        order = np.lexsort((z[src], pix))
+        pix_sorted = pix[order]
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = pix_sorted[1:] != pix_sorted[:-1]
+        win_pix, win_src = pix_sorted[first], src[order][first]
+        color = np.empty((size * size, 3), dtype=np.uint8)
+        color[:] = bg
+        depth = np.zeros(size * size, dtype=np.float32)
+        color[win_pix] = shade_rgb[win_src]
+        depth[win_pix] = z[win_src]
+        views.append(
+            RGBDView(
+                color=color.reshape(size, size, 3),
+                depth=depth.reshape(size, size),
+                K=K,
+                T_world_from_camera=T_world_from_camera,
+                name=f"virtual{i}",
+            )
+        )
+    return views
+
+
+def featurize_cloud(
+    cloud: FeatureCloud,
+    backbone: ImageBackbone,
+    *,
+    views: Sequence[RGBDView] | None = None,
+    n_virtual_views: int = 6,
+    image_size: int = 448,
+    depth_tolerance: float | None = None,
+) -> FeatureCloud:
+    """``cloud`` with per-point features from ``backbone`` (``feature_model = backbone.id``).
+
+    With ``views`` (real RGB-D views posed in the cloud's frame) the features come from them;
+    without, from ``n_virtual_views`` views rendered by :func:`render_views` at ``image_size``.
+    ``depth_tolerance`` defaults to 1 cm for real views and, for rendered views, to three
+    point spacings clipped to 2..10 mm (so thin parts do not see through themselves).
+    ``feature_filled`` flags the points no view saw.
+    """
+    if not isinstance(cloud, FeatureCloud):
+        raise InputError(f"cloud: expected a FeatureCloud, got {type(cloud).__name__}")
+    pts = cloud.points.astype(np.float64)
+    if views is None:
+        vs = render_views(
+            pts, cloud.colors, normals=cloud.normals, n_views=n_virtual_views, image_size=image_size
+        )
+        tol = (
+            float(np.clip(3.0 * _point_spacing(pts), 0.002, 0.01))
+            if depth_tolerance is None
+            else float(depth_tolerance)
+        )
+    else:
+        vs = list(views)
+        tol = 0.01 if depth_tolerance is None else float(depth_tolerance)
+    res = lift_features(pts, vs, backbone, depth_tolerance=tol, crop_size=image_size)
+    return dataclasses.replace(
+        cloud, features=res.features, feature_model=res.feature_model, feature_filled=res.filled
+    )
+
+
+# ---- evaluation helper -----------------------------------------------------------------------
+
+
+def correspondence_share(
+    points_a: np.ndarray,
+    features_a: np.ndarray,
+    points_b: np.ndarray,
+    features_b: np.ndarray,
+    *,
+    overlap_radius: float = 0.003,
+    hit_radius: float = 0.01,
+    max_queries: int | None = 3000,
+    seed: int = 0,
+) -> tuple[float, int]:
+    """How often feature-space nearest neighbours land at the right place.
+
+    ``points_a`` and ``points_b`` are two clouds of one object in ONE frame (e.g. two views
+    mapped into a fused frame). Queries: points of ``a`` with a point of ``b`` within
+    ``overlap_radius`` (seen by both). For each query, the nearest neighbour by cosine
+    similarity among all of ``b``'s features; a hit when that neighbour lies within
+    ``hit_radius`` of the query point. Returns ``(share of hits, number of queries)``;
+    ``max_queries`` draws a seeded subset of queries (``None`` = all).
+    """
+    import torch
+    from scipy.spatial import cKDTree
+
+    pa = as_array(points_a, "points_a", shape=(None, 3), min_rows=1)
+    pb = as_array(points_b, "points_b", shape=(None, 3), min_rows=1)
+    fa = as_array(features_a, "features_a", shape=(len(pa), None), dtype=np.float32)
+    fb = as_array(features_b, "features_b", shape=(len(pb), fa.shape[1]), dtype=np.float32)
+    d, _ = cKDTree(pb).query(pa, k=1, distance_upper_bound=float(overlap_radius))
+    q = np.nonzero(np.isfinite(d))[0]
+    if len(q) == 0:
+        raise InputError(f"the two clouds have no points within {overlap_radius} m of each other")
+    if max_queries is not None and len(q) > int(max_queries):
+        q = np.sort(np.random.default_rng(seed).choice(q, int(max_queries), replace=False))
+    A = torch.from_numpy(_unit_rows(fa[q].astype(np.float64)).astype(np.float32))
+    B = torch.from_numpy(_unit_rows(fb.astype(np.float64)).astype(np.float32))
+    nn = np.empty(len(q), dtype=np.int64)
+    with torch.inference_mode():
+        for s in range(0, len(q), 512):
+            nn[s : s + 512] = torch.argmax(A[s : s + 512] @ B.T, dim=1).numpy()
+    err = np.linalg.norm(pb[nn] - pa[q], axis=1)
+    return float(np.mean(err <= float(hit_radius))), int(len(q))
+
+
+# ---- camera pose recovery --------------------------------------------------------------------
+
+
+def _backproject(view: RGBDView) -> np.ndarray:
+    """The view's valid depth pixels as ``(M, 3)`` points in the camera frame."""
+    v, u = np.nonzero(view.depth > 0)
+    z = view.depth[v, u].astype(np.float64)
+    K = view.K
+    y = (v - K[1, 2]) * z / K[1, 1]
+    x = ((u - K[0, 2]) * z - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, y, z], axis=1)
+
+
+def recover_camera_pose(
+    view: RGBDView,
+    cloud_in_view_frame: FeatureCloud | np.ndarray,
+    *,
+    voxel: float = 0.006,
+    seeds: int = 4,
+    final_distance: float = 0.003,
+    good_fitness: float = 0.9,
+    min_fitness: float = 0.5,
+) -> tuple[np.ndarray, float, float]:
+    """Recover ``T_world_from_camera`` of a view from its segmented world-frame cloud.
+
+    The view's depth is back-projected with ``K`` (camera frame); the cloud (a segmented subset
+    of that back-projection, in the "world" frame of the view) is registered onto it:
+    candidates from identity, centroid alignment and ``seeds`` runs of FPFH + RANSAC global
+    registration (open3d, seeded), tried in that order, each refined by point-to-point ICP at
+    ``3 * voxel`` then ``final_distance``; the first to reach ``good_fitness`` ends the search,
+    else the candidate with the highest fitness wins.
+
+    Returns ``(T_world_from_camera (4, 4), fitness, rmse)``: fitness is the share of cloud
+    points with a depth point within ``final_distance`` metres, rmse their RMS distance.
+    Raises :class:`PipelineError` when the best fitness is below ``min_fitness``.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if isinstance(cloud_in_view_frame, FeatureCloud):
+        world = cloud_in_view_frame.points.astype(np.float64)
+    else:
+        world = as_array(cloud_in_view_frame, "cloud_in_view_frame", shape=(None, 3), min_rows=1)
+    if len(world) < 10:
+        raise InputError(f"cloud_in_view_frame: needs at least 10 points, got {len(world)}")
+    cam = _backproject(view)
+    if len(cam) < 10:
+        raise InputError(f"view {view.name!r}: fewer than 10 valid depth pixels")
+
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(world))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cam))
+    s_down = src.voxel_down_sample(voxel)
+    t_down = tgt.voxel_down_sample(voxel)
+    normal_param = o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30)
+    fpfh_param = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+    for c in (s_down, t_down):
+        c.estimate_normals(normal_param)
+    f_src = reg.compute_fpfh_feature(s_down, fpfh_param)  # type: ignore[call-arg]
+    f_tgt = reg.compute_fpfh_feature(t_down, fpfh_param)  # type: ignore[call-arg]
+
+    dist = 1.5 * voxel
+    checkers = [
+        reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+        reg.CorrespondenceCheckerBasedOnDistance(dist),
+    ]
+
+    def _pose_candidates() -> Iterator[np.ndarray]:
+        yield np.eye(4)  # the cloud may already be in the camera frame
+        shift = np.eye(4)
+        shift[:3, 3] = cam.mean(axis=0) - world.mean(axis=0)
+        yield shift
+        for seed in range(int(seeds)):
+            o3d.utility.random.seed(seed)
+            r = reg.registration_ransac_based_on_feature_matching(
+                s_down,
+                t_down,
+                f_src,
+                f_tgt,
+                True,
+                dist,
+                reg.TransformationEstimationPointToPoint(False),
+                3,
+                checkers,
+                reg.RANSACConvergenceCriteria(20000, 0.999),
+            )
+            yield np.asarray(r.transformation)
+
+    best: tuple[float, float, np.ndarray] | None = None
+    p2p = reg.TransformationEstimationPointToPoint()
+    for T0 in _pose_candidates():
+        coarse = reg.registration_icp(s_down, t_down, 3 * voxel, T0, p2p)
+        if coarse.fitness < 0.3 or (best is not None and coarse.fitness < 0.5 * best[0]):
+            continue
+        fine = reg.registration_icp(
+            src,
+            tgt,
+            float(final_distance),
+            coarse.transformation,
+            p2p,
+            reg.ICPConvergenceCriteria(max_iteration=50),
+        )
+        key = (float(fine.fitness), -float(fine.inlier_rmse))
+        if best is None or key > (best[0], -best[1]):
+            best = (float(fine.fitness), float(fine.inlier_rmse), np.asarray(fine.transformation))
+        if best[0] >= float(good_fitness):
+            break
+    if best is None:
+        raise PipelineError(
+            f"view {view.name!r}: could not register the cloud to the depth image (no start "
+            "converged); is this the view's own cloud, in metres?"
+        )
+    assert best is not None
+    fitness, rmse, T_camera_from_world = best
+    if fitness < float(min_fitness):
+        raise PipelineError(
+            f"view {view.name!r}: could not register the cloud to the depth image "
+            f"(best fitness {fitness:.2f} < {min_fitness}); is this the view's own cloud?"
+        )
+    R, t = T_camera_from_world[:3, :3], T_camera_from_world[:3, 3]
+    T_world_from_camera = np.eye(4)
+    T_world_from_camera[:3, :3] = R.T
+    T_world_from_camera[:3, 3] = -R.T @ t
+    return T_world_from_camera, fitness, rmse
