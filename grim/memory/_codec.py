@@ -88,6 +88,20 @@ def global_visual(cloud: FeatureCloud) -> np.ndarray | None:
     return normalized(cloud.mean_feature())
 
 
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """A deflated ``.npz`` of ``arrays`` (never pickled) whose bytes depend only on the arrays
+    (fixed member times), so equal entries have equal checksums."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for key in sorted(arrays):
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue(), compress_type=zipfile.ZIP_DEFLATED)
+    return buf.getvalue()
+
+
 def encode_entry(entry: MemoryEntry, arrays_file: str) -> tuple[dict[str, Any], bytes]:
     """The metadata dict and the ``.npz`` bytes of ``entry`` (arrays referenced as ``arrays_file``)."""
     cloud = entry.cloud
@@ -101,9 +115,7 @@ def encode_entry(entry: MemoryEntry, arrays_file: str) -> tuple[dict[str, Any], 
         arrays["global_visual"] = gv
     if entry.task_embedding is not None:
         arrays["task_embedding"] = entry.task_embedding
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
-    data = buf.getvalue()
+    data = npz_bytes(arrays)
     meta: dict[str, Any] = {
         "schema": ENTRY_SCHEMA,
         "version": ENTRY_VERSION,

@@ -207,7 +207,7 @@ def _pick_model(keys: Sequence[tuple[str, int] | None]) -> tuple[str, int] | Non
 def _assemble(
     rows: Sequence[_Row], generation: int
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Index arrays (for index.npz) and the readable summary (index.json) of ``rows``."""
+    """Index arrays (for index.npz) of ``rows``, and the chosen models."""
     rows = sorted(rows, key=lambda r: r.id)
     m = len(rows)
     out: dict[str, np.ndarray] = {"generation": np.array(generation, dtype=np.int64)}
@@ -224,20 +224,12 @@ def _assemble(
         dim = 0 if chosen is None else chosen[1]
         mat = np.zeros((m, dim), dtype=np.float32)
         status = np.full(m, _ABSENT, dtype=np.int8)
-        missing: dict[str, str] = {}
         for i, (r, k) in enumerate(zip(rows, keys, strict=True)):
-            if k is None:
-                missing[r.id] = "no features" if kind == "visual" else "no task embedding"
-            elif k == chosen:
+            if k is not None and k == chosen:
                 mat[i] = getattr(r, vec_attr)
                 status[i] = _OK
-            else:
+            elif k is not None:
                 status[i] = _MISMATCH
-                assert chosen is not None
-                missing[r.id] = (
-                    f"{'features' if kind == 'visual' else 'embedding'} from {k[0]} ({k[1]}-d); "
-                    f"the index uses {chosen[0]} ({chosen[1]}-d)"
-                )
         out[kind] = mat
         out[f"{kind}_status"] = status
         out[f"{kind}_row_models"] = np.array([k[0] if k else "" for k in keys], dtype=str).reshape(
@@ -246,23 +238,42 @@ def _assemble(
         out[f"{kind}_row_dims"] = np.array([k[1] if k else 0 for k in keys], dtype=np.int64)
         out[f"{kind}_model"] = np.array("" if chosen is None else chosen[0])
         info[f"{kind}_model"] = None if chosen is None else chosen[0]
-        info[f"{kind}_missing"] = missing
     for name in ("id", "object_name", "task", "source"):
         out[name + "s"] = np.array([getattr(r, name) for r in rows], dtype=str).reshape(m)
     out["revisions"] = np.array([r.revision for r in rows], dtype=np.int64).reshape(m)
-    summary = {
+    return out, info
+
+
+def _gaps(raw: dict[str, np.ndarray], kind: str) -> dict[str, str]:
+    """``{id: why its row is zero}`` for one kind (``"visual"`` or ``"text"``) of an index."""
+    model, dim = str(raw[f"{kind}_model"]) or None, raw[kind].shape[1]
+    what = "features" if kind == "visual" else "embedding"
+    out = {}
+    for i in np.flatnonzero(raw[f"{kind}_status"] != _OK):
+        eid = str(raw["ids"][i])
+        if raw[f"{kind}_status"][i] == _ABSENT:
+            out[eid] = "no features" if kind == "visual" else "no task embedding"
+        else:
+            out[eid] = (
+                f"{what} from {raw[f'{kind}_row_models'][i]} "
+                f"({raw[f'{kind}_row_dims'][i]}-d); the index uses {model} ({dim}-d)"
+            )
+    return out
+
+
+def _index_summary(raw: dict[str, np.ndarray]) -> dict[str, Any]:
+    return {
         "schema": INDEX_SCHEMA,
         "version": INDEX_VERSION,
-        "generation": generation,
-        "entries": m,
-        "feature_model": info["visual_model"],
-        "text_model": info["text_model"],
-        "visual_missing": info["visual_missing"],
-        "text_missing": info["text_missing"],
-        "ids": [r.id for r in rows],
+        "generation": int(raw["generation"]),
+        "entries": len(raw["ids"]),
+        "feature_model": str(raw["visual_model"]) or None,
+        "text_model": str(raw["text_model"]) or None,
+        "visual_missing": _gaps(raw, "visual"),
+        "text_missing": _gaps(raw, "text"),
+        "ids": [str(i) for i in raw["ids"]],
         "note": "informational copy of index.npz; grim reads index.npz only",
     }
-    return out, summary
 
 
 def _index_from_arrays(raw: dict[str, np.ndarray]) -> MemoryIndex:
@@ -305,6 +316,68 @@ def _rows_from_arrays(raw: dict[str, np.ndarray]) -> list[_Row] | None:
             )
         )
     return rows
+
+
+def _patch_arrays(
+    raw: dict[str, np.ndarray], gone: set[str], new_rows: Sequence[_Row], generation: int
+) -> dict[str, np.ndarray] | None:
+    """Vectorised index update: drop rows ``gone``, add ``new_rows``, keep rows sorted by id.
+
+    Only for the common case where every featurized row, old and new, shares the index's
+    models; returns ``None`` otherwise (the caller then re-decides the majority from rows)."""
+    if np.any(raw["visual_status"] == _MISMATCH) or np.any(raw["text_status"] == _MISMATCH):
+        return None
+    keep = ~np.isin(raw["ids"], np.array(sorted(gone), dtype=str))
+    add: dict[str, list[Any]] = {k: [] for k in raw if k != "generation"}
+    for kind, model_attr, vec_attr in (
+        ("visual", "feature_model", "visual"),
+        ("text", "text_model", "text"),
+    ):
+        model, dim = str(raw[f"{kind}_model"]), raw[kind].shape[1]
+        for r in new_rows:
+            vec = getattr(r, vec_attr)
+            if vec is None:
+                add[kind].append(np.zeros(dim, dtype=np.float32))
+                add[f"{kind}_status"].append(_ABSENT)
+                add[f"{kind}_row_models"].append("")
+                add[f"{kind}_row_dims"].append(0)
+            elif model and getattr(r, model_attr) == model and len(vec) == dim:
+                add[kind].append(vec.astype(np.float32))
+                add[f"{kind}_status"].append(_OK)
+                add[f"{kind}_row_models"].append(model)
+                add[f"{kind}_row_dims"].append(dim)
+            else:
+                return None
+        add[f"{kind}_model"] = []
+        if (
+            model
+            and not np.any(raw[f"{kind}_status"][keep] == _OK)
+            and not any(s == _OK for s in add[f"{kind}_status"])
+        ):
+            return None  # the last row of the index's model is gone
+    for r in new_rows:
+        add["ids"].append(r.id)
+        add["object_names"].append(r.object_name)
+        add["tasks"].append(r.task)
+        add["sources"].append(r.source)
+        add["revisions"].append(r.revision)
+    out: dict[str, np.ndarray] = {"generation": np.array(generation, dtype=np.int64)}
+    for k, old in raw.items():
+        if k in ("generation", "visual_model", "text_model"):
+            if k != "generation":
+                out[k] = old
+            continue
+        new = np.array(add[k], dtype=old.dtype if old.dtype.kind != "U" else str)
+        if old.ndim == 2:
+            new = new.reshape(len(new_rows), old.shape[1])
+        out[k] = np.concatenate([old[keep], new]) if len(new) else old[keep]
+        if out[k].dtype.kind == "U":
+            out[k] = out[k].astype(str)
+    order = np.argsort(out["ids"], kind="stable")
+    for k in out:
+        if k not in ("generation", "visual_model", "text_model"):
+            out[k] = out[k][order]
+    return out
 
 
 _INDEX_KEYS = frozenset(
@@ -684,13 +757,15 @@ class MemoryStore:
 
     def new_id(self, object_name: str) -> str:
         """A fresh id like ``"mug-3f2a9c1b"`` (unused in entries and trash)."""
-        taken = set(self.ids()) | set(self.deleted_ids())
-        return self._fresh_id(object_name, taken)
+        return self._fresh_id(object_name, set())
+
+    def _id_used(self, entry_id: str) -> bool:
+        return (self._entries / entry_id).exists() or (self._trash / entry_id).exists()
 
     def _fresh_id(self, object_name: str, taken: set[str]) -> str:
         while True:
             candidate = f"{_slug(object_name)}-{secrets.token_hex(4)}"
-            if candidate not in taken and not (self._entries / candidate).exists():
+            if candidate not in taken and not self._id_used(candidate):
                 return candidate
 
     # -- writing -------------------------------------------------------------------------------
@@ -715,13 +790,11 @@ class MemoryStore:
             if not isinstance(e, MemoryEntry):
                 raise InputError(f"add: expected MemoryEntry objects, got {type(e).__name__}")
         with self._write_lock():
-            taken = set(self.ids()) | set(self.deleted_ids())
-            if self._entries.is_dir():
-                taken |= {p.name for p in self._entries.iterdir()}
+            taken: set[str] = set()  # ids of this batch; the folders are checked one by one
             plan: list[MemoryEntry] = []
             conflicts: list[str] = []
             for e in batch:
-                if e.id in taken:
+                if e.id in taken or self._id_used(e.id):
                     if on_conflict == "error":
                         conflicts.append(e.id)
                         continue
@@ -948,28 +1021,39 @@ class MemoryStore:
         return raw
 
     def _write_index(self, rows: Sequence[_Row], generation: int) -> dict[str, np.ndarray]:
-        raw, summary = _assemble(rows, generation)
+        raw, _ = _assemble(rows, generation)
+        self._save_index(raw)
+        return raw
+
+    def _save_index(self, raw: dict[str, np.ndarray]) -> None:
         buf = io.BytesIO()
         np.savez(buf, **raw)  # type: ignore[arg-type]
         atomic_write(self.root / "index.npz", buf.getvalue(), durable=False)
-        atomic_write(self.root / "index.json", dumps_meta(summary), durable=False)
-        return raw
+        atomic_write(self.root / "index.json", dumps_meta(_index_summary(raw)), durable=False)
 
     def _refresh_index(
         self, old_gen: int, new_gen: int, *, changed: Sequence[str], removed: Sequence[str]
     ) -> None:
         """After a write (under lock): patch the index when it was fresh, else leave it stale."""
-        raw = self._read_index_arrays(old_gen)
-        rows = None if raw is None else _rows_from_arrays(raw)
-        if rows is None:
+        cache = self._index_cache
+        raw = cache[2] if cache is not None and cache[0] == old_gen else None
+        if raw is None:
+            raw = self._read_index_arrays(old_gen)
+        if raw is None:
             return
-        gone = set(changed) | set(removed)
-        rows = [r for r in rows if r.id not in gone]
         try:
-            rows.extend(self._row(eid) for eid in changed)
+            new_rows = [self._row(eid) for eid in changed]
         except (MemoryStoreError, OSError, ValueError):
             return
-        self._write_index(rows, new_gen)
+        gone = set(changed) | set(removed)
+        patched = _patch_arrays(raw, gone, new_rows, new_gen)
+        if patched is None:
+            rows = _rows_from_arrays(raw)
+            if rows is None:
+                return
+            patched = _assemble([*(r for r in rows if r.id not in gone), *new_rows], new_gen)[0]
+        self._save_index(patched)
+        self._index_cache = (new_gen, _index_from_arrays(patched), patched)
 
     def index(self) -> MemoryIndex:
         """Global descriptors of all live entries (cached on disk, rebuilt only when stale)."""
@@ -997,24 +1081,11 @@ class MemoryStore:
     def index_gaps(self) -> dict[str, dict[str, str]]:
         """Entries whose index row is zero, with the reason:
         ``{"visual": {id: reason}, "text": {id: reason}}`` (see "Mixed backbones" above)."""
-        idx = self.index()
+        self.index()
         with self._rlock:
             assert self._index_cache is not None
             raw = self._index_cache[2]
-        out: dict[str, dict[str, str]] = {"visual": {}, "text": {}}
-        for kind, model in (("visual", idx.feature_model), ("text", idx.text_model)):
-            what = "features" if kind == "visual" else "embedding"
-            dim = raw[kind].shape[1]
-            for i, eid in enumerate(idx.ids):
-                st = raw[f"{kind}_status"][i]
-                if st == _ABSENT:
-                    out[kind][eid] = "no features" if kind == "visual" else "no task embedding"
-                elif st == _MISMATCH:
-                    out[kind][eid] = (
-                        f"{what} from {raw[f'{kind}_row_models'][i]} "
-                        f"({raw[f'{kind}_row_dims'][i]}-d); the index uses {model} ({dim}-d)"
-                    )
-        return out
+        return {"visual": _gaps(raw, "visual"), "text": _gaps(raw, "text")}
 
     # -- checking ------------------------------------------------------------------------------
 
@@ -1159,6 +1230,6 @@ class MemoryStore:
                 if not np.allclose(mat[i], expect, atol=1e-5):
                     out.append(f"index: {kind} descriptor of {eid} differs from its entry")
         rows = [r for r in self._rows() if r.id in live]
-        if live and _assemble(rows, 0)[1]["feature_model"] != idx.feature_model:
+        if live and _assemble(rows, 0)[1]["visual_model"] != idx.feature_model:
             out.append("index: feature_model is not the most common backbone of the entries")
         return out
