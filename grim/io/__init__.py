@@ -1,0 +1,41 @@
+"""Every file format GRIM reads or writes (except the memory store's own files).
+
+Loaders validate once, at this boundary: shape, dtype, finite values, non-empty, never a
+pickle (``allow_pickle=False`` always); every failure is a :class:`grim.errors.LoadError` whose
+message names the file and the problem. Writers are atomic (temp file, fsync, rename).
+"""
+
+from grim.io.clouds import CLOUD_SUFFIXES, load_cloud, load_cloud_bytes, save_cloud
+from grim.io.grasps import (
+    GRASP_FORMATS,
+    GraspFormat,
+    grasps_to_format,
+    load_grasps,
+    save_grasps,
+)
+from grim.io.rgbd import load_intrinsics, load_rgbd, rgbd_to_cloud
+from grim.io.taskgrasp import (
+    TaskGraspScan,
+    TaskGraspView,
+    load_taskgrasp_scan,
+    load_taskgrasp_views,
+)
+
+__all__ = [
+    "CLOUD_SUFFIXES",
+    "GRASP_FORMATS",
+    "GraspFormat",
+    "TaskGraspScan",
+    "TaskGraspView",
+    "grasps_to_format",
+    "load_cloud",
+    "load_cloud_bytes",
+    "load_grasps",
+    "load_intrinsics",
+    "load_rgbd",
+    "load_taskgrasp_scan",
+    "load_taskgrasp_views",
+    "rgbd_to_cloud",
+    "save_cloud",
+    "save_grasps",
+]
