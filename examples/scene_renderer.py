@@ -544,3 +544,63 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarra
     z = depth.reshape(-1)[idx].astype(np.float64)
     pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
     return pts, idx
+
+
+# ---- captures ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """Sensor frames of a scene and the fused points of one of its objects.
+
+    Attributes:
+        views: the frames as :class:`grim.types.RGBDView` (sensor colour and depth, metres).
+        masks: ``(H, W)`` instance mask of each frame.
+        points_world: ``(N, 3)`` back-projected valid depth pixels of the object, world frame.
+        colors: ``(N, 3)`` uint8 sensor colours of those pixels.
+        view_index: ``(N,)`` which view each point came from.
+    """
+
+    views: list
+    masks: list
+    points_world: np.ndarray
+    colors: np.ndarray
+    view_index: np.ndarray
+
+
+def capture(
+    instances: list[Instance],
+    cameras: list[np.ndarray],
+    rng: np.random.Generator,
+    *,
+    object_id: int = 1,
+    width: int = 640,
+    height: int = 480,
+    focal: float = 600.0,
+    table: Table | None = None,
+    sensor: DepthSensor | None = None,
+) -> Capture:
+    """Render each camera (``T_world_from_camera``) through the sensor and fuse the valid depth
+    pixels of instance ``object_id`` into one world-frame cloud."""
+    from grim.types import RGBDView
+
+    sensor = sensor or DepthSensor()
+    K = intrinsics(width, height, focal)
+    views, masks, pts, cols, which = [], [], [], [], []
+    for i, T in enumerate(cameras):
+        frame = render(width, height, K, T, instances, table)
+        color, depth = sensor.measure(frame, rng)
+        views.append(RGBDView(color=color, depth=depth, K=K, T_world_from_camera=T, name=f"v{i}"))
+        masks.append(frame.mask)
+        obj_depth = np.where(frame.mask == object_id, depth, 0.0)
+        p_cam, idx = backproject(obj_depth, K)
+        pts.append(p_cam @ T[:3, :3].T + T[:3, 3])
+        cols.append(color.reshape(-1, 3)[idx])
+        which.append(np.full(len(idx), i))
+    return Capture(
+        views=views,
+        masks=masks,
+        points_world=np.concatenate(pts),
+        colors=np.concatenate(cols),
+        view_index=np.concatenate(which),
+    )
