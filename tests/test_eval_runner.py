@@ -4,6 +4,7 @@ with a message naming the pair."""
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -111,3 +112,32 @@ def test_bad_arguments_list_the_choices(tree, tmp_path: Path) -> None:
     assert runner.resolve_folds(ds, "o", "all") == (0,)
     with pytest.raises(InputError, match="or all"):
         runner.resolve_folds(ds, "o", "first")
+
+
+class NearReferenceScorer:
+    """Needs the real scan: scores each annotated grasp by how near its centre is to the pair's
+    reference grasp (the rule the hand-made labels follow), so the ranking must be perfect if
+    the runner hands over the right scan, grasps and grasp ids."""
+
+    needs_scan = True
+
+    def __init__(self, references: dict[tuple[str, str], int]) -> None:
+        self.references = references
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"method": "near-reference"}
+
+    def score_pair(self, scan: Any, task: str, held_out: HeldOut) -> np.ndarray:
+        ref = scan.grasp_ids.index(self.references[(scan.object_id, task)])
+        centres = scan.grasps.translations
+        return -np.linalg.norm(centres - centres[ref], axis=1)
+
+
+def test_worker_processes_load_real_scans_and_score_them(tree, tmp_path: Path) -> None:
+    factory = functools.partial(NearReferenceScorer, tree.references)
+    res = runner.run_fold(
+        tree.root, "t", 0, "grim", tmp_path, factory=factory, workers=2, progress=False
+    )
+    assert res.metrics.per_pair_mAP == 1.0 and res.metrics.task_mAP < 1.0
+    assert res.reused == 0
+    assert len(list((tmp_path / "cache" / "grim" / "t" / "0").glob("*.json"))) == len(OBJECTS)
