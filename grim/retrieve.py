@@ -1,0 +1,192 @@
+"""Memory retrieval (paper, "Memory Retrieval"): rank every memory entry for a scene and a task.
+
+For a scene object with global visual descriptor ``f`` (the mean of its per-point features) and a
+task embedding ``e``, entry ``i`` of the memory scores
+
+    S_joint(i) = alpha * cos(f, f_i) + (1 - alpha) * cos(e, e_i)
+
+where ``f_i`` / ``e_i`` are the entry's cached, L2-normalised descriptors in the
+:class:`~grim.types.MemoryIndex`. The whole memory is scored with two matrix-vector products (no
+loop over entries). Entries can be excluded by object name or by task text -- the paper's
+held-out-object and held-out-task settings. An entry whose cloud or task was never embedded has a
+zero row in the index, so that component scores 0 for it (it can still be retrieved on the other).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from grim._validate import as_array
+from grim.errors import FeatureMismatchError, InputError, PipelineError
+from grim.types import MemoryIndex
+
+__all__ = ["RetrievalHit", "RetrievalResult", "retrieve"]
+
+
+@dataclass(frozen=True)
+class RetrievalHit:
+    """One ranked memory entry.
+
+    Attributes:
+        entry_id: the entry's id in the memory.
+        object_name: the entry's object name.
+        task: the entry's task text.
+        joint: ``S_joint = alpha * visual + (1 - alpha) * task_score``.
+        visual: cosine similarity of the mean visual features, in ``[-1, 1]``.
+        task_score: cosine similarity of the task embeddings, in ``[-1, 1]``.
+        rank: 0 for the best hit.
+        index_row: the entry's row in the :class:`~grim.types.MemoryIndex`.
+    """
+
+    entry_id: str
+    object_name: str
+    task: str
+    joint: float
+    visual: float
+    task_score: float
+    rank: int
+    index_row: int
+
+
+@dataclass(frozen=True)
+class RetrievalResult:
+    """The ranked memory for one query.
+
+    Attributes:
+        hits: the hits, best first (all kept entries, or the ``top_k`` best).
+        excluded: how many entries the object / task filters removed.
+        n_entries: entries in the memory before filtering.
+        alpha: the visual weight used.
+    """
+
+    hits: tuple[RetrievalHit, ...]
+    excluded: int
+    n_entries: int
+    alpha: float
+
+    @property
+    def best(self) -> RetrievalHit:
+        """The top hit (there is always at least one)."""
+        return self.hits[0]
+
+
+def _norm_key(text: str) -> str:
+    return " ".join(str(text).lower().split())
+
+
+def _unit(vec: np.ndarray, name: str) -> np.ndarray:
+    norm = float(np.linalg.norm(vec))
+    if norm == 0.0:
+        raise InputError(f"{name}: is all zeros, so it has no direction to compare")
+    return vec / norm
+
+
+def retrieve(
+    index: MemoryIndex,
+    scene_descriptor: np.ndarray,
+    task_embedding: np.ndarray,
+    *,
+    alpha: float = 0.5,
+    exclude_objects: Iterable[str] = (),
+    exclude_tasks: Iterable[str] = (),
+    feature_model: str | None = None,
+    text_model: str | None = None,
+    top_k: int | None = None,
+) -> RetrievalResult:
+    """Rank the memory for a scene descriptor and a task embedding.
+
+    Args:
+        index: the memory's cached descriptors (``MemoryStore.index()``).
+        scene_descriptor: ``(D,)`` mean visual feature of the scene object (need not be unit).
+        task_embedding: ``(E,)`` embedding of the task text (need not be unit).
+        alpha: weight of the visual similarity, in ``[0, 1]`` (paper: 0.5).
+        exclude_objects: object names to leave out (case- and whitespace-insensitive).
+        exclude_tasks: task texts to leave out (case- and whitespace-insensitive).
+        feature_model: the backbone id of ``scene_descriptor``; when given it must equal the
+            index's ``feature_model``.
+        text_model: the text model id of ``task_embedding``; when given it must equal the
+            index's ``text_model``.
+        top_k: keep only the ``top_k`` best hits (``None``: all).
+
+    Raises:
+        InputError: bad shapes, non-finite values, zero vectors, ``alpha`` outside ``[0, 1]``.
+        FeatureMismatchError: a model id or a dimension differs from the index's.
+        PipelineError: the memory is empty or every entry was excluded.
+    """
+    if not isinstance(index, MemoryIndex):
+        raise InputError(f"index: expected a MemoryIndex, got {type(index).__name__}")
+    alpha = float(alpha)
+    if not 0.0 <= alpha <= 1.0:
+        raise InputError(f"alpha: must lie in [0, 1], got {alpha}")
+    if top_k is not None and (not isinstance(top_k, int) or top_k < 1):
+        raise InputError(f"top_k: must be a positive integer or None, got {top_k!r}")
+    m = len(index)
+    if m == 0:
+        raise PipelineError(
+            "the memory is empty: add entries first (e.g. `grim-studio memory add ...`)"
+        )
+    if feature_model is not None and index.feature_model not in (None, feature_model):
+        raise FeatureMismatchError(
+            f"the scene features come from {feature_model!r} but the memory index was built "
+            f"with {index.feature_model!r}; re-featurize one of them with the same backbone"
+        )
+    if text_model is not None and index.text_model not in (None, text_model):
+        raise FeatureMismatchError(
+            f"the task embedding comes from {text_model!r} but the memory index was built "
+            f"with {index.text_model!r}; embed the task with the same text model"
+        )
+    desc = as_array(scene_descriptor, "scene_descriptor", shape=(None,))
+    emb = as_array(task_embedding, "task_embedding", shape=(None,))
+    if desc.shape[0] != index.visual.shape[1]:
+        raise FeatureMismatchError(
+            f"scene_descriptor has dimension {desc.shape[0]} but the memory's visual features "
+            f"have {index.visual.shape[1]} (model {index.feature_model!r})"
+        )
+    if emb.shape[0] != index.task_embeddings.shape[1]:
+        raise FeatureMismatchError(
+            f"task_embedding has dimension {emb.shape[0]} but the memory's task embeddings "
+            f"have {index.task_embeddings.shape[1]} (model {index.text_model!r})"
+        )
+    desc = _unit(desc, "scene_descriptor")
+    emb = _unit(emb, "task_embedding")
+
+    keep = np.ones(m, dtype=bool)
+    drop_obj = {_norm_key(o) for o in exclude_objects}
+    drop_task = {_norm_key(t) for t in exclude_tasks}
+    if drop_obj:
+        keep &= np.array([_norm_key(o) not in drop_obj for o in index.object_names])
+    if drop_task:
+        keep &= np.array([_norm_key(t) not in drop_task for t in index.tasks])
+    excluded = int(m - np.count_nonzero(keep))
+    if excluded == m:
+        raise PipelineError(
+            f"nothing left to retrieve: all {m} memory entries were excluded "
+            f"(objects {sorted(drop_obj)}, tasks {sorted(drop_task)})"
+        )
+
+    # The two cosine similarities for the whole memory: one matrix-vector product each.
+    visual = np.clip(index.visual.astype(np.float64) @ desc, -1.0, 1.0)
+    task = np.clip(index.task_embeddings.astype(np.float64) @ emb, -1.0, 1.0)
+    joint = alpha * visual + (1.0 - alpha) * task
+
+    rows = np.flatnonzero(keep)
+    order = rows[np.argsort(-joint[rows], kind="stable")]
+    if top_k is not None:
+        order = order[:top_k]
+    hits = tuple(
+        RetrievalHit(
+            entry_id=index.ids[r],
+            object_name=index.object_names[r],
+            task=index.tasks[r],
+            joint=float(joint[r]),
+            visual=float(visual[r]),
+            task_score=float(task[r]),
+            rank=rank,
+            index_row=int(r),
+        )
+        for rank, r in enumerate(order)
+    )
+    return RetrievalResult(hits=hits, excluded=excluded, n_entries=m, alpha=alpha)
