@@ -1,25 +1,23 @@
 """``grim-studio memory ...``: inspect and edit a memory store, and share bundles of it.
 
 Sub-commands: ``list``, ``show``, ``add``, ``export``, ``import``, ``verify``, ``revisions``,
-``delete``, ``restore``. Every error GRIM raises on purpose is one line on stderr and exit code 1.
+``delete``, ``restore``. ``add`` featurizes new entries with
+:func:`grim.features.integration.featurize_entry_inputs` unless ``--no-features``. Every error GRIM raises on purpose is one line on stderr and exit code 1.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import errno
-import importlib
-import importlib.util
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
 from grim.errors import GrimError, InputError
 from grim.memory import ON_CONFLICT, MemoryStore, export_bundle, import_bundle, read_bundle
-from grim.types import SOURCES, FeatureCloud, Grasp, MemoryEntry
+from grim.types import SOURCES, Grasp, MemoryEntry
 from grim_studio.commands._common import echo_json, memory_option
 
 GRASP_FORMATS = ("internal", "taskgrasp", "graspnet", "acronym")
@@ -37,25 +35,6 @@ class _MemoryGroup(click.Group):
 
 def _open(memory_dir: Path, *, create: bool) -> MemoryStore:
     return MemoryStore(memory_dir, create=create)
-
-
-def featurize_entry_inputs(
-    cloud: FeatureCloud, task: str
-) -> tuple[FeatureCloud, np.ndarray | None, str | None]:
-    """Featurize a new entry's cloud and task text with the default models.
-
-    The seam for the features package: when ``grim.features`` provides
-    ``featurize_entry_inputs(cloud, task) -> (cloud_with_features, task_embedding, text_model)``
-    it is used; until then the cloud is stored as given (its features, if the file had any) and
-    without a task embedding, as the foundation issue allows.
-    """
-    if importlib.util.find_spec("grim.features") is None:
-        return cloud, None, None
-    impl = getattr(importlib.import_module("grim.features"), "featurize_entry_inputs", None)
-    if impl is None:
-        return cloud, None, None
-    out: tuple[FeatureCloud, np.ndarray | None, str | None] = impl(cloud, task)
-    return out
 
 
 def _split_ids(values: Sequence[str]) -> list[str] | None:
@@ -181,6 +160,14 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
     help="Convention of --grasp.",
 )
 @click.option("--provenance", default=None, help="Notes on where the data came from.")
+@click.option(
+    "--features/--no-features",
+    "featurize",
+    default=True,
+    show_default=True,
+    help="Featurize the cloud and embed the task with the default models (takes seconds; "
+    "with --no-features the entry is stored as loaded: run `memory refeaturize` later).",
+)
 @memory_option
 def add_cmd(
     cloud_path: Path,
@@ -190,6 +177,7 @@ def add_cmd(
     source: str,
     grasp_format: str,
     provenance: str | None,
+    featurize: bool,
     memory_dir: Path,
 ) -> None:
     """Add an entry from a cloud file and a grasp file; prints the new id."""
@@ -198,13 +186,17 @@ def add_cmd(
     if not task.strip() or not object_name.strip():
         raise InputError("--task and --object must not be empty")
     cloud = load_cloud(cloud_path)
-    grasps = load_grasps(grasp_path, grasp_format)
+    grasps = load_grasps(grasp_path, grasp_format)  # type: ignore[arg-type]
     if len(grasps) != 1:
         raise InputError(
             f"{grasp_path}: holds {len(grasps)} grasps; `memory add` needs exactly one"
         )
     grasp = Grasp(grasps.poses()[0], float(grasps.widths[0]))
-    cloud, task_embedding, text_model = featurize_entry_inputs(cloud, task)
+    task_embedding, text_model = None, None
+    if featurize:
+        from grim.features.integration import featurize_entry_inputs
+
+        cloud, task_embedding, text_model = featurize_entry_inputs(cloud, task)
     store = _open(memory_dir, create=True)
     entry = MemoryEntry(
         id=store.new_id(object_name),
