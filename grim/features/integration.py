@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -17,6 +17,7 @@ from grim.types import FeatureCloud, MemoryEntry
 __all__ = [
     "RefeaturizeReport",
     "check_same_feature_model",
+    "featurize_entry_inputs",
     "featurize_for_memory",
     "refeaturize_store",
     "strip_features",
@@ -82,7 +83,7 @@ def featurize_for_memory(
 class _Store(Protocol):
     def entries(self) -> list[MemoryEntry]: ...
 
-    def correct(self, entry_id: str, **changes: Any) -> MemoryEntry: ...
+    def correct(self, entry_id: str, *, cloud: FeatureCloud | None = None) -> MemoryEntry: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,3 +129,25 @@ def refeaturize_store(
         if on_entry is not None:
             on_entry(entry)
     return RefeaturizeReport(tuple(changed), tuple(skipped), str(backbone.id))
+
+
+def featurize_entry_inputs(
+    cloud: FeatureCloud,
+    task: str,
+    *,
+    backbone: ImageBackbone | None = None,
+    text_encoder: TextEncoder | None = None,
+) -> tuple[FeatureCloud, np.ndarray, str]:
+    """``memory add``'s hook: features and task embedding with the default models.
+
+    Builds the default backbone (``efficientnet-lite0``) and text encoder (``minilm``) when not
+    given -- a few seconds per call; a long-running caller should build them once and pass
+    them. Returns ``(cloud with features, task_embedding, text_model id)``.
+    """
+    from grim.features.backbones import get_backbone
+    from grim.features.text import get_text_encoder
+
+    bb = backbone if backbone is not None else get_backbone()
+    te = text_encoder if text_encoder is not None else get_text_encoder()
+    out_cloud, emb = featurize_for_memory(cloud, task, backbone=bb, text_encoder=te)
+    return out_cloud, emb, str(te.id)

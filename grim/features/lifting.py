@@ -34,13 +34,15 @@ import numpy as np
 from grim._validate import as_array, readonly
 from grim.errors import InputError, PipelineError
 from grim.features.backbones import ImageBackbone
+from grim.geometry import invert_transform, project_points
+from grim.io.rgbd import rgbd_to_cloud
 from grim.types import FeatureCloud, RGBDView
 
 __all__ = [
     "LiftResult",
-    "camera_from_world",
     "correspondence_share",
     "featurize_cloud",
+    "lift_cloud",
     "lift_features",
     "recover_camera_pose",
     "render_views",
@@ -78,30 +80,6 @@ class LiftResult:
 # ---- projection ------------------------------------------------------------------------------
 
 
-def camera_from_world(view: RGBDView) -> np.ndarray:
-    """``(4, 4)`` ``T_camera_from_world`` of a view (identity when its pose is unknown)."""
-    if view.T_world_from_camera is None:
-        return np.eye(4)
-    T = np.asarray(view.T_world_from_camera, dtype=np.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
-def _project(points_world: np.ndarray, view: RGBDView) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates ``(N, 2)`` (u, v; pixel centres at integers) and depths ``(N,)``."""
-    T = camera_from_world(view)
-    p = points_world @ T[:3, :3].T + T[:3, 3]
-    z = p[:, 2]
-    safe = np.where(z > 1e-9, z, 1.0)
-    K = view.K
-    u = K[0, 0] * p[:, 0] / safe + K[0, 1] * p[:, 1] / safe + K[0, 2]
-    v = K[1, 1] * p[:, 1] / safe + K[1, 2]
-    return np.stack([u, v], axis=1), z
-
-
 def visible_in_view(
     points_world: np.ndarray, view: RGBDView, *, depth_tolerance: float = 0.01
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -113,11 +91,10 @@ def visible_in_view(
     silhouettes). Returns ``(visible (N,) bool, uv (N, 2) float64)``.
     """
     pts = as_array(points_world, "points", shape=(None, 3))
-    uv, z = _project(pts, view)
     h, w = view.shape
-    ui = np.round(uv[:, 0]).astype(np.int64)
-    vi = np.round(uv[:, 1]).astype(np.int64)
-    inside = (z > 1e-6) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    uv, z, inside = project_points(pts, view.K, view.T_world_from_camera, (h, w))
+    ui = np.round(np.nan_to_num(uv[:, 0])).astype(np.int64)
+    vi = np.round(np.nan_to_num(uv[:, 1])).astype(np.int64)
     visible = np.zeros(len(pts), dtype=bool)
     idx = np.nonzero(inside)[0]
     if len(idx) == 0:
@@ -347,8 +324,9 @@ def render_views(
 ) -> list[RGBDView]:
     """Render ``n_views`` RGB-D views of a point cloud by z-buffered point splatting.
 
-    Cameras sit on a Fibonacci sphere around the centroid, looking at it, far enough that the
-    whole cloud fits the field of view. Each point is splatted as a square of side
+    Cameras sit on a Fibonacci sphere around the centroid, looking at it, at the distance where
+    the bounding sphere fills ``fov_deg``; each view's focal length is then set so that the
+    cloud's projection fills 95% of the image on its widest side. Each point is splatted as a square of side
     ``2 * splat_radius + 1`` pixels at its own depth (radius chosen from the point spacing when
     ``None``); the nearest splat wins each pixel.
 
@@ -385,7 +363,8 @@ def render_views(
     K = np.array([[f, 0.0, (size - 1) / 2.0], [0.0, f, (size - 1) / 2.0], [0.0, 0.0, 1.0]])
     spacing = _point_spacing(pts)
     if splat_radius is None:
-        footprint = f * spacing / dist  # pixels between neighbouring points at the centre depth
+        # pixels between neighbouring points at the centre depth, once zoomed to fill the image
+        footprint = (0.95 * size / 2.0) * spacing / max(radius, 1e-9)
         rad = int(np.clip(math.ceil(0.6 * footprint), 1, 6))
     else:
         rad = int(splat_radius)
@@ -405,8 +384,15 @@ def render_views(
         p_cam = (pts - t) @ R  # = R^T (p - t)
         z = p_cam[:, 2]
         front = z > 1e-6
-        u = np.round(f * p_cam[:, 0] / np.where(front, z, 1.0) + K[0, 2]).astype(np.int64)
-        v = np.round(f * p_cam[:, 1] / np.where(front, z, 1.0) + K[1, 2]).astype(np.int64)
+        xn = p_cam[:, 0] / np.where(front, z, 1.0)
+        yn = p_cam[:, 1] / np.where(front, z, 1.0)
+        # Zoom so that the cloud fills the image (95% of the half-width on its widest side).
+        extent = float(np.max(np.abs(np.concatenate([xn[front], yn[front]]))))
+        fv = 0.95 * (size / 2.0) / max(extent, 1e-9)
+        Kv = K.copy()
+        Kv[0, 0] = Kv[1, 1] = fv
+        u = np.round(fv * xn + K[0, 2]).astype(np.int64)
+        v = np.round(fv * yn + K[1, 2]).astype(np.int64)
         if cols is not None:
             shade_rgb = cols
         else:
@@ -437,7 +423,7 @@ def render_views(
             RGBDView(
                 color=color.reshape(size, size, 3),
                 depth=depth.reshape(size, size),
-                K=K,
+                K=Kv,
                 T_world_from_camera=T_world_from_camera,
                 name=f"virtual{i}",
             )
@@ -445,7 +431,7 @@ def render_views(
     return views
 
 
-def featurize_cloud(
+def lift_cloud(
     cloud: FeatureCloud,
     backbone: ImageBackbone,
     *,
@@ -453,15 +439,8 @@ def featurize_cloud(
     n_virtual_views: int = 6,
     image_size: int = 448,
     depth_tolerance: float | None = None,
-) -> FeatureCloud:
-    """``cloud`` with per-point features from ``backbone`` (``feature_model = backbone.id``).
-
-    With ``views`` (real RGB-D views posed in the cloud's frame) the features come from them;
-    without, from ``n_virtual_views`` views rendered by :func:`render_views` at ``image_size``.
-    ``depth_tolerance`` defaults to 1 cm for real views and, for rendered views, to three
-    point spacings clipped to 2..10 mm (so thin parts do not see through themselves).
-    ``feature_filled`` flags the points no view saw.
-    """
+) -> LiftResult:
+    """Lift ``backbone`` features onto ``cloud``'s points (see :func:`featurize_cloud`)."""
     if not isinstance(cloud, FeatureCloud):
         raise InputError(f"cloud: expected a FeatureCloud, got {type(cloud).__name__}")
     pts = cloud.points.astype(np.float64)
@@ -477,7 +456,34 @@ def featurize_cloud(
     else:
         vs = list(views)
         tol = 0.01 if depth_tolerance is None else float(depth_tolerance)
-    res = lift_features(pts, vs, backbone, depth_tolerance=tol, crop_size=image_size)
+    return lift_features(pts, vs, backbone, depth_tolerance=tol, crop_size=image_size)
+
+
+def featurize_cloud(
+    cloud: FeatureCloud,
+    backbone: ImageBackbone,
+    *,
+    views: Sequence[RGBDView] | None = None,
+    n_virtual_views: int = 6,
+    image_size: int = 448,
+    depth_tolerance: float | None = None,
+) -> FeatureCloud:
+    """``cloud`` with per-point features from ``backbone`` (``feature_model = backbone.id``).
+
+    With ``views`` (real RGB-D views posed in the cloud's frame) the features come from them;
+    without, from ``n_virtual_views`` views rendered by :func:`render_views` at ``image_size``
+    (also the side of the crop the backbone sees). ``depth_tolerance`` defaults to 1 cm for
+    real views and, for rendered views, to three point spacings clipped to 2..10 mm (so thin
+    parts do not see through themselves). ``feature_filled`` flags the points no view saw.
+    """
+    res = lift_cloud(
+        cloud,
+        backbone,
+        views=views,
+        n_virtual_views=n_virtual_views,
+        image_size=image_size,
+        depth_tolerance=depth_tolerance,
+    )
     return dataclasses.replace(
         cloud, features=res.features, feature_model=res.feature_model, feature_filled=res.filled
     )
@@ -532,16 +538,6 @@ def correspondence_share(
 # ---- camera pose recovery --------------------------------------------------------------------
 
 
-def _backproject(view: RGBDView) -> np.ndarray:
-    """The view's valid depth pixels as ``(M, 3)`` points in the camera frame."""
-    v, u = np.nonzero(view.depth > 0)
-    z = view.depth[v, u].astype(np.float64)
-    K = view.K
-    y = (v - K[1, 2]) * z / K[1, 1]
-    x = ((u - K[0, 2]) * z - K[0, 1] * y) / K[0, 0]
-    return np.stack([x, y, z], axis=1)
-
-
 def recover_camera_pose(
     view: RGBDView,
     cloud_in_view_frame: FeatureCloud | np.ndarray,
@@ -574,7 +570,8 @@ def recover_camera_pose(
         world = as_array(cloud_in_view_frame, "cloud_in_view_frame", shape=(None, 3), min_rows=1)
     if len(world) < 10:
         raise InputError(f"cloud_in_view_frame: needs at least 10 points, got {len(world)}")
-    cam = _backproject(view)
+    bare = dataclasses.replace(view, T_world_from_camera=None)
+    cam = rgbd_to_cloud(bare)[0].points.astype(np.float64)  # camera frame
     if len(cam) < 10:
         raise InputError(f"view {view.name!r}: fewer than 10 valid depth pixels")
 
@@ -647,8 +644,4 @@ def recover_camera_pose(
             f"view {view.name!r}: could not register the cloud to the depth image "
             f"(best fitness {fitness:.2f} < {min_fitness}); is this the view's own cloud?"
         )
-    R, t = T_camera_from_world[:3, :3], T_camera_from_world[:3, 3]
-    T_world_from_camera = np.eye(4)
-    T_world_from_camera[:3, :3] = R.T
-    T_world_from_camera[:3, 3] = -R.T @ t
-    return T_world_from_camera, fitness, rmse
+    return invert_transform(T_camera_from_world), fitness, rmse

@@ -11,6 +11,7 @@ the view can also be posed in the fused frame (``fused_pc*.npy``); a ``{i}_camer
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,9 @@ import numpy as np
 from grim._validate import as_array, readonly
 from grim.errors import InputError, LoadError
 from grim.features.lifting import recover_camera_pose
-from grim.types import RGBDView
+from grim.io.clouds import load_cloud
+from grim.io.rgbd import load_rgbd
+from grim.types import FeatureCloud, RGBDView
 
 __all__ = ["ScanView", "load_scan_views", "scan_view_indices"]
 
@@ -36,7 +39,7 @@ class ScanView:
         index: the view number ``i``.
         view: the RGB-D view; its ``T_world_from_camera`` is in the frame asked for
             (``"fused"`` or the view's own frame).
-        cloud: ``(M, 6)`` float64 segmented cloud of the view in its own frame, or ``None``.
+        cloud: the segmented cloud of the view (``{i}_pc.npy``) in its own frame, or ``None``.
         T_fused_from_view: ``(4, 4)`` from ``{i}_to_fused.npy``, or ``None``.
         fitness: share of ``cloud`` points within 3 mm of the depth after pose recovery
             (``nan`` when the pose was read from a file).
@@ -45,14 +48,12 @@ class ScanView:
 
     index: int
     view: RGBDView
-    cloud: np.ndarray | None
+    cloud: FeatureCloud | None
     T_fused_from_view: np.ndarray | None
     fitness: float
     rmse: float
 
     def __post_init__(self) -> None:
-        if self.cloud is not None:
-            object.__setattr__(self, "cloud", readonly(np.asarray(self.cloud)))
         if self.T_fused_from_view is not None:
             object.__setattr__(
                 self, "T_fused_from_view", readonly(np.asarray(self.T_fused_from_view))
@@ -75,34 +76,6 @@ def _load_npy(path: Path) -> np.ndarray:
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise LoadError(f"{path}: not a readable .npy array ({exc})") from exc
-
-
-def _load_color(path: Path) -> np.ndarray:
-    import cv2
-
-    if not path.is_file():
-        raise LoadError(f"{path}: missing")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise LoadError(f"{path}: not a readable image")
-    return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-
-
-def _load_depth(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    raw = _load_npy(path)
-    if raw.shape != shape:
-        raise LoadError(f"{path}: depth shape {raw.shape} does not match the colour image {shape}")
-    if raw.dtype.kind in "ui":
-        depth = raw.astype(np.float32) / 1000.0
-    elif raw.dtype.kind == "f":
-        depth = np.where(np.isfinite(raw), raw, 0).astype(np.float32)
-    else:
-        raise LoadError(
-            f"{path}: depth must be integer millimetres or float metres, got {raw.dtype}"
-        )
-    if np.any(depth < 0):
-        raise LoadError(f"{path}: negative depth values")
-    return depth
 
 
 def _load_transform(path: Path) -> np.ndarray:
@@ -137,33 +110,24 @@ def load_scan_views(
         raise LoadError(f"{root}: no view(s) {missing}; views here: {found}")
     out: list[ScanView] = []
     for i in chosen:
-        color = _load_color(root / f"{i}_color.png")
-        depth = _load_depth(root / f"{i}_depth.npy", color.shape[:2])
-        try:
-            K = as_array(
-                _load_npy(root / f"{i}_camerainfo.npy"), f"{i}_camerainfo.npy", shape=(3, 3)
-            )
-        except InputError as exc:
-            raise LoadError(f"{root / f'{i}_camerainfo.npy'}: {exc}") from exc
         name = str(i)
-        bare = RGBDView(color=color, depth=depth, K=K, name=name)
+        bare = load_rgbd(
+            root / f"{i}_color.png",
+            root / f"{i}_depth.npy",
+            root / f"{i}_camerainfo.npy",
+            depth_scale=1000.0,
+            name=name,
+        )
         to_fused_path = root / f"{i}_to_fused.npy"
         T_fused = _load_transform(to_fused_path) if to_fused_path.is_file() else None
         pose_path = root / f"{i}_camera_pose.npy"
         pc_path = root / f"{i}_pc.npy"
-        cloud = None
-        if pc_path.is_file():
-            cloud = _load_npy(pc_path)
-            if cloud.ndim != 2 or cloud.shape[1] < 3 or len(cloud) < 10:
-                raise LoadError(f"{pc_path}: expected an (N, 3) or (N, 6) cloud, got {cloud.shape}")
-            cloud = cloud.astype(np.float64)
-            if not np.all(np.isfinite(cloud)):
-                raise LoadError(f"{pc_path}: contains non-finite values")
+        cloud = load_cloud(pc_path) if pc_path.is_file() else None
         if pose_path.is_file():
             T_view_from_camera = _load_transform(pose_path)
             fitness = rmse = float("nan")
         elif cloud is not None:
-            T_view_from_camera, fitness, rmse = recover_camera_pose(bare, cloud[:, :3])
+            T_view_from_camera, fitness, rmse = recover_camera_pose(bare, cloud)
         else:
             raise LoadError(
                 f"{root}: view {i} has neither {pose_path.name} nor {pc_path.name}, so its "
@@ -181,6 +145,6 @@ def load_scan_views(
                 T_world = T_fused @ T_view_from_camera
         else:
             T_world = T_view_from_camera
-        view = RGBDView(color=color, depth=depth, K=K, T_world_from_camera=T_world, name=name)
+        view = dataclasses.replace(bare, T_world_from_camera=T_world)
         out.append(ScanView(i, view, cloud, T_fused, float(fitness), float(rmse)))
     return out

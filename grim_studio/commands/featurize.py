@@ -1,0 +1,216 @@
+"""``grim-studio featurize`` and ``grim-studio memory refeaturize``: per-point image features.
+
+``featurize --cloud PATH [--views-from DIR] [--backbone NAME] --out FILE.npz`` writes ``points``
+``(N, 3)``, ``features`` ``(N, D)``, ``feature_filled`` ``(N,)``, ``seen_count`` ``(N,)`` and
+``feature_model`` (a 0-d string array) -- plain arrays, readable with
+``np.load(..., allow_pickle=False)``. Without ``--views-from`` the features come from virtual
+views rendered around the cloud; with it, from the RGB-D views of a TaskGrasp-layout scan
+folder, whose camera poses are recovered and expressed in the scan's fused frame (so the cloud
+should be the fused cloud, e.g. ``fused_pc_clean.npy``).
+
+``refeaturize`` (attached to the ``memory`` group by the CLI) re-featurizes every entry of a
+store whose features came from another backbone, one new revision per entry.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from grim.errors import GrimError, InputError, PipelineError
+from grim_studio.commands._common import echo_json, memory_option, progress_enabled
+
+_BACKBONE_HELP = (
+    "Image backbone: efficientnet-lite0 (offline default), efficientnet-lite0-head, "
+    "dinov2:FOLDER_OR_HUB_ID."
+)
+
+
+class _GrimCommand(click.Command):
+    """Turns GrimError/OSError into one clear line (also when run outside the main group)."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except (GrimError, OSError) as exc:
+            raise click.ClickException(str(exc)) from exc
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` to ``path`` atomically (temporary file, fsync, rename)."""
+    import os
+    import tempfile
+
+    path = path.resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)  # type: ignore[arg-type]
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@click.command("featurize", cls=_GrimCommand)
+@click.option(
+    "--cloud",
+    "cloud_path",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Point cloud: .ply, .pcd, .npy or .npz ((N,3) xyz or (N,6) xyz+rgb).",
+)
+@click.option(
+    "--views-from",
+    "views_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Scan folder in the TaskGrasp layout ({i}_color.png, {i}_depth.npy, "
+    "{i}_camerainfo.npy, {i}_pc.npy, {i}_to_fused.npy): lift from its real views.",
+)
+@click.option("--backbone", default="efficientnet-lite0", show_default=True, help=_BACKBONE_HELP)
+@click.option(
+    "--views",
+    "n_views",
+    type=click.IntRange(1, 64),
+    default=6,
+    show_default=True,
+    help="Virtual views to render (without --views-from).",
+)
+@click.option(
+    "--image-size",
+    type=click.IntRange(64, 2048),
+    default=448,
+    show_default=True,
+    help="Side of the object-centred crop the backbone sees (and of rendered views).",
+)
+@click.option("--device", default="cpu", show_default=True, help="Torch device.")
+@click.option(
+    "--out",
+    "out_path",
+    required=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Output .npz (points, features, feature_model, feature_filled, seen_count).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+def featurize(
+    cloud_path: Path,
+    views_dir: Path | None,
+    backbone: str,
+    n_views: int,
+    image_size: int,
+    device: str,
+    out_path: Path,
+    as_json: bool,
+) -> None:
+    """Lift per-point image features onto a point cloud and save them."""
+    from grim.features.backbones import get_backbone
+    from grim.features.lifting import lift_cloud
+    from grim.features.scan_views import load_scan_views
+    from grim.io.clouds import load_cloud
+
+    if out_path.suffix.lower() != ".npz":
+        raise InputError(f"--out: must end in .npz, got {out_path.name!r}")
+    cloud = load_cloud(cloud_path)
+    model = get_backbone(backbone, device=device)
+    poses: list[dict[str, Any]] = []
+    views = None
+    if views_dir is not None:
+        scan = load_scan_views(views_dir, frame="fused")
+        views = [s.view for s in scan]
+        poses = [
+            {"view": s.index, "fitness": round(s.fitness, 4), "rmse_mm": round(1000 * s.rmse, 3)}
+            for s in scan
+        ]
+    res = lift_cloud(cloud, model, views=views, n_virtual_views=n_views, image_size=image_size)
+    n_used = n_views if views is None else len(views)
+    if views_dir is not None and res.seen_share < 0.05:
+        raise PipelineError(
+            f"only {100 * res.seen_share:.1f}% of the cloud's points are visible in the views of "
+            f"{views_dir}: the cloud is probably not in the scan's fused frame"
+        )
+    _write_npz(
+        out_path,
+        {
+            "points": cloud.points.astype(np.float32),
+            "features": res.features,
+            "feature_model": np.array(res.feature_model),
+            "feature_filled": res.filled,
+            "seen_count": res.seen_count,
+        },
+    )
+    summary = {
+        "out": str(out_path),
+        "points": len(cloud),
+        "feature_model": res.feature_model,
+        "feature_dim": int(res.features.shape[1]),
+        "views": n_used,
+        "real_views": views_dir is not None,
+        "seen_share": round(res.seen_share, 4),
+        "filled_points": int(res.filled.sum()),
+        "poses": poses,
+    }
+    if as_json:
+        echo_json(summary)
+    else:
+        click.echo(
+            f"{out_path}: {len(cloud)} points x {summary['feature_dim']} features "
+            f"({res.feature_model}, {n_used} {'real' if views_dir else 'virtual'} views, "
+            f"{100 * res.seen_share:.1f}% seen, {summary['filled_points']} filled)"
+        )
+
+
+@click.command("refeaturize", cls=_GrimCommand)
+@click.option("--backbone", default="efficientnet-lite0", show_default=True, help=_BACKBONE_HELP)
+@memory_option
+@click.option("--force", is_flag=True, help="Also redo entries already featurized by the backbone.")
+@click.option(
+    "--views",
+    "n_views",
+    type=click.IntRange(1, 64),
+    default=6,
+    show_default=True,
+    help="Virtual views rendered per entry.",
+)
+@click.option("--device", default="cpu", show_default=True, help="Torch device.")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
+def refeaturize(
+    backbone: str, memory_dir: Path, force: bool, n_views: int, device: str, as_json: bool
+) -> None:
+    """Re-featurize every memory entry with BACKBONE (a new revision per changed entry)."""
+    from grim.features.backbones import get_backbone
+    from grim.features.integration import refeaturize_store
+    from grim.memory import MemoryStore
+
+    store = MemoryStore(memory_dir, create=False)
+    model = get_backbone(backbone, device=device)
+    total = len(store.ids())
+    with click.progressbar(
+        length=total,
+        label=f"featurizing with {model.id}",
+        file=sys.stderr,
+        hidden=not progress_enabled(),
+    ) as bar:
+        report = refeaturize_store(
+            store, model, force=force, n_virtual_views=n_views, on_entry=lambda _e: bar.update(1)
+        )
+    if as_json:
+        echo_json(
+            {
+                "feature_model": report.feature_model,
+                "changed": list(report.changed),
+                "skipped": list(report.skipped),
+            }
+        )
+    else:
+        click.echo(
+            f"{len(report.changed)} entries re-featurized with {report.feature_model}, "
+            f"{len(report.skipped)} already were"
+        )
