@@ -18,6 +18,12 @@ Outside formats and the exact maps
 ----------------------------------
 * **TaskGrasp** 4x4 (``grasps/<id>/grasp.npy``): approach ``+x``, fingers at ``±y``, origin
   between the fingers -- the same frame as ours, so the map is the identity (exact).
+  Measured on the 25 annotated 018_mug grasps (``tests/test_gripper.py``): TaskGrasp's origin
+  sits at the object's near surface (the nearest mug point between the fingers lies at
+  x = -3..+10 mm); with the identity map all 25 have mug points inside
+  :meth:`GripperModel.closing_region` and 23/25 touch nothing with fingers or palm, and sliding
+  the grasps along ``x`` by -10..+20 mm only lowers that share. (TaskGrasp's own drawing puts
+  its finger roots at x = -0.03 and tips at x = +0.03.)
 * **graspnet** ``GraspGroup`` rows, 17 floats ``[score, width, height, depth, R (9, row-major),
   t (3), object_id]``: rotation columns are approach ``x`` / closing ``y`` / ``z``; ``t`` is the
   grasp centre. Identity on the pose; ``score/height/depth/object_id`` ride along as named fields
@@ -25,7 +31,12 @@ Outside formats and the exact maps
 * **ACRONYM / GraspGen** 4x4: approach ``+z``, closing ``+x``, origin at the gripper *base*
   (the Franka hand flange side). ``R_ours = R_acronym @ P`` with ``P = [e_z | e_x | e_y]`` and
   ``t_ours = t_acronym + ACRONYM_BASE_TO_CENTRE · z_acronym`` (0.1034 m, the Franka hand's
-  flange-to-TCP distance, the centre between the finger pads).
+  flange-to-TCP distance, the centre between the finger pads). Measured on ACRONYM's mug
+  (``tests/test_gripper.py``): every simulated success, converted, has mug surface inside
+  :meth:`GripperModel.closing_region` and 99.8 % have none inside the fingers; with no offset
+  none holds the mug, and closing along ACRONYM's ``y`` instead of ``x`` puts fingers into the
+  mug in two thirds of them. All 2000 transforms are collision-free with ACRONYM's Franka
+  collision mesh, whose finger tips end at z = 0.112.
 """
 
 from __future__ import annotations
