@@ -7,7 +7,7 @@ the same thing on both objects.
 Fitting: the two sets get equal weight whatever their point counts (the mean is the average of
 the two means, the covariance the average of the two covariances about that mean), so a dense
 scan does not drown a sparse one. The basis comes from ``eigh`` of the ``D x D`` covariance for
-``D <= 256`` (exact), and from randomized subspace iteration (oversampling 10, 4 power
+``D <= 256`` (exact), and from randomized subspace iteration (oversampling 16, 6 power
 iterations, fixed seed) above that, which costs ``O(N D k)`` instead of ``O(N D^2)``; both are
 deterministic.
 
@@ -69,8 +69,8 @@ class PCABasis:
 
 
 _EXACT_MAX_DIM = 256
-_OVERSAMPLE = 10
-_POWER_ITERS = 4
+_OVERSAMPLE = 16
+_POWER_ITERS = 6
 
 
 def _randomized_top(X: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
