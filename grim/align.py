@@ -45,6 +45,7 @@ iteration at a time from the previous transform so that every iteration is recor
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -52,6 +53,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+from threadpoolctl import ThreadpoolController
 
 from grim.errors import FeatureMismatchError, InputError
 from grim.features.pca import joint_pca
@@ -583,6 +585,11 @@ def _check_cloud(cloud: FeatureCloud, name: str, k: int, need_features: bool) ->
 # ---- the stage -------------------------------------------------------------------------------
 
 
+@functools.cache
+def _blas_controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
 def align(
     memory_cloud: FeatureCloud,
     scene_cloud: FeatureCloud,
@@ -604,6 +611,19 @@ def align(
         FeatureMismatchError: the two clouds' features come from different models or differ in
             dimension.
     """
+    # The products here are small ((256 x 4) features, (S, n, 3) batches): a threaded BLAS
+    # spends more time waking its threads than computing -- measured 376 ms vs 9 ms for the
+    # joint PCA once torch is loaded on the shared 2-core machine -- so BLAS runs on one thread
+    # (the KD-tree queries keep their own workers).
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        return _align(memory_cloud, scene_cloud, config)
+
+
+def _align(
+    memory_cloud: FeatureCloud,
+    scene_cloud: FeatureCloud,
+    config: AlignConfig | None,
+) -> AlignmentResult:
     cfg = AlignConfig() if config is None else config
     if not isinstance(cfg, AlignConfig):
         raise InputError(f"config: expected an AlignConfig, got {type(cfg).__name__}")

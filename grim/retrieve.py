@@ -86,7 +86,7 @@ def _unit(vec: np.ndarray, name: str) -> np.ndarray:
 
 def retrieve(
     index: MemoryIndex,
-    scene_descriptor: np.ndarray,
+    scene_descriptor: np.ndarray | None,
     task_embedding: np.ndarray,
     *,
     alpha: float = 0.5,
@@ -100,7 +100,8 @@ def retrieve(
 
     Args:
         index: the memory's cached descriptors (``MemoryStore.index()``).
-        scene_descriptor: ``(D,)`` mean visual feature of the scene object (need not be unit).
+        scene_descriptor: ``(D,)`` mean visual feature of the scene object (need not be unit),
+            or ``None`` when the scene has no features: every visual score is then 0.
         task_embedding: ``(E,)`` embedding of the task text (need not be unit).
         alpha: weight of the visual similarity, in ``[0, 1]`` (paper: 0.5).
         exclude_objects: object names to leave out (case- and whitespace-insensitive).
@@ -138,19 +139,21 @@ def retrieve(
             f"the task embedding comes from {text_model!r} but the memory index was built "
             f"with {index.text_model!r}; embed the task with the same text model"
         )
-    desc = as_array(scene_descriptor, "scene_descriptor", shape=(None,))
     emb = as_array(task_embedding, "task_embedding", shape=(None,))
-    if desc.shape[0] != index.visual.shape[1]:
+    desc = None
+    if scene_descriptor is not None:
+        desc = as_array(scene_descriptor, "scene_descriptor", shape=(None,))
+    # a memory with no featurized entry has a (M, 0) visual block: nothing to compare
+    if desc is not None and index.visual.shape[1] and desc.shape[0] != index.visual.shape[1]:
         raise FeatureMismatchError(
             f"scene_descriptor has dimension {desc.shape[0]} but the memory's visual features "
             f"have {index.visual.shape[1]} (model {index.feature_model!r})"
         )
-    if emb.shape[0] != index.task_embeddings.shape[1]:
+    if index.task_embeddings.shape[1] and emb.shape[0] != index.task_embeddings.shape[1]:
         raise FeatureMismatchError(
             f"task_embedding has dimension {emb.shape[0]} but the memory's task embeddings "
             f"have {index.task_embeddings.shape[1]} (model {index.text_model!r})"
         )
-    desc = _unit(desc, "scene_descriptor")
     emb = _unit(emb, "task_embedding")
 
     keep = np.ones(m, dtype=bool)
@@ -168,8 +171,15 @@ def retrieve(
         )
 
     # The two cosine similarities for the whole memory: one matrix-vector product each.
-    visual = np.clip(index.visual.astype(np.float64) @ desc, -1.0, 1.0)
-    task = np.clip(index.task_embeddings.astype(np.float64) @ emb, -1.0, 1.0)
+    if desc is None or index.visual.shape[1] == 0:
+        visual = np.zeros(m)
+    else:
+        desc = _unit(desc, "scene_descriptor")
+        visual = np.clip(index.visual.astype(np.float64) @ desc, -1.0, 1.0)
+    if index.task_embeddings.shape[1] == 0:
+        task = np.zeros(m)
+    else:
+        task = np.clip(index.task_embeddings.astype(np.float64) @ emb, -1.0, 1.0)
     joint = alpha * visual + (1.0 - alpha) * task
 
     rows = np.flatnonzero(keep)

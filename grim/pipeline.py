@@ -1,0 +1,499 @@
+"""The GRIM pipeline: retrieve -> align -> transfer -> re-rank, as one object.
+
+>>> grim = Grim(MemoryStore("memory_store"))                     # doctest: +SKIP
+>>> pred = grim.predict(scene_cloud, "pour water")               # doctest: +SKIP
+>>> pred.chosen.pose                                             # doctest: +SKIP
+
+:meth:`Grim.predict` runs, for a scene object cloud and a task text:
+
+1. *featurize* the scene (only when it has no features; the memory's backbone, rendered views),
+2. *embed* the task (skipped when a ``task_embedding`` is passed),
+3. *retrieve* the best memory entry (:func:`grim.retrieve.retrieve`),
+4. *align* its cloud to the scene (:func:`grim.align.align`),
+5. *transfer* its grasp, ``G_S = T_scene_from_memory · G_M`` (:func:`grim.transfer.transfer_grasp`),
+6. *candidates*: sample them on the scene (:func:`grim.candidates.sample_candidates`) unless given,
+7. *re-rank* them against ``G_S`` (:func:`grim.transfer.rerank`) and choose the best.
+
+Everything is returned in one :class:`Prediction` with the time of each stage, so a caller (the
+studio, the CLI, the evaluation) can show every intermediate without recomputing.
+
+Models are optional: a scene that already carries features and a precomputed
+``task_embedding`` need neither a backbone nor a text encoder (the TaskGrasp evaluation runs so);
+otherwise they are built lazily by name (``GrimConfig.backbone`` / ``GrimConfig.text_model``).
+
+Ablations (the paper's Table "Ablation"): ``GrimConfig(align=AlignConfig(use_features=False))`` is
+"w/o semantic alignment" (geometry-only coarse search); ``GrimConfig(refine=False)`` is
+"w/o grasp refinement": the transferred grasp ``G_S`` itself is the answer, and candidates (when
+given) are only ordered by how near their centre is to ``G_S`` (``s_position``), with no
+orientation or quality term -- see :attr:`Prediction.scores`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from grim._validate import as_array
+from grim.align import AlignConfig, AlignmentResult, align
+from grim.errors import FeatureMismatchError, InputError, PipelineError
+from grim.gripper import DEFAULT_GRIPPER, GripperModel
+from grim.retrieve import RetrievalResult, retrieve
+from grim.transfer import RankedGrasps, rerank, transfer_grasp
+from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry, MemoryIndex
+
+if TYPE_CHECKING:  # pragma: no cover
+    from grim.features.backbones import ImageBackbone
+    from grim.features.text import TextEncoder
+    from grim.memory import MemoryStore
+
+__all__ = ["GrimConfig", "Grim", "Prediction", "index_from_entries"]
+
+DEFAULT_BACKBONE = "efficientnet-lite0"
+DEFAULT_TEXT_MODEL = "minilm"
+
+
+@dataclass(frozen=True)
+class GrimConfig:
+    """Options of the pipeline (defaults = the paper's values).
+
+    Attributes:
+        alpha: retrieval weight of the visual similarity (paper: 0.5).
+        align: options of the semantic alignment (:class:`~grim.align.AlignConfig`).
+        sigma: re-ranking position bandwidth, metres (paper: 0.02).
+        w_task: re-ranking weight of ``S_task`` (paper: 0.95).
+        w_geo: re-ranking weight of ``S_geo`` (paper: 0.05; 0 when candidates have no quality).
+        n_candidates: candidates sampled on the scene when none are given.
+        refine: ``False`` is the "w/o grasp refinement" ablation (module docstring).
+        seed: seed of the candidate sampler (the alignment has its own, ``align.seed``).
+        backbone: image backbone id, used when the scene must be featurized (and to build the
+            backbone lazily when none was passed).
+        text_model: text encoder id (built lazily when none was passed; also the model id a
+            precomputed ``task_embedding`` is taken to come from).
+        n_virtual_views: rendered views when featurizing a scene without images.
+    """
+
+    alpha: float = 0.5
+    align: AlignConfig = field(default_factory=AlignConfig)
+    sigma: float = 0.02
+    w_task: float = 0.95
+    w_geo: float = 0.05
+    n_candidates: int = 500
+    refine: bool = True
+    seed: int = 0
+    backbone: str = DEFAULT_BACKBONE
+    text_model: str = DEFAULT_TEXT_MODEL
+    n_virtual_views: int = 6
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.align, AlignConfig):
+            raise InputError(f"GrimConfig.align: expected an AlignConfig, got {self.align!r}")
+        if not 0.0 <= float(self.alpha) <= 1.0:
+            raise InputError(f"GrimConfig.alpha: must lie in [0, 1], got {self.alpha}")
+        if not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise InputError(f"GrimConfig.sigma: must be > 0 metres, got {self.sigma}")
+        for name in ("w_task", "w_geo"):
+            val = getattr(self, name)
+            if not (np.isfinite(val) and val >= 0):
+                raise InputError(f"GrimConfig.{name}: must be finite and >= 0, got {val}")
+        for name in ("n_candidates", "n_virtual_views", "seed"):
+            val = getattr(self, name)
+            if isinstance(val, bool) or not isinstance(val, int) or val < 0:
+                raise InputError(f"GrimConfig.{name}: must be an integer >= 0, got {val!r}")
+        for name in ("backbone", "text_model"):
+            val = getattr(self, name)
+            if not isinstance(val, str) or not val.strip():
+                raise InputError(f"GrimConfig.{name}: must be a non-empty model id, got {val!r}")
+
+
+ChosenFrom = Literal["candidate", "transferred"]
+
+
+@dataclass(frozen=True, eq=False)
+class Prediction:
+    """Everything :meth:`Grim.predict` computed, in the scene frame.
+
+    Attributes:
+        task: the task text.
+        scene: the scene cloud as used (with features).
+        retrieval: the ranked memory (:class:`~grim.retrieve.RetrievalResult`).
+        entry: the retrieved :class:`~grim.types.MemoryEntry`.
+        alignment: the alignment, with its full trace (``alignment.trace``).
+        transferred: ``G_S = T_scene_from_memory · G_M``.
+        candidates: the candidates in their input order (given or sampled), or ``None`` when
+            there were none to consider (``refine=False`` without given candidates).
+        ranked: the candidates re-ranked against ``G_S`` with every score component, best
+            first; ``None`` like ``candidates``; empty (``ranked.is_empty``) for zero candidates.
+        chosen: the grasp to execute: the best re-ranked candidate, or ``G_S`` itself when
+            there is no candidate or refinement is off.
+        chosen_from: ``"candidate"`` or ``"transferred"``.
+        chosen_index: index of the chosen candidate in ``candidates`` (``None`` otherwise).
+        notes: plain-language remarks (e.g. why ``G_S`` was chosen).
+        timings_ms: wall time per stage: ``featurize``, ``embed``, ``retrieval``, ``entry``,
+            ``pca``, ``coarse``, ``icp``, ``align``, ``transfer``, ``candidates``, ``rerank``,
+            ``total`` (stages that did not run are absent).
+        config: the :class:`GrimConfig` used.
+    """
+
+    task: str
+    scene: FeatureCloud
+    retrieval: RetrievalResult
+    entry: MemoryEntry
+    alignment: AlignmentResult
+    transferred: Grasp
+    candidates: GraspSet | None
+    ranked: RankedGrasps | None
+    chosen: Grasp
+    chosen_from: ChosenFrom
+    chosen_index: int | None
+    notes: tuple[str, ...]
+    timings_ms: Mapping[str, float]
+    config: GrimConfig
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "timings_ms", MappingProxyType(dict(self.timings_ms)))
+
+    @property
+    def retrieved_id(self) -> str:
+        return self.entry.id
+
+    @property
+    def T_scene_from_memory(self) -> np.ndarray:
+        return self.alignment.T_scene_from_memory
+
+    @property
+    def scores(self) -> np.ndarray:
+        """``(N,)`` the score each candidate got, in the candidates' INPUT order: ``s_final``
+        with refinement, ``s_position`` (nearness to ``G_S``) without. Empty when there are no
+        candidates. This is what an evaluation ranks by."""
+        if self.ranked is None or self.ranked.is_empty:
+            return np.zeros(0)
+        out = np.empty(len(self.ranked))
+        vals = self.ranked.s_final if self.config.refine else self.ranked.s_position
+        out[self.ranked.order] = vals
+        return out
+
+
+# ---- an index over in-memory entries ---------------------------------------------------------
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v
+
+
+def _pick(keys: list[tuple[str, int] | None]) -> tuple[str, int] | None:
+    counts: dict[tuple[str, int], int] = {}
+    for k in keys:
+        if k is not None:
+            counts[k] = counts.get(k, 0) + 1
+    if not counts:
+        return None
+    return sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))[0][0]
+
+
+def index_from_entries(entries: Sequence[MemoryEntry]) -> MemoryIndex:
+    """A :class:`~grim.types.MemoryIndex` over entries held in memory (no store).
+
+    The same rule as the store's: the most common ``(feature_model, dim)`` (and text model)
+    wins; entries with other or no features/embedding get zero rows (visual / task cosine 0).
+    """
+    ents = list(entries)
+    for i, e in enumerate(ents):
+        if not isinstance(e, MemoryEntry):
+            raise InputError(f"entries[{i}]: expected a MemoryEntry, got {type(e).__name__}")
+    ids = [e.id for e in ents]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise InputError(f"entries: duplicate ids {dup}")
+    vis_keys = [
+        None if e.cloud.features is None else (str(e.feature_model), e.cloud.feature_dim)
+        for e in ents
+    ]
+    txt_keys = [
+        None if e.task_embedding is None else (str(e.text_model), int(e.task_embedding.shape[0]))
+        for e in ents
+    ]
+    vk, tk = _pick(vis_keys), _pick(txt_keys)
+    vis = np.zeros((len(ents), 0 if vk is None else vk[1]), dtype=np.float32)
+    txt = np.zeros((len(ents), 0 if tk is None else tk[1]), dtype=np.float32)
+    for i, e in enumerate(ents):
+        if vk is not None and vis_keys[i] == vk:
+            vis[i] = _unit(e.cloud.mean_feature())
+        if tk is not None and txt_keys[i] == tk and e.task_embedding is not None:
+            txt[i] = _unit(e.task_embedding.astype(np.float64))
+    return MemoryIndex(
+        ids=tuple(ids),
+        object_names=tuple(e.object_name for e in ents),
+        tasks=tuple(e.task for e in ents),
+        sources=tuple(e.source for e in ents),
+        visual=vis,
+        feature_model=None if vk is None else vk[0],
+        task_embeddings=txt,
+        text_model=None if tk is None else tk[0],
+    )
+
+
+# ---- the pipeline ----------------------------------------------------------------------------
+
+EntryGetter = Callable[[str], MemoryEntry]
+
+
+class Grim:
+    """GRIM over one memory (see the module docstring).
+
+    Args:
+        memory: a :class:`~grim.memory.MemoryStore` (its ``index()`` and ``get()`` are used,
+            so entries added later are seen), a sequence of :class:`~grim.types.MemoryEntry`,
+            or a :class:`~grim.types.MemoryIndex` together with ``get_entry``.
+        backbone: an image backbone (``grim.features.get_backbone``) or ``None`` (built from
+            ``config.backbone`` the first time a scene needs features).
+        text_encoder: a text encoder or ``None`` (built from ``config.text_model`` when first
+            needed).
+        config: :class:`GrimConfig`.
+        get_entry: ``entry_id -> MemoryEntry``; required with a bare ``MemoryIndex``.
+        gripper: the gripper model the candidate sampler uses.
+    """
+
+    def __init__(
+        self,
+        memory: MemoryStore | MemoryIndex | Sequence[MemoryEntry],
+        backbone: ImageBackbone | None = None,
+        text_encoder: TextEncoder | None = None,
+        config: GrimConfig | None = None,
+        *,
+        get_entry: EntryGetter | None = None,
+        gripper: GripperModel = DEFAULT_GRIPPER,
+    ) -> None:
+        self.config = GrimConfig() if config is None else config
+        if not isinstance(self.config, GrimConfig):
+            raise InputError(f"config: expected a GrimConfig, got {type(self.config).__name__}")
+        if not isinstance(gripper, GripperModel):
+            raise InputError(f"gripper: expected a GripperModel, got {type(gripper).__name__}")
+        self.gripper = gripper
+        self._backbone = backbone
+        self._text_encoder = text_encoder
+        self._index_fn: Callable[[], MemoryIndex]
+        self._get: EntryGetter
+        if isinstance(memory, MemoryIndex):
+            if get_entry is None:
+                raise InputError("memory: a bare MemoryIndex needs get_entry=(id -> MemoryEntry)")
+            idx = memory
+            self._index_fn = lambda: idx
+            self._get = get_entry
+        elif hasattr(memory, "index") and hasattr(memory, "get"):
+            store: Any = memory
+            self._index_fn = store.index
+            self._get = get_entry if get_entry is not None else store.get
+        elif isinstance(memory, Sequence) and not isinstance(memory, (str, bytes)):
+            entries = list(memory)
+            idx = index_from_entries(entries)
+            by_id = {e.id: e for e in entries}
+            self._index_fn = lambda: idx
+            self._get = get_entry if get_entry is not None else by_id.__getitem__
+        else:
+            raise InputError(
+                "memory: expected a MemoryStore, a sequence of MemoryEntry, or a MemoryIndex "
+                f"with get_entry; got {type(memory).__name__}"
+            )
+
+    # -- models (lazy) -------------------------------------------------------------------------
+
+    @property
+    def backbone(self) -> ImageBackbone:
+        if self._backbone is None:
+            from grim.features import get_backbone
+
+            self._backbone = get_backbone(self.config.backbone)
+        return self._backbone
+
+    @property
+    def text_encoder(self) -> TextEncoder:
+        if self._text_encoder is None:
+            from grim.features import get_text_encoder
+
+            self._text_encoder = get_text_encoder(self.config.text_model)
+        return self._text_encoder
+
+    def index(self) -> MemoryIndex:
+        """The memory's current retrieval index."""
+        return self._index_fn()
+
+    # -- the query -----------------------------------------------------------------------------
+
+    def predict(
+        self,
+        scene_cloud: FeatureCloud,
+        task: str,
+        *,
+        task_embedding: np.ndarray | None = None,
+        candidates: GraspSet | None = None,
+        exclude_objects: Iterable[str] = (),
+        exclude_tasks: Iterable[str] = (),
+        entry_id: str | None = None,
+    ) -> Prediction:
+        """Predict a task-oriented grasp on ``scene_cloud`` for ``task`` (module docstring).
+
+        Args:
+            scene_cloud: the scene object's cloud (scene frame), with or without features.
+            task: the task text.
+            task_embedding: ``(E,)`` precomputed embedding of ``task`` from the text model
+                ``config.text_model`` (then no text encoder is needed).
+            candidates: grasp candidates on the scene object (scene frame); ``None`` samples
+                ``config.n_candidates`` of them (with ``refine=False``: none are sampled).
+                A set of zero candidates is valid: ``G_S`` is then chosen and a note says so.
+            exclude_objects: object names the retrieval must skip (held-out objects).
+            exclude_tasks: task texts the retrieval must skip (held-out tasks).
+            entry_id: use this memory entry instead of the retrieval's top hit (the studio's
+                "choose another entry"); it must be among the hits left by the filters.
+
+        Raises:
+            InputError: bad arguments. FeatureMismatchError: the scene's features or the task
+            embedding come from another model than the memory's. PipelineError: empty memory,
+            nothing left after the filters, a retrieved entry without features.
+        """
+        cfg = self.config
+        timings: dict[str, float] = {}
+        t_all = time.perf_counter()
+        if not isinstance(scene_cloud, FeatureCloud):
+            raise InputError(
+                f"scene_cloud: expected a FeatureCloud, got {type(scene_cloud).__name__}"
+            )
+        if not isinstance(task, str) or not task.strip():
+            raise InputError(f"task: must be a non-empty string, got {task!r}")
+        task = task.strip()
+        if candidates is not None and not isinstance(candidates, GraspSet):
+            raise InputError(f"candidates: expected a GraspSet, got {type(candidates).__name__}")
+        index = self.index()
+        if len(index) == 0:
+            raise PipelineError(
+                "the memory is empty: add entries first (e.g. `grim-studio memory add ...`)"
+            )
+        needs_features = cfg.align.use_features or cfg.alpha > 0
+
+        # 1. features of the scene
+        scene = scene_cloud
+        if scene.features is None and needs_features:
+            t0 = time.perf_counter()
+            from grim.features import featurize_cloud
+
+            scene = featurize_cloud(scene, self.backbone, n_virtual_views=cfg.n_virtual_views)
+            timings["featurize"] = (time.perf_counter() - t0) * 1e3
+        if scene.features is not None and index.feature_model not in (None, scene.feature_model):
+            raise FeatureMismatchError(
+                f"the scene's features come from {scene.feature_model!r} but the memory's from "
+                f"{index.feature_model!r}; featurize the scene with {index.feature_model!r} "
+                "(or refeaturize the memory)"
+            )
+
+        # 2. the task embedding
+        if task_embedding is None:
+            t0 = time.perf_counter()
+            enc = self.text_encoder
+            emb = np.asarray(enc.encode([task])[0], dtype=np.float64)
+            text_model = str(enc.id)
+            timings["embed"] = (time.perf_counter() - t0) * 1e3
+        else:
+            emb = as_array(task_embedding, "task_embedding", shape=(None,))
+            text_model = (
+                str(self._text_encoder.id) if self._text_encoder is not None else cfg.text_model
+            )
+
+        # 3. retrieval
+        t0 = time.perf_counter()
+        retrieval = retrieve(
+            index,
+            None if scene.features is None else scene.mean_feature(),
+            emb,
+            alpha=cfg.alpha,
+            exclude_objects=exclude_objects,
+            exclude_tasks=exclude_tasks,
+            feature_model=scene.feature_model,
+            text_model=text_model,
+        )
+        timings["retrieval"] = (time.perf_counter() - t0) * 1e3
+
+        # 4. the entry
+        t0 = time.perf_counter()
+        if entry_id is None:
+            hit_id = retrieval.best.entry_id
+        else:
+            kept = {h.entry_id for h in retrieval.hits}
+            if entry_id not in kept:
+                raise InputError(
+                    f"entry_id {entry_id!r} is not among the {len(kept)} entries left by the "
+                    "filters"
+                )
+            hit_id = entry_id
+        entry = self._get(hit_id)
+        if not isinstance(entry, MemoryEntry):
+            raise PipelineError(f"the memory returned no entry for id {hit_id!r}")
+        timings["entry"] = (time.perf_counter() - t0) * 1e3
+        if cfg.align.use_features and entry.cloud.features is None:
+            raise PipelineError(
+                f"memory entry {entry.id!r} has no features, so it cannot be aligned "
+                "semantically; run `grim-studio memory refeaturize` (or align geometry only)"
+            )
+
+        # 5. alignment
+        t0 = time.perf_counter()
+        alignment = align(entry.cloud, scene, cfg.align)
+        timings["align"] = (time.perf_counter() - t0) * 1e3
+        for key in ("pca", "coarse", "icp"):
+            if key in alignment.trace.timings_ms:
+                timings[key] = alignment.trace.timings_ms[key]
+
+        # 6. transfer
+        t0 = time.perf_counter()
+        transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
+        timings["transfer"] = (time.perf_counter() - t0) * 1e3
+
+        # 7. candidates and re-ranking
+        notes: list[str] = []
+        cands = candidates
+        if cands is None and cfg.refine:
+            t0 = time.perf_counter()
+            from grim.candidates import sample_candidates
+
+            cands = sample_candidates(
+                scene, gripper=self.gripper, n_candidates=cfg.n_candidates, seed=cfg.seed
+            )
+            timings["candidates"] = (time.perf_counter() - t0) * 1e3
+        ranked = None
+        if cands is not None:
+            t0 = time.perf_counter()
+            ranked = rerank(transferred, cands, sigma=cfg.sigma, w_task=cfg.w_task, w_geo=cfg.w_geo)
+            timings["rerank"] = (time.perf_counter() - t0) * 1e3
+
+        chosen: Grasp = transferred
+        chosen_from: ChosenFrom = "transferred"
+        chosen_index: int | None = None
+        if not cfg.refine:
+            notes.append("refinement is off: the transferred grasp is the answer")
+        elif ranked is None or ranked.is_empty:
+            notes.append("no grasp candidates on the scene object: the transferred grasp is chosen")
+        else:
+            best = ranked.best
+            assert best is not None
+            chosen, chosen_from, chosen_index = best, "candidate", ranked.best_index
+        timings["total"] = (time.perf_counter() - t_all) * 1e3
+        return Prediction(
+            task=task,
+            scene=scene,
+            retrieval=retrieval,
+            entry=entry,
+            alignment=alignment,
+            transferred=transferred,
+            candidates=cands,
+            ranked=ranked,
+            chosen=chosen,
+            chosen_from=chosen_from,
+            chosen_index=chosen_index,
+            notes=tuple(notes),
+            timings_ms=timings,
+            config=cfg,
+        )
