@@ -18,18 +18,20 @@ geometric stand-in that runs anywhere:
    seed keeps ``partners_per_seed`` partners drawn with probability ∝ antipodality / distance²
    (Gumbel top-k; the 1/d² undoes the friction cone meeting far surfaces in a larger area).
 3. **Approaches.** The grasp centre is the midpoint of the contacts, the closing axis the line
-   joining them, the opening the contact distance plus ``width_margin`` (clipped to the
-   gripper's maximum). Approach directions are ``n_rolls`` angles about the closing axis,
-   starting from the direction towards the cloud's centroid (an approach from outside the
-   object) with a seeded jitter per pair, at each of ``depths`` (centre offsets past the
-   contacts along the approach).
-4. **Collision and support.** For every (pair, roll, depth) frame the cloud is expressed in
-   the gripper frame (three broadcast dot products over all frames and points at once). A
+   joining them. Approach directions are ``n_rolls`` angles about the closing axis, starting
+   from the direction towards the cloud's centroid (an approach from outside the object) with a
+   seeded jitter per pair, at each of ``depths`` (centre offsets past the contacts along the
+   approach).
+4. **Opening, collision and support.** For every (pair, roll, depth) frame the cloud is
+   expressed in the gripper frame (one ``(3K, 3) @ (3, N)`` product for all frames). The
+   opening is the contact distance plus ``width_margin``, widened so the farthest point between
+   the pads still clears them by ``width_margin / 2`` (a curved surface reaches past the two
+   contacts); a frame that would need more than the gripper's maximum opening is dropped. A
    grasp is kept when no point lies in a finger or palm box of :meth:`GripperModel.boxes` and
-   at least ``min_points_between`` lie in :meth:`GripperModel.closing_region`. The coarse
-   cloud's hits are real hits, so only its survivors are checked on the full collision cloud,
-   which also gives the clearance (distance from the nearest point outside the closing region
-   to the boxes) and the number of points between the pads.
+   at least ``min_points_between`` lie in :meth:`GripperModel.closing_region`. A coarse subset
+   is tested first, for hits that hold whatever the widening; only its survivors are checked
+   on the full collision cloud, which also gives the clearance (distance from the nearest
+   point outside the closing region to the boxes) and the number of points between the pads.
 5. **Score.** ``s_geo = w_antipodal·antipodal + w_support·support + w_clearance·clearance +
    w_outside·outside``, each term in [0, 1] (see :class:`SamplerConfig`), so ``s_geo`` lies in
    [0, 1].
@@ -102,9 +104,9 @@ class SamplerConfig:
         max_normal_angle_deg: friction-cone half-angle: both contact normals must lie within it
             of the contact line (sign-agnostic).
         min_contact_distance: contacts closer than this are not a pair.
-        width_margin: opening = contact distance + this (clipped to the gripper's maximum).
-        max_fill: a pair is kept only if its contact distance is at most this share of the
-            gripper's maximum opening.
+        width_margin: the opening starts at the contact distance + this and widens (by at
+            most half of it) until every point between the pads clears them by half of it;
+            frames needing more than the gripper's maximum opening are dropped.
         n_rolls: approach directions per pair, evenly spaced about the closing axis.
         roll_jitter: turn each pair's roll set by a seeded random part of a step.
         depths: grasp-centre offsets along the approach past the contact midpoint (deeper
@@ -115,6 +117,9 @@ class SamplerConfig:
             draws fresh partners and rolls; objects with few feasible grasps use them).
         oversample: run NMS once ``oversample · n_candidates`` grasps are collision-free.
         min_points_between: fewest collision-cloud points inside the closing region.
+        collision_margin: no collision-cloud point may come this close to a finger or the
+            palm (points between the pads included): it absorbs the voxel thinning and scan
+            noise, so the full-resolution cloud stays out of the boxes too.
         clearance_cap: clearance at or beyond this counts as full (score 1).
         nms_distance: NMS suppresses a grasp within this distance ...
         nms_angle_deg: ... and this rotation angle of a better kept grasp (0 = no NMS).
@@ -128,15 +133,14 @@ class SamplerConfig:
     """
 
     max_sample_points: int = 2048
-    voxel_size: float = 0.004
-    max_collision_points: int = 4096
+    voxel_size: float = 0.0025
+    max_collision_points: int = 8192
     coarse_voxel: float = 0.008
     normal_radius: float = 0.012
     normal_max_nn: int = 30
     max_normal_angle_deg: float = 25.0
     min_contact_distance: float = 0.002
-    width_margin: float = 0.01
-    max_fill: float = 0.98
+    width_margin: float = 0.004
     n_rolls: int = 12
     roll_jitter: bool = True
     depths: tuple[float, ...] = (0.0,)
@@ -145,6 +149,7 @@ class SamplerConfig:
     passes: int = 2
     oversample: float = 2.0
     min_points_between: int = 5
+    collision_margin: float = 0.0
     clearance_cap: float = 0.01
     nms_distance: float = 0.005
     nms_angle_deg: float = 15.0
@@ -165,9 +170,11 @@ class SamplerConfig:
 
         for name in ("voxel_size", "coarse_voxel", "normal_radius", "max_normal_angle_deg"):
             number(name, positive=True)
-        for name in ("clearance_cap", "oversample", "max_fill"):
+        for name in ("clearance_cap", "oversample"):
             number(name, positive=True)
         for name in ("min_contact_distance", "width_margin", "nms_distance", "nms_angle_deg"):
+            number(name, positive=False)
+        for name in ("collision_margin",):
             number(name, positive=False)
         for name in ("w_antipodal", "w_support", "w_clearance", "w_outside"):
             number(name, positive=False)
@@ -187,8 +194,6 @@ class SamplerConfig:
                 raise InputError(f"SamplerConfig.{name}: must be an integer >= 1, got {val!r}")
         if self.max_normal_angle_deg >= 90:
             raise InputError("SamplerConfig.max_normal_angle_deg: must be below 90")
-        if self.max_fill > 1:
-            raise InputError("SamplerConfig.max_fill: must be in (0, 1]")
         depths = tuple(self.depths)
         if not depths or not all(
             isinstance(d, int | float) and not isinstance(d, bool) and math.isfinite(d)
@@ -339,50 +344,104 @@ def _orthonormal_perp(axis: np.ndarray, hint: np.ndarray) -> np.ndarray:
 # ---- collision, support and clearance --------------------------------------------------------
 
 
-def _gripper_frame_coords(
-    pts: np.ndarray, R: np.ndarray, t: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(K, N)`` float32 coordinates (X approach, |Y| closing, |Z|) of every point ``pts``
-    (float32) in every gripper frame ``(R (K,3,3), t (K,3))``: one ``(3K, 3) @ (3, N)``
-    product."""
-    k = len(R)
-    axes = np.ascontiguousarray(R.transpose(0, 2, 1)).reshape(3 * k, 3)  # rows x_k, y_k, z_k
-    offs = np.einsum("kij,kj->ki", R.transpose(0, 2, 1), t).astype(np.float32)
-    proj = (axes.astype(np.float32) @ pts.T).reshape(k, 3, -1)
-    proj -= offs[:, :, None]
-    return proj[:, 0], np.abs(proj[:, 1]), np.abs(proj[:, 2])
+@dataclass(frozen=True)
+class _Near:
+    """Points near a batch of gripper frames, as flat entries (frame ``k``, coordinates).
+
+    One ``(3K, 3) @ (3, N)`` product gives every point in every frame; only points within
+    ``z_reach`` of a frame's finger plane (``|Z|``, the gripper's thin direction; typically a
+    fifth of them) go on to the box tests. Entries are sorted by frame, so per-frame
+    reductions are ``reduceat`` over segments.
+    """
+
+    k: np.ndarray  # (E,) frame index, sorted
+    X: np.ndarray  # (E,) float32 approach coordinate
+    Y: np.ndarray  # (E,) float32 |closing coordinate|
+    Z: np.ndarray  # (E,) float32 |z coordinate|
+    n_frames: int
+
+    @classmethod
+    def build(cls, pts: np.ndarray, R: np.ndarray, t: np.ndarray, z_reach: float) -> _Near:
+        f32 = np.float32
+        n_frames = len(R)
+        axes = np.ascontiguousarray(R.transpose(0, 2, 1)).reshape(3 * n_frames, 3)
+        off = np.einsum("kij,ki->kj", R, t).astype(f32)  # (K, 3): axis_j · t
+        proj = (axes.astype(f32) @ pts.T).reshape(n_frames, 3, -1)
+        Z = np.abs(proj[:, 2] - off[:, 2, None])
+        k, n = np.nonzero(Z <= f32(z_reach))
+        X = proj[k, 0, n] - off[k, 0]
+        Y = np.abs(proj[k, 1, n] - off[k, 1])
+        return cls(k, X, Y, Z[k, n], n_frames)
+
+    def reduce(self, ufunc: np.ufunc, values: np.ndarray, empty: float) -> np.ndarray:
+        """Per-frame ``ufunc.reduce`` of ``values`` (``empty`` for frames without entries)."""
+        out = np.full(self.n_frames, empty, dtype=values.dtype)
+        if len(self.k):
+            starts = np.flatnonzero(np.r_[True, self.k[1:] != self.k[:-1]])
+            out[self.k[starts]] = ufunc.reduceat(values, starts)
+        return out
 
 
 def _collides(
-    pts: np.ndarray, R: np.ndarray, t: np.ndarray, w: np.ndarray, gripper: GripperModel
+    pts: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    w0: np.ndarray,
+    gripper: GripperModel,
+    widen: float,
 ) -> np.ndarray:
-    """``(K,)`` True where a point of ``pts`` lies in a finger or palm box of the frame."""
-    X, Y, Z = _gripper_frame_coords(pts, R, t)
+    """``(K,)`` True where a point of ``pts`` is sure to collide, whatever the final opening
+    (between ``w0`` and ``w0 + 2·widen``, see :func:`_inspect`): inside the smallest palm, or
+    inside the band every finger position covers, ``|Y|`` in ``[w0/2 + widen, w0/2 + th]``."""
     f32 = np.float32
-    half_w = (w / 2).astype(f32)[:, None]
+    n_frames = len(R)
+    axes = np.ascontiguousarray(R.transpose(0, 2, 1)).reshape(3 * n_frames, 3)
+    off = np.einsum("kij,ki->kj", R, t).astype(f32)[:, :, None]
+    proj = (axes.astype(f32) @ pts.T).reshape(n_frames, 3, -1) - off
+    X, Y, Z = proj[:, 0], np.abs(proj[:, 1]), np.abs(proj[:, 2])
+    half_w = (w0 / 2).astype(f32)[:, None]
     th = f32(gripper.finger_thickness)
-    tip = gripper.finger_tip_beyond_centre
-    base = gripper.finger_base_x
-    in_x_f = (X >= f32(base)) & (X <= f32(tip))
-    finger = in_x_f & (Y >= half_w) & (Y <= half_w + th) & (Z <= f32(gripper.finger_breadth / 2))
-    palm = (X >= f32(base - gripper.palm_depth)) & (X < f32(base)) & (Y <= half_w + th)
+    base = f32(gripper.finger_base_x)
+    finger = (X >= base) & (X <= f32(gripper.finger_tip_beyond_centre))
+    finger &= (Y >= half_w + f32(widen)) & (Y <= half_w + th)
+    finger &= Z <= f32(gripper.finger_breadth / 2)
+    palm = (X >= base - f32(gripper.palm_depth)) & (X < base) & (Y <= half_w + th)
     palm &= Z <= f32(gripper.palm_breadth / 2)
     return np.asarray((finger | palm).any(axis=1))
+
+
+@dataclass(frozen=True)
+class _Inspection:
+    free: np.ndarray  # (K,) bool: fits and collision-free
+    clear2: np.ndarray  # (K,) squared clearance, capped
+    between: np.ndarray  # (K,) points in the closing region
+    widths: np.ndarray  # (K,) the final opening
 
 
 def _inspect(
     pts: np.ndarray,
     R: np.ndarray,
     t: np.ndarray,
-    w: np.ndarray,
+    w0: np.ndarray,
     gripper: GripperModel,
-    cap: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(K,)`` squared clearance (0 = collision; capped at ``cap²``) and ``(K,)`` number of
-    points in the closing region."""
-    X, Y, Z = _gripper_frame_coords(pts, R, t)
+    cfg: SamplerConfig,
+) -> _Inspection:
+    """The exact test of frames against ``pts``.
+
+    The opening starts at ``w0`` (contact distance + ``width_margin``) and widens so that the
+    farthest point already between the pads (in the pad column: finger ``x`` range and
+    breadth) keeps ``width_margin / 2`` from them -- a curved or noisy surface reaches past the
+    two contacts. It widens by at most ``width_margin / 2`` (the most the coarse pass allows
+    for) and never beyond the gripper's maximum; a frame that needs more is rejected. Then no
+    point outside the closing region may lie within ``collision_margin`` of (or in) a finger
+    or the palm. Also returns the clearance (nearest point outside the closing region, capped
+    at ``clearance_cap``) and the number of points in the closing region.
+    """
     f32 = np.float32
-    half_w = (w / 2).astype(f32)[:, None]
+    cap = max(cfg.clearance_cap, cfg.collision_margin)
+    half_b = max(gripper.finger_breadth, gripper.palm_breadth) / 2
+    near = _Near.build(pts, R, t, half_b + cap)
+    X, Y, Z, k = near.X, near.Y, near.Z, near.k
     th = f32(gripper.finger_thickness)
     f_cx = f32(gripper.finger_tip_beyond_centre - gripper.finger_length / 2)
     f_hx = f32(gripper.finger_length / 2)
@@ -390,16 +449,30 @@ def _inspect(
     p_hx = f32(gripper.palm_depth / 2)
     dx_f = np.maximum(np.abs(X - f_cx) - f_hx, 0)
     dz_f = np.maximum(Z - f32(gripper.finger_breadth / 2), 0)
-    closing = (Y < half_w) & (dx_f == 0) & (dz_f == 0)
-    dy_f = np.maximum(np.abs(Y - (half_w + th / 2)) - th / 2, 0)
+    column = (dx_f == 0) & (dz_f == 0)
+    half0 = (w0 / 2).astype(f32)
+    reach = near.reduce(np.maximum, np.where(column & (Y < half0[k]), Y, f32(0)), 0.0)
+    half_k = np.maximum(half0, reach + f32(cfg.width_margin / 2))
+    fits = half_k <= f32(gripper.max_width / 2 + 1e-7)
+    half_k = np.minimum(half_k, f32(gripper.max_width / 2))
+    half = half_k[k]
+    closing = column & (Y < half)
+    dy_f = np.maximum(np.abs(Y - (half + th / 2)) - th / 2, 0)
     d2 = dx_f * dx_f + dy_f * dy_f + dz_f * dz_f
     dx_p = np.maximum(np.abs(X - p_cx) - p_hx, 0)
-    dy_p = np.maximum(Y - (half_w + th), 0)
+    dy_p = np.maximum(Y - (half + th), 0)
     dz_p = np.maximum(Z - f32(gripper.palm_breadth / 2), 0)
     np.minimum(d2, dx_p * dx_p + dy_p * dy_p + dz_p * dz_p, out=d2)
-    d2[closing] = f32(cap * cap)
-    clear2 = np.minimum(d2.min(axis=1), f32(cap * cap)).astype(np.float64)
-    return clear2, closing.sum(axis=1)
+    d2[closing] = np.inf
+    nearest = near.reduce(np.minimum, d2, np.inf)
+    margin2 = f32(cfg.collision_margin**2)
+    free = fits & ((nearest > margin2) if cfg.collision_margin > 0 else (nearest > 0))
+    return _Inspection(
+        free=np.asarray(free),
+        clear2=np.minimum(nearest, f32(cfg.clearance_cap**2)).astype(np.float64),
+        between=np.bincount(k[closing], minlength=len(R)),
+        widths=2.0 * half_k.astype(np.float64),
+    )
 
 
 def _chunks(n_rows: int, n_cols: int, budget: int) -> list[slice]:
@@ -508,19 +581,26 @@ def _round_grasps(
     widths = np.minimum(cdist + cfg.width_margin, gripper.max_width)
     w = widths[owner]
     # pass 1: collisions with the coarse subset (hits there are real hits)
+    widen = cfg.width_margin / 2
     hit = np.zeros(len(R), dtype=bool)
     for sl in _chunks(len(R), len(clouds.coarse), cfg.chunk_entries):
-        hit[sl] = _collides(clouds.coarse, R[sl], t[sl], w[sl], gripper)
+        hit[sl] = _collides(clouds.coarse, R[sl], t[sl], w[sl], gripper, widen)
     alive = np.flatnonzero(~hit)
     # pass 2: the survivors against the full collision cloud
+    free = np.zeros(len(alive), dtype=bool)
     clear2 = np.zeros(len(alive))
     between = np.zeros(len(alive), dtype=np.int64)
+    final_w = np.zeros(len(alive))
     for sl in _chunks(len(alive), len(clouds.collide), cfg.chunk_entries):
         k = alive[sl]
-        clear2[sl], between[sl] = _inspect(
-            clouds.collide, R[k], t[k], w[k], gripper, cfg.clearance_cap
+        got = _inspect(clouds.collide, R[k], t[k], w[k], gripper, cfg)
+        free[sl], clear2[sl], between[sl], final_w[sl] = (
+            got.free,
+            got.clear2,
+            got.between,
+            got.widths,
         )
-    ok = (clear2 > 0) & (between >= cfg.min_points_between)
+    ok = free & (between >= cfg.min_points_between)
     k = alive[ok]
     p = owner[k]
     to_c = centroid - t[k]
@@ -530,7 +610,7 @@ def _round_grasps(
     return {
         "R": R[k],
         "t": t[k],
-        "w": w[k],
+        "w": final_w[ok],
         "antipodal": anti[p],
         "points_between": between[ok].astype(np.float64),
         "clearance": np.sqrt(clear2[ok]),
@@ -560,8 +640,8 @@ def sample_candidates(
       gripper's boxes, capped at ``config.clearance_cap``;
     * ``outside`` -- ``(1 + cos)/2`` of the angle between the approach and the direction from
       the grasp centre towards the centroid (1: approach from outside);
-    * ``contact_distance`` -- metres between the two contacts (the opening is this plus
-      ``width_margin``, clipped to ``gripper.max_width``).
+    * ``contact_distance`` -- metres between the two contacts (the opening, ``widths``, is this
+      plus ``width_margin``, widened to clear every point between the pads).
 
     Fewer than ``n_candidates`` (possibly zero) come back when the cloud does not offer more;
     an empty result keeps the fields (with length 0).
@@ -593,7 +673,7 @@ def _sample(
     clouds = _prepare_clouds(cloud, cfg, rng)
     centroid = clouds.collide.astype(np.float64).mean(axis=0)
     full_pad = max(clouds.density * gripper.finger_length * gripper.finger_breadth, 1.0)
-    max_distance = cfg.max_fill * gripper.max_width
+    max_distance = gripper.max_width - cfg.width_margin
     n_sample = len(clouds.sample)
 
     # each pass visits every sample point once as a seed (fresh partners and rolls each time)
