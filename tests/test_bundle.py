@@ -77,27 +77,46 @@ def _resealed(members: Members, edit: Callable[[dict], None] | None = None) -> M
     ]
 
 
+def _replace_npz(members: Members, make_npz: Callable[[bytes], bytes]) -> Members:
+    """Replace the first entry's arrays.npz by ``make_npz(old bytes)``, fixing its entry.json
+    record and the manifest, so that the array content is the only flaw."""
+    first = next(n for n, _ in members if n.endswith("arrays.npz"))
+    npz = make_npz(dict(members)[first])
+    jname = first.replace("arrays.npz", "entry.json")
+    meta = json.loads(dict(members)[jname])
+    meta["arrays"].update(sha256=hashlib.sha256(npz).hexdigest(), size=len(npz))
+    swap = {first: npz, jname: json.dumps(meta).encode()}
+    return _resealed([(n, swap.get(n, d)) for n, d in members])
+
+
 def _replace_arrays(members: Members, **arrays: np.ndarray) -> Members:
-    """Change arrays of the first entry's arrays.npz (fixing its entry.json record and the
-    manifest, so that the array content is the only flaw)."""
-    out = []
-    for name, data in members:
-        if name.endswith("arrays.npz") and not any(n.endswith("arrays.npz") for n, _ in out):
-            with np.load(io.BytesIO(data)) as old:
-                merged = {k: old[k] for k in old.files}
-            merged.update(arrays)
-            buf = io.BytesIO()
-            np.savez(buf, **merged)
-            npz = buf.getvalue()
-            out.append((name, npz))
-            jname = name.replace("arrays.npz", "entry.json")
-            meta = json.loads(dict(members)[jname])
-            meta["arrays"].update(sha256=hashlib.sha256(npz).hexdigest(), size=len(npz))
-            out = [(n, json.dumps(meta).encode() if n == jname else d) for n, d in out]
-            members = [(n, json.dumps(meta).encode() if n == jname else d) for n, d in members]
-        else:
-            out.append((name, data))
-    return _resealed(out)
+    """The first entry's arrays with some replaced or added (saved by numpy's own savez)."""
+
+    def make(old_npz: bytes) -> bytes:
+        with np.load(io.BytesIO(old_npz)) as old:
+            merged = {k: old[k] for k in old.files}
+        merged.update(arrays)
+        buf = io.BytesIO()
+        np.savez(buf, **merged)
+        return buf.getvalue()
+
+    return _replace_npz(members, make)
+
+
+def _forged_shape(old_npz: bytes) -> bytes:
+    """The npz with 'points' claiming 10^10 rows while holding 64."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(old_npz)) as src, zipfile.ZipFile(buf, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename == "points.npy":
+                member = io.BytesIO()
+                np.lib.format.write_array_header_1_0(
+                    member, {"descr": "<f4", "fortran_order": False, "shape": (10**10, 3)}
+                )
+                data = member.getvalue() + bytes(64 * 3 * 4)
+            dst.writestr(info.filename, data)
+    return buf.getvalue()
 
 
 def _lie_about_size(data: bytes, member: str, delta: int) -> bytes:
@@ -262,6 +281,11 @@ BAD: dict[str, tuple[Callable[[Members, bytes], bytes], str, dict]] = {
     "NaN points": (
         lambda m, z: _zip(_replace_arrays(m, points=np.full((64, 3), np.nan, np.float32))),
         "non-finite",
+        {},
+    ),
+    "forged array shape": (
+        lambda m, z: _zip(_replace_npz(m, _forged_shape)),
+        r"declares shape \(10000000000, 3\)",
         {},
     ),
     "unexpected array": (

@@ -221,6 +221,31 @@ def summary_from_meta(meta: Any, where: str) -> EntrySummary:
     )
 
 
+def _check_npy_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, where: str) -> None:
+    """Refuse a member before loading it when its ``.npy`` header declares Python objects or
+    more data than the member holds (so a forged shape cannot make numpy allocate it)."""
+    key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise MemoryStoreError(f"{where}: array {key!r} uses .npy format {version}")
+        header_len = fh.tell()
+    if dtype.hasobject:
+        raise MemoryStoreError(
+            f"{where}: array {key!r} holds pickled Python objects; pickled data is never loaded"
+        )
+    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if header_len + nbytes != info.file_size:
+        raise MemoryStoreError(
+            f"{where}: array {key!r} declares shape {shape} ({nbytes} bytes) but its member "
+            f"holds {info.file_size - header_len} bytes of data"
+        )
+
+
 def decode_arrays(
     data: bytes, where: str, *, max_bytes: int | None = None
 ) -> dict[str, np.ndarray]:
@@ -231,13 +256,17 @@ def decode_arrays(
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
             infos = zf.infolist()
-    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+            declared = sum(i.file_size for i in infos)
+            if max_bytes is not None and declared > max_bytes:
+                raise MemoryStoreError(
+                    f"{where}: arrays expand to {declared} bytes, over the limit of {max_bytes}"
+                )
+            for info in infos:
+                _check_npy_header(zf, info, where)
+    except MemoryStoreError:
+        raise
+    except Exception as exc:  # zipfile/numpy raise many types on malformed input
         raise MemoryStoreError(f"{where}: not a valid .npz archive ({exc})") from exc
-    declared = sum(i.file_size for i in infos)
-    if max_bytes is not None and declared > max_bytes:
-        raise MemoryStoreError(
-            f"{where}: arrays expand to {declared} bytes, over the limit of {max_bytes}"
-        )
     out: dict[str, np.ndarray] = {}
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:

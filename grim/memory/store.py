@@ -130,7 +130,9 @@ def _pause_point(point: str) -> None:
     want, _, marker = spec.partition(":")
     if want != point:
         return
-    Path(marker).write_text(str(os.getpid()))
+    tmp = Path(f"{marker}.{os.getpid()}.tmp")
+    tmp.write_text(str(os.getpid()))
+    os.replace(tmp, marker)  # the marker appears complete, holding this writer's pid
     time.sleep(600)
 
 
