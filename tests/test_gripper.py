@@ -319,10 +319,17 @@ def test_taskgrasp_annotated_grasps_hold_the_mug_between_our_fingers(mug_scan: P
         internal[:, :3, :3].astype(np.float32),
         (pts[None] - internal[:, None, :3, 3]).astype(np.float32),
     )
+    # keep, per grasp, only the points near its gripper (every box of every slid grasp lies
+    # within x in [-0.08, 0.04], |y| < 0.06, |z| < 0.02)
+    near = [
+        loc[(loc[:, 0] > -0.08) & (loc[:, 0] < 0.04) & (np.abs(loc[:, 1:]) < [0.06, 0.02]).all(1)]
+        for loc in local
+    ]
 
     def counts(off: float, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
         # sliding a grasp by ``off`` along its approach shifts the points by -off in its x
-        return np.all(np.abs(local - (centre + [off, 0.0, 0.0])) <= half, axis=2).sum(axis=1)
+        c = centre + [off, 0.0, 0.0]
+        return np.array([np.all(np.abs(loc - c) <= half, axis=1).sum() for loc in near])
 
     inside = counts(0.0, *g.closing_region(w))
     assert np.all(inside >= 10), inside
