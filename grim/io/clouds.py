@@ -150,7 +150,7 @@ def _truncation(path: Path, suffix: str) -> str | None:
         return None
     eol = data.find(b"\n", cut + 1)
     if eol < 0:
-        return "the header never ends"
+        return None  # no data at all: open3d reads no points and that is reported
     header = data[: eol + 1].decode("ascii", "replace").splitlines()
     body = data[eol + 1 :]
     if suffix == ".ply":
