@@ -44,8 +44,9 @@ more rounds if NMS leaves too few), so easy objects stop early. Everything is se
 deterministic: the same cloud, arguments and seed give the same grasps.
 
 External candidates (graspnet rows, 4x4 arrays in any supported convention) become a
-:class:`GraspSet` through :func:`candidates_from_poses` / :func:`candidates_from_graspnet_rows`;
-they carry ``s_geo`` only when the source gave a quality.
+:class:`GraspSet` through :func:`candidates_from_poses` / :func:`candidates_from_graspnet_rows`
+(or :func:`candidates_from_set` for a set already loaded by :func:`grim.io.load_grasps`); they
+carry ``s_geo`` only when the source gave a quality.
 """
 
 from __future__ import annotations
@@ -808,3 +809,18 @@ def candidates_from_graspnet_rows(rows: np.ndarray) -> GraspSet:
             "object_id": parts["object_id"],
         },
     )
+
+
+def candidates_from_set(grasps: GraspSet) -> GraspSet:
+    """External candidates already in a :class:`GraspSet` (e.g. from
+    :func:`grim.io.load_grasps`), made ready for :func:`grim.transfer.rerank`.
+
+    Keeps an ``s_geo`` field if there is one; otherwise a ``score`` field (graspnet's quality)
+    becomes ``s_geo`` clipped to [0, 1]; a set with neither stays without quality (then
+    ``w_geo = 0`` in the re-ranking).
+    """
+    if not isinstance(grasps, GraspSet):
+        raise InputError(f"grasps: expected a GraspSet, got {type(grasps).__name__}")
+    if "s_geo" in grasps.fields or "score" not in grasps.fields:
+        return grasps
+    return grasps.with_fields(s_geo=np.clip(grasps.fields["score"], 0.0, 1.0))

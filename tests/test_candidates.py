@@ -412,3 +412,24 @@ def test_acronym_mug_top_candidates_match_successful_labels_far_above_random(sha
     assert mine["p@50"] >= 0.5 and mine["p@200"] >= 0.5
     assert base["p@50"] <= 0.1 and base["p@200"] <= 0.1
     assert mine["coverage"] > 5 * base["coverage"]
+
+
+def test_a_loaded_set_gets_s_geo_from_its_score_only_when_it_has_one(tmp_path):
+    from grim.candidates import candidates_from_set
+    from grim.io import load_grasps
+
+    poses = random_poses(3, 4)
+    rows = graspnet_rows_join(
+        poses[:, :3, :3], poses[:, :3, 3], width=[0.03] * 3, score=[0.2, 1.4, -0.1]
+    )
+    np.save(tmp_path / "g.npy", rows)
+    loaded = load_grasps(tmp_path / "g.npy", "graspnet")
+    ready = candidates_from_set(loaded)
+    np.testing.assert_array_equal(ready.fields["s_geo"], [0.2, 1.0, 0.0])
+    np.testing.assert_array_equal(ready.fields["score"], loaded.fields["score"])
+    plain = candidates_from_poses(poses)
+    assert "s_geo" not in candidates_from_set(plain).fields
+    scored = candidates_from_poses(poses, scores=[0.5, 0.6, 0.7])
+    assert candidates_from_set(scored) is scored
+    with pytest.raises(InputError, match="GraspSet"):
+        candidates_from_set(poses)  # type: ignore[arg-type]
