@@ -21,15 +21,20 @@ Two measured facts shape the implementation:
     10 are ten distinct poses, and ``AlignmentTrace.grid_to_distinct`` (512,) maps every grid
     triple back (``AlignmentTrace.grid_indices(i)`` lists all triples of rotation ``i``).
 (b) **Metres make the geometry term vanish.** For a ~10 cm object the K-NN squared distances are
-    ~1e-5 m^2, so ``10 * d^2 ~ 1e-4`` against a feature term of ~0.5-1 (times 100): geometry would
-    never break a tie. Both clouds are therefore divided by one common length before the coarse
-    cost (``AlignConfig.normalization``). The default is the scene object's **RMS radius**
+    ~1e-4 m^2, so ``10 * d^2`` is ~1e-3 against a feature term of ~20-120 (``100 *`` a
+    dissimilarity of ~0.2-1.2): geometry could never reorder two rotations. Both clouds are
+    therefore divided by one common length before the coarse cost
+    (``AlignConfig.normalization``). The default is the scene object's **RMS radius**
     (root-mean-square distance of its points to their centroid): it uses every point, so one
     stray point cannot change it (a diameter/bounding box can), it exists for partial views, and
-    it is a property of the cloud the grasp will land on. After it a wrong pose has mean K-NN
-    ``d^2`` of ~0.05-0.5 (``10 d^2 ~ 0.5-5``), the same order as ``100 *`` the feature
-    dissimilarity differences between poses, so both terms act. ``"scene_diameter"`` (bounding
-    box diagonal) and ``"none"`` (metres, the paper taken literally) are the alternatives.
+    it makes both raw terms numbers of order one -- a wrong pose has mean K-NN ``d^2`` of
+    ~0.05-0.2 radii^2, a dissimilarity of ~0.2-1.2 -- so the paper's weights ``10 : 100`` then
+    mean what they say: features count ten times as much as geometry, and geometry breaks the
+    ties between rotations the features cannot tell apart. Measured on the real 018_mug (fused
+    cloud vs view 0, EfficientNet-Lite0 features): over the 208 rotations ``10 * d^2`` spans
+    8e-4..5e-3 in metres and 0.25..1.7 after normalisation, ``100 * dissimilarity`` 21..119.
+    ``"scene_diameter"`` (bounding-box diagonal, 17x smaller squared distances than the RMS
+    radius on the mug) and ``"none"`` (metres, the paper taken literally) are the alternatives.
 
 Feature dissimilarity (``AlignConfig.dissimilarity``) between a memory point's PCA feature ``u``
 and a neighbour's ``v`` (both centred on the joint mean by the PCA): ``"cosine"`` is
@@ -753,11 +758,13 @@ def _align(
         # truncated mean squared distance at the cut-off, as a share of cut-off^2, in [0, 1]
         trunc = fit_end * (rmse_end / max_dist) ** 2 + (1.0 - fit_end)
         gate = trunc <= trunc.min() * (1.0 + cfg.icp_gate) + 1e-12
-        if cfg.icp_select == "gated":
-            pick = run_costs if cfg.use_features else trunc
-            chosen = int(np.flatnonzero(gate)[np.argmin(pick[gate])])
-        elif cfg.icp_select == "cost":
-            chosen = int(np.argmin(run_costs))
+        if cfg.icp_select in ("gated", "cost"):
+            pick = run_costs if (cfg.use_features or cfg.icp_select == "cost") else trunc
+            pool = gate if cfg.icp_select == "gated" else np.ones(n_top, dtype=bool)
+            best = pick[pool].min()
+            # runs that converged to the same pose tie up to rounding: take the earliest start
+            tie = pool & (pick <= best + 1e-9 * max(1.0, abs(best)))
+            chosen = int(np.flatnonzero(tie)[0])
         else:
             chosen = int(np.lexsort((rmse_end, -fit_end))[0])
         for j, (Ts, fit, rmse, conv) in enumerate(runs):

@@ -1,0 +1,323 @@
+"""Semantic 3D alignment: the rotation grid, the coarse cost, ICP and its trace, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from grim.align import (
+    AlignConfig,
+    align,
+    distinct_grid_rotations,
+    euler_grid,
+)
+from grim.errors import FeatureMismatchError, InputError
+from grim.types import FeatureCloud
+
+# ---- a synthetic, asymmetric object with position-dependent features -------------------------
+
+
+def _object(n: int = 1500, seed: int = 0, model: str = "synthetic") -> FeatureCloud:
+    """An ellipsoid body (10 x 6 x 4 cm) with a knob on one side and a flat cut on another:
+    no rotational symmetry. Features: 16 smooth functions of the position (a fixed random
+    projection followed by a sine), so the same surface point has the same feature."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    body = d * np.array([0.05, 0.03, 0.02])
+    k = n // 5
+    knob = rng.normal(size=(k, 3))
+    knob = knob / np.linalg.norm(knob, axis=1, keepdims=True) * 0.012 + [0.03, 0.025, 0.0]
+    pts = np.concatenate([body, knob])
+    pts = pts[pts[:, 0] > -0.04]  # the flat cut
+    W = np.random.default_rng(99).normal(size=(3, 16)) * 40.0
+    feats = np.sin(pts @ W)
+    return FeatureCloud(pts, features=feats, feature_model=model)
+
+
+def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+# ---- the grid --------------------------------------------------------------------------------
+
+
+def test_the_512_euler_triples_hold_208_distinct_rotations():
+    euler, rots, grid_to_distinct, first = distinct_grid_rotations(8)
+    assert euler.shape == (512, 3) and rots.shape == (208, 3, 3)
+    assert grid_to_distinct.shape == (512,) and set(grid_to_distinct) == set(range(208))
+    # every grid triple maps to the rotation it really is
+    mats = Rotation.from_euler("xyz", euler).as_matrix()
+    assert np.allclose(rots[grid_to_distinct], mats, atol=1e-9)
+    # the distinct rotations really differ (the closest two are 33.7 degrees apart)
+    rel = np.einsum("aji,bjk->abik", rots, rots)
+    cos = (np.trace(rel, axis1=2, axis2=3) - 1.0) / 2.0
+    np.fill_diagonal(cos, -1.0)
+    assert np.degrees(np.arccos(np.clip(cos.max(), -1, 1))) > 30.0
+    # numbered by first appearance in the grid
+    assert np.all(np.diff(first) > 0) and np.array_equal(grid_to_distinct[first], np.arange(208))
+
+
+def test_gimbal_lock_folds_the_pitch_90_triples_into_16_rotations():
+    euler, _, grid_to_distinct, _ = distinct_grid_rotations(8)
+    locked = np.isclose(np.cos(euler[:, 1]), 0.0)
+    assert locked.sum() == 128
+    assert len(set(grid_to_distinct[locked])) == 16
+    # and the other 384 triples pair up into 192 rotations, (r, p, y) = (r+pi, pi-p, y+pi)
+    assert len(set(grid_to_distinct[~locked])) == 192
+
+
+def test_euler_grid_steps_are_even_fractions_of_a_turn():
+    g = euler_grid(4)
+    assert g.shape == (64, 3)
+    assert np.allclose(np.unique(g), [0, np.pi / 2, np.pi, 3 * np.pi / 2])
+
+
+# ---- the stage on synthetic data -------------------------------------------------------------
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    q=st.tuples(*[st.floats(-1, 1, allow_nan=False) for _ in range(4)]).filter(
+        lambda v: np.linalg.norm(v) > 0.2
+    ),
+    t=st.tuples(*[st.floats(-0.5, 0.5, allow_nan=False) for _ in range(3)]),
+)
+def test_a_cloud_aligned_to_a_rotated_copy_of_itself_recovers_the_rotation(q, t):
+    memory = _object()
+    R = Rotation.from_quat(np.asarray(q) / np.linalg.norm(q)).as_matrix()
+    T_true = _pose(R, np.asarray(t))
+    res = align(memory, memory.transformed(T_true))
+    T = res.T_scene_from_memory
+    assert _rot_err_deg(T[:3, :3], R) < 2.0
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.002
+
+
+def test_a_different_sampling_of_the_same_object_is_aligned_too():
+    memory = _object(seed=0)
+    scene_local = _object(seed=1)  # other points on the same surface, features from the same map
+    T_true = _pose(Rotation.from_euler("xyz", [0.4, -1.1, 2.5]).as_matrix(), [0.2, -0.1, 0.3])
+    res = align(memory, scene_local.transformed(T_true))
+    assert _rot_err_deg(res.T_scene_from_memory[:3, :3], T_true[:3, :3]) < 3.0
+    assert np.linalg.norm(res.T_scene_from_memory[:3, 3] - T_true[:3, 3]) < 0.003
+
+
+def test_the_trace_holds_every_distinct_rotation_with_its_cost_parts():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.3, 0.2, 0.1]).as_matrix(), [0.1, 0, 0])
+    cfg = AlignConfig()
+    tr = align(memory, memory.transformed(T_true), cfg).trace
+    assert tr.n_distinct == 208 and tr.costs.shape == (208,)
+    assert np.allclose(tr.costs, cfg.w_geo * tr.geo_costs + cfg.w_feat * tr.feature_costs)
+    # the top 10 are ten DISTINCT rotations, the cheapest ones, cheapest first
+    assert len(set(tr.top_indices.tolist())) == 10
+    assert np.array_equal(tr.top_indices, np.argsort(tr.costs, kind="stable")[:10])
+    # every grid triple is reachable from its distinct rotation
+    all_grid = np.concatenate([tr.grid_indices(i) for i in range(tr.n_distinct)])
+    assert np.array_equal(np.sort(all_grid), np.arange(512))
+    # coarse poses rotate about the memory centroid and land on the scene centroid
+    T = tr.coarse_transforms(tr.top_indices)
+    assert T.shape == (10, 4, 4)
+    moved = T[:, :3, :3] @ tr.centroid_memory + T[:, :3, 3]
+    assert np.allclose(moved, tr.centroid_scene)
+    assert not tr.costs.flags.writeable
+
+
+def test_every_icp_iteration_is_recorded_from_its_coarse_start():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.4, 1.0]).as_matrix(), [0.0, 0.1, 0.0])
+    res = align(memory, memory.transformed(T_true))
+    tr = res.trace
+    assert len(tr.icp_runs) == 10
+    for run in tr.icp_runs:
+        n = run.n_iterations
+        assert run.transforms.shape == (n + 1, 4, 4)
+        assert run.fitness.shape == (n + 1,) and run.rmse.shape == (n + 1,)
+        start = tr.coarse_transforms(tr.top_indices[run.start : run.start + 1])[0]
+        assert np.allclose(run.transforms[0], start, atol=1e-9)
+        assert np.all((run.fitness >= 0) & (run.fitness <= 1)) and np.all(run.rmse >= 0)
+        assert 0.0 <= run.truncated_error <= 1.0
+    chosen = tr.icp_runs[tr.chosen]
+    assert chosen.in_gate
+    assert np.allclose(res.T_scene_from_memory, chosen.transforms[-1])
+    assert res.fitness == pytest.approx(chosen.fitness[-1])
+    assert res.rmse == pytest.approx(chosen.rmse[-1])
+    assert set(tr.timings_ms) == {"pca", "coarse", "icp"}
+
+
+def test_open3d_icp_and_the_batched_numpy_icp_agree():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.5, 0.1, -0.7]).as_matrix(), [0.05, 0, 0])
+    scene = memory.transformed(T_true)
+    a = align(memory, scene, AlignConfig(icp_backend="numpy"))
+    b = align(memory, scene, AlignConfig(icp_backend="open3d"))
+    assert len(a.trace.icp_runs) == len(b.trace.icp_runs) == 10
+    for ra, rb in zip(a.trace.icp_runs, b.trace.icp_runs, strict=True):
+        assert ra.n_iterations == rb.n_iterations
+        assert np.allclose(ra.transforms, rb.transforms, atol=1e-8)
+        assert np.allclose(ra.fitness, rb.fitness) and np.allclose(ra.rmse, rb.rmse, atol=1e-9)
+    assert a.trace.chosen == b.trace.chosen
+    assert np.allclose(a.T_scene_from_memory, b.T_scene_from_memory, atol=1e-8)
+
+
+def test_without_icp_the_result_is_the_best_coarse_pose():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.2, 0.2, 0.2]).as_matrix(), [0, 0, 0.1])
+    res = align(memory, memory.transformed(T_true), AlignConfig(icp=False))
+    assert res.trace.icp_runs == ()
+    assert np.allclose(res.T_scene_from_memory, res.trace.T_coarse_best)
+    # a 45-degree grid gets within half a step of the truth about each axis, not closer
+    assert _rot_err_deg(res.T_scene_from_memory[:3, :3], T_true[:3, :3]) < 40.0
+
+
+def test_geometry_only_needs_no_features():
+    memory = _object()
+    bare = FeatureCloud(memory.points)
+    T_true = _pose(Rotation.from_euler("xyz", [1.0, 0.5, -0.5]).as_matrix(), [0.1, 0.1, 0.1])
+    res = align(bare, bare.transformed(T_true), AlignConfig(use_features=False))
+    assert np.all(res.trace.feature_costs == 0.0)
+    assert res.trace.pca_explained.size == 0
+    assert _rot_err_deg(res.T_scene_from_memory[:3, :3], T_true[:3, :3]) < 2.0
+
+
+def test_both_directions_and_dissimilarities_align():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [-0.6, 0.9, 0.3]).as_matrix(), [0, 0.2, 0])
+    scene = memory.transformed(T_true)
+    for cfg in (
+        AlignConfig(direction="memory_to_scene"),
+        AlignConfig(dissimilarity="sqeuclidean"),
+        AlignConfig(icp_select="fitness"),
+        AlignConfig(icp_select="cost"),
+    ):
+        res = align(memory, scene, cfg)
+        assert _rot_err_deg(res.T_scene_from_memory[:3, :3], T_true[:3, :3]) < 2.0, cfg
+
+
+def test_normalisation_gives_the_geometry_term_a_say():
+    """Fact (b) of the module docstring: in metres the weighted geometry term spans ~1e-3
+    over the grid, nothing against a feature term spanning ~100, so it can never reorder two
+    rotations; divided by the scene's RMS radius it spans ~1 -- a tie-breaker of the size the
+    paper's 10 : 100 weights ask for."""
+    memory = _object()
+    scene = memory.transformed(_pose(np.eye(3), [0.1, 0, 0]))
+    cfg_m = AlignConfig(normalization="none", icp=False)
+    cfg_n = AlignConfig(normalization="scene_rms", icp=False)
+    tm, tn = align(memory, scene, cfg_m).trace, align(memory, scene, cfg_n).trace
+    geo_m = np.ptp(cfg_m.w_geo * tm.geo_costs)
+    geo_n = np.ptp(cfg_n.w_geo * tn.geo_costs)
+    feat = np.ptp(cfg_n.w_feat * tn.feature_costs)
+    assert np.allclose(tm.feature_costs, tn.feature_costs)  # features do not scale
+    assert geo_m < 1e-4 * feat
+    assert 0.2 < geo_n < 20.0
+    # the same squared distances, in units of the RMS radius
+    assert np.allclose(tn.geo_costs, tm.geo_costs / tn.scale**2)
+    assert tm.scale == 1.0
+    pts = scene.points.astype(np.float64)
+    rms = np.sqrt(((pts - pts.mean(0)) ** 2).sum(1).mean())
+    assert tn.scale == pytest.approx(rms)
+    td = align(memory, scene, AlignConfig(normalization="scene_diameter", icp=False)).trace
+    assert td.scale == pytest.approx(np.linalg.norm(pts.max(0) - pts.min(0)))
+
+
+def test_the_same_seed_gives_the_same_alignment():
+    memory = _object()
+    scene = memory.transformed(
+        _pose(Rotation.from_euler("xyz", [0.1, 0.2, 0.3]).as_matrix(), [0, 0, 0])
+    )
+    a, b = align(memory, scene), align(memory, scene)
+    assert np.array_equal(a.T_scene_from_memory, b.T_scene_from_memory)
+    assert np.array_equal(a.trace.costs, b.trace.costs)
+
+
+# ---- bad input -------------------------------------------------------------------------------
+
+
+def test_fewer_points_than_k_is_refused():
+    memory = _object()
+    tiny = FeatureCloud(memory.points[:2], features=memory.features[:2], feature_model="synthetic")
+    with pytest.raises(InputError, match="at least 3"):
+        align(memory, tiny)
+    with pytest.raises(InputError, match="at least 5"):
+        align(tiny, memory, AlignConfig(k_neighbors=5))
+
+
+def test_nan_points_never_reach_the_alignment():
+    pts = np.zeros((10, 3))
+    pts[3, 1] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        FeatureCloud(pts)
+
+
+def test_an_empty_cloud_is_refused():
+    with pytest.raises(InputError, match="at least 1 rows"):
+        FeatureCloud(np.zeros((0, 3)))
+
+
+def test_feature_dimension_and_model_mismatches_are_refused():
+    memory = _object()
+    other_dim = FeatureCloud(
+        memory.points, features=memory.features[:, :8], feature_model="synthetic"
+    )
+    with pytest.raises(FeatureMismatchError, match="dimension 16.*8"):
+        align(memory, other_dim)
+    other_model = _object(model="another-backbone")
+    with pytest.raises(FeatureMismatchError, match="another-backbone"):
+        align(memory, other_model)
+
+
+def test_a_cloud_without_features_needs_geometry_only():
+    memory = _object()
+    with pytest.raises(InputError, match="use_features=False"):
+        align(memory, FeatureCloud(memory.points))
+
+
+def test_a_scene_of_one_repeated_point_is_refused():
+    memory = _object()
+    same = FeatureCloud(np.ones((20, 3)), features=np.ones((20, 16)), feature_model="synthetic")
+    with pytest.raises(InputError, match="coincide"):
+        align(memory, same)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"top_k": 0}, "top_k"),
+        ({"normalization": "metres"}, "scene_rms, scene_diameter, none"),
+        ({"icp_backend": "pcl"}, "numpy, open3d"),
+        ({"icp_select": "best"}, "gated, cost, fitness"),
+        ({"w_feat": -1.0}, "w_feat"),
+        ({"icp_max_distance": 0.0}, "icp_max_distance"),
+        ({"direction": "both"}, "scene_to_memory, memory_to_scene"),
+    ],
+)
+def test_bad_config_values_are_refused_with_the_choices(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        AlignConfig(**kwargs)
+
+
+def test_align_needs_feature_clouds_and_a_config():
+    memory = _object()
+    with pytest.raises(InputError, match="FeatureCloud"):
+        align(memory.points, memory)  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="AlignConfig"):
+        align(memory, memory, {"top_k": 3})  # type: ignore[arg-type]
+
+
+def test_config_is_a_frozen_record():
+    cfg = AlignConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.top_k = 3  # type: ignore[misc]
