@@ -1,0 +1,202 @@
+"""The default memory shipped in memory_store/: it loads, verifies, is featurized by the
+recorded models, and every grasp is a real grasp of its object on the part its rationale names.
+
+The store is copied to a temporary folder first, so no test touches the shipped files."""
+
+from __future__ import annotations
+
+import importlib
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy.spatial import cKDTree
+
+from grim.features.backbones import get_backbone
+from grim.features.text import get_text_encoder
+from grim.gripper import DEFAULT_GRIPPER
+from grim.memory import MemoryStore
+from grim.parts import PARTS, part_of_point
+from grim.types import MemoryEntry
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "memory_store"
+EXAMPLES = ROOT / "examples"
+
+TASKGRASP_TASKS = frozenset(
+    (
+        "brush", "clean", "clip", "crush", "curl", "cut", "dig", "dispense", "drink", "dust",
+        "flatten", "flip", "funnel", "grate", "grind", "hammer", "hang", "juice", "ladle",
+        "lift", "lock", "mash", "mix", "open", "paint", "peel", "pick up", "plug in", "poke",
+        "pound", "pour", "roll", "saute", "scoop", "scrape", "scratch", "screw", "scrub",
+        "shake", "sharpen", "sift", "skewer", "skim", "slice", "spray", "squeegee", "squeeze",
+        "stab", "stir", "straighten", "strain", "sweep", "tenderize", "till", "turn on",
+        "handover",
+    )
+)  # fmt: skip
+"""TaskGrasp's task vocabulary (Murali et al. 2020)."""
+
+CATEGORY_OF_NAME = {p.name: p.category for p in PARTS.values()}
+KEY_RE = re.compile(r"Grasp on the (?P<part>[\w ]+?) \(grim\.parts labels of (?P<key>[\w-]+)\)")
+
+
+@pytest.fixture(scope="module")
+def store_copy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    dest = tmp_path_factory.mktemp("shipped") / "memory_store"
+    shutil.copytree(SHIPPED, dest, ignore=shutil.ignore_patterns(".lock"))
+    return dest
+
+
+@pytest.fixture(scope="module")
+def entries(store_copy: Path) -> list[MemoryEntry]:
+    store = MemoryStore(store_copy, create=False)
+    return [store.get(i) for i in store.ids()]
+
+
+def _examples_module(name: str):
+    if str(EXAMPLES) not in sys.path:
+        sys.path.insert(0, str(EXAMPLES))
+    return importlib.import_module(name)
+
+
+def _in_boxes(points: np.ndarray, pose: np.ndarray, width: float) -> np.ndarray:
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    inside = np.zeros(len(points), dtype=bool)
+    for centre, half in DEFAULT_GRIPPER.boxes(width):
+        inside |= np.all(np.abs(local - centre) <= half, axis=1)
+    return inside
+
+
+def test_store_verifies_with_the_cli(store_copy: Path) -> None:
+    from grim_studio.cli import main
+
+    result = CliRunner().invoke(main, ["memory", "verify", "--memory", str(store_copy)])
+    assert result.exit_code == 0, result.output
+    assert "ok" in result.output
+
+
+def test_store_has_enough_entries_categories_and_tasks(entries: list[MemoryEntry]) -> None:
+    assert len(entries) >= 30
+    categories = {CATEGORY_OF_NAME[e.object_name] for e in entries}
+    assert len(categories) >= 10, categories
+    tasks = {e.task for e in entries}
+    assert len(tasks) >= 15, tasks
+    assert tasks <= TASKGRASP_TASKS, tasks - TASKGRASP_TASKS
+
+
+def test_every_entry_is_a_credited_demonstration_with_a_rationale(
+    entries: list[MemoryEntry],
+) -> None:
+    for e in entries:
+        assert e.source in ("expert_demo", "human_demo"), e.id
+        assert "YCB" in e.provenance and "CC BY 4.0" in e.provenance, e.id
+        rationale = e.provenance.split(". ")[0]
+        assert len(rationale.split()) >= 6, (e.id, rationale)
+        assert KEY_RE.search(e.provenance), (e.id, e.provenance)
+
+
+def test_features_are_finite_and_of_the_recorded_backbones_dimension(
+    entries: list[MemoryEntry],
+) -> None:
+    dims: dict[str, int] = {}
+    for e in entries:
+        model = e.cloud.feature_model
+        assert model is not None and e.cloud.features is not None, e.id
+        if model not in dims:
+            dims[model] = get_backbone(model).feature_dim
+        assert e.cloud.features.shape == (len(e.cloud), dims[model]), e.id
+        assert np.all(np.isfinite(e.cloud.features)), e.id
+        norms = np.linalg.norm(e.cloud.features, axis=1)
+        assert np.allclose(norms, 1.0, atol=1e-3), e.id  # lifted features are unit vectors
+    assert set(dims) == {"efficientnet-lite0"}
+
+
+def test_task_embeddings_are_finite_and_of_the_recorded_encoders_dimension(
+    entries: list[MemoryEntry],
+) -> None:
+    for e in entries:
+        assert e.task_embedding is not None, e.id
+        assert e.text_model == "minilm", e.id
+    enc = get_text_encoder("minilm")
+    expected = enc.encode([e.task for e in entries])
+    for e, want in zip(entries, expected, strict=True):
+        assert e.task_embedding is not None
+        assert e.task_embedding.shape == (enc.dim,), e.id
+        assert np.all(np.isfinite(e.task_embedding)), e.id
+        # the stored embedding is the encoder's embedding of the stored task text
+        assert np.allclose(e.task_embedding, want, atol=1e-4), e.id
+
+
+def test_clouds_are_partial_camera_views_of_the_ycb_object(entries: list[MemoryEntry]) -> None:
+    build = _examples_module("build_default_memory")
+    trees: dict[str, tuple[np.ndarray, cKDTree]] = {}
+    for e in entries:
+        key = KEY_RE.search(e.provenance)["key"]
+        if key not in trees:
+            surface = build.surface_samples(key, 30000)
+            trees[key] = (surface, cKDTree(surface))
+        surface, tree = trees[key]
+        dist, _ = tree.query(e.cloud.points.astype(np.float64))
+        # on the object's surface up to sensor noise ...
+        assert np.quantile(dist, 0.95) < 0.005, (e.id, np.quantile(dist, 0.95))
+        # ... but not all of it: a camera does not see the underside or occluded sides
+        covered, _ = cKDTree(e.cloud.points).query(surface)
+        assert np.mean(covered < 0.002) < 0.8, (e.id, np.mean(covered < 0.002))
+        assert 500 <= len(e.cloud) <= 2000, e.id
+
+
+def test_every_grasp_straddles_its_object_without_collision(entries: list[MemoryEntry]) -> None:
+    for e in entries:
+        pose, width = e.grasp.pose, e.grasp.width
+        pts = e.cloud.points.astype(np.float64)
+        assert 0.005 < width <= DEFAULT_GRIPPER.max_width, e.id
+        assert not _in_boxes(pts, pose, width).any(), f"{e.id}: the gripper collides"
+        # the closing line between the pads passes within a few mm of object points
+        local = (pts - pose[:3, 3]) @ pose[:3, :3]
+        y = np.clip(local[:, 1], -width / 2, width / 2)
+        gap = np.sqrt(local[:, 0] ** 2 + (local[:, 1] - y) ** 2 + local[:, 2] ** 2)
+        assert gap.min() < 0.005, (e.id, gap.min())
+        # and there is object between the fingers
+        centre, half = DEFAULT_GRIPPER.closing_region(width)
+        between = np.all(np.abs(local - centre) <= half, axis=1)
+        assert between.sum() >= 5, (e.id, int(between.sum()))
+
+
+def test_every_grasp_lands_on_the_part_its_rationale_names(entries: list[MemoryEntry]) -> None:
+    for e in entries:
+        m = KEY_RE.search(e.provenance)
+        label = part_of_point(m["key"], e.grasp.pose[:3, 3])[0]
+        assert label == m["part"], (e.id, label, m["part"])
+
+
+def test_the_same_object_is_held_differently_for_using_and_handing_over(
+    entries: list[MemoryEntry],
+) -> None:
+    by_name: dict[str, dict[str, str]] = {}
+    for e in entries:
+        by_name.setdefault(e.object_name, {})[e.task] = KEY_RE.search(e.provenance)["part"]
+    assert by_name["hammer"]["hammer"] == "handle" and by_name["hammer"]["handover"] == "head"
+    assert by_name["knife"]["cut"] == "handle" and by_name["knife"]["handover"] == "blade"
+    assert by_name["mug"]["drink"] == "handle" and by_name["mug"]["pour"] in ("body", "rim")
+
+
+@pytest.mark.slow
+def test_rebuilding_an_entry_reproduces_the_shipped_one(entries: list[MemoryEntry]) -> None:
+    build = _examples_module("build_default_memory")
+    catalog = _examples_module("ycb_catalog")
+    spec = next(s for s in catalog.MEMORY if build.entry_id(s) == "mug-drink")
+    shipped = next(e for e in entries if e.id == "mug-drink")
+    rebuilt, _ = build.build_entry(
+        spec, get_backbone(build.BACKBONE), get_text_encoder(build.TEXT_MODEL)
+    )
+    assert np.allclose(rebuilt.cloud.points, shipped.cloud.points, atol=1e-6)
+    assert np.allclose(rebuilt.grasp.pose, shipped.grasp.pose, atol=1e-9)
+    assert rebuilt.grasp.width == pytest.approx(shipped.grasp.width)
+    # features depend on the lifting code: when this fails, rebuild the shipped memory with
+    # `python examples/build_default_memory.py`
+    assert np.allclose(rebuilt.cloud.features, shipped.cloud.features, atol=1e-3)
+    assert rebuilt.provenance == shipped.provenance and rebuilt.created == shipped.created
