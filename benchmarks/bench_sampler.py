@@ -148,11 +148,13 @@ def main(argv: list[str] | None = None) -> int:
     methods = ("grim sampler", "sampler, unranked", "random surface")
     rows: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
     times: list[float] = []
+    cpu_times: list[float] = []
     for seed in range(args.seeds):
         cloud = surface_cloud(mesh, args.points, seed, args.mesh_normals)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ours = sample_candidates(cloud, n_candidates=args.candidates, seed=seed)
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
         shuffled = ours.take(np.random.default_rng(seed).permutation(len(ours)))
         rnd = random_surface_grasps(cloud, args.candidates, seed)
         for name, gs in zip(methods, (ours, shuffled, rnd), strict=True):
@@ -168,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         "normals": "mesh" if args.mesh_normals else "estimated",
         "labels": {"total": int(len(labels.success)), "successful": int(labels.success.sum())},
         "sampler_ms_median": 1000 * statistics.median(times),
+        "sampler_cpu_ms_median": 1000 * statistics.median(cpu_times),
         "methods": summary,
     }
     if args.json:
@@ -187,7 +190,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:<20}{s['n']:>6.0f}{s['p@50']:>8.3f}{s['p@200']:>8.3f}"
             f"{s['labelled_p@50']:>10.3f}{s['labelled_p@200']:>11.3f}{s['coverage']:>8.3f}"
         )
-    print(f"sampler time: median {result['sampler_ms_median']:.0f} ms (wall, this machine)")
+    print(
+        f"sampler time: median {result['sampler_ms_median']:.0f} ms wall, "
+        f"{result['sampler_cpu_ms_median']:.0f} ms CPU (single-threaded; wall > CPU when the "
+        "machine is shared)"
+    )
     return 0
 
 

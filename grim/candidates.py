@@ -305,12 +305,13 @@ def _antipodal_pairs(
     lim = np.minimum(dn_i, dn_j)
     ok = (dist2 >= config.min_contact_distance**2) & (dist2 <= max_distance**2)
     ok &= lim * lim >= (cos_max * cos_max) * dist2
-    rows, cols = np.nonzero(ok)
+    flat = np.flatnonzero(ok)
+    rows, cols = np.divmod(flat, ok.shape[1])
     if len(rows) == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, np.zeros(0)
-    dist = np.sqrt(dist2[rows, cols])
-    cos_worst = np.clip(lim[rows, cols] / dist, -1.0, 1.0)
+    dist = np.sqrt(dist2.ravel()[flat])
+    cos_worst = np.clip(lim.ravel()[flat] / dist, -1.0, 1.0)
     score = 1.0 - np.arccos(cos_worst) / math.radians(config.max_normal_angle_deg)
     # Gumbel top-k: a seeded draw of k partners per seed with probability ∝ antipodality / d².
     # The friction cone meets a surface at distance d in an area ∝ d², so without the 1/d²
@@ -367,12 +368,15 @@ class _Near:
         n_frames = len(R)
         axes = np.ascontiguousarray(R.transpose(0, 2, 1)).reshape(3 * n_frames, 3)
         off = np.einsum("kij,ki->kj", R, t).astype(f32)  # (K, 3): axis_j · t
-        proj = (axes.astype(f32) @ pts.T).reshape(n_frames, 3, -1)
-        Z = np.abs(proj[:, 2] - off[:, 2, None])
-        k, n = np.nonzero(Z <= f32(z_reach))
-        X = proj[k, 0, n] - off[k, 0]
-        Y = np.abs(proj[k, 1, n] - off[k, 1])
-        return cls(k, X, Y, Z[k, n], n_frames)
+        n_pts = len(pts)
+        proj = (axes.astype(f32) @ pts.T).reshape(n_frames, 3, n_pts)
+        Z = np.abs(proj[:, 2] - off[:, 2, None]).ravel()
+        # flat indices: np.flatnonzero + a gather is ~6x faster than a 2-D np.nonzero
+        flat = np.flatnonzero(Z <= f32(z_reach))
+        k = flat // n_pts
+        X = proj[:, 0].ravel()[flat] - off[k, 0]
+        Y = np.abs(proj[:, 1].ravel()[flat] - off[k, 1])
+        return cls(k, X, Y, Z[flat], n_frames)
 
     def reduce(self, ufunc: np.ufunc, values: np.ndarray, empty: float) -> np.ndarray:
         """Per-frame ``ufunc.reduce`` of ``values`` (``empty`` for frames without entries)."""
