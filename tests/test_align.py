@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from core_fixtures import pose, synthetic_object
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -19,32 +20,8 @@ from grim.align import (
 from grim.errors import FeatureMismatchError, InputError
 from grim.types import FeatureCloud
 
-# ---- a synthetic, asymmetric object with position-dependent features -------------------------
-
-
-def _object(n: int = 1500, seed: int = 0, model: str = "synthetic") -> FeatureCloud:
-    """An ellipsoid body (10 x 6 x 4 cm) with a knob on one side and a flat cut on another:
-    no rotational symmetry. Features: 16 smooth functions of the position (a fixed random
-    projection followed by a sine), so the same surface point has the same feature."""
-    rng = np.random.default_rng(seed)
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    body = d * np.array([0.05, 0.03, 0.02])
-    k = n // 5
-    knob = rng.normal(size=(k, 3))
-    knob = knob / np.linalg.norm(knob, axis=1, keepdims=True) * 0.012 + [0.03, 0.025, 0.0]
-    pts = np.concatenate([body, knob])
-    pts = pts[pts[:, 0] > -0.04]  # the flat cut
-    W = np.random.default_rng(99).normal(size=(3, 16)) * 40.0
-    feats = np.sin(pts @ W)
-    return FeatureCloud(pts, features=feats, feature_model=model)
-
-
-def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
+_object = synthetic_object
+_pose = pose
 
 
 def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:

@@ -1,0 +1,382 @@
+"""The GRIM pipeline: one query end to end, ablations, in-memory and on-disk memories, bad
+input, and the real-data claim of issue 4 (transfer within 2 cm / 20 deg on the real mug)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from core_fixtures import grasp_error, mug_data, off_grid_pose, pose, synthetic_object
+from scipy.spatial.transform import Rotation
+
+from grim.align import AlignConfig
+from grim.errors import FeatureMismatchError, InputError, PipelineError
+from grim.memory import MemoryStore
+from grim.pipeline import Grim, GrimConfig, index_from_entries
+from grim.transfer import transfer_grasp
+from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry
+
+# Model ids that name no real model: a test passing with them proves nothing was loaded.
+CFG = GrimConfig(backbone="no-such-backbone", text_model="test-text")
+
+
+def _emb(seed: int, dim: int = 8) -> np.ndarray:
+    v = np.random.default_rng(seed).normal(size=dim)
+    return v / np.linalg.norm(v)
+
+
+POUR, CUT = _emb(1), _emb(2)
+
+G_MEMORY = pose(Rotation.from_euler("xyz", [0.0, 0.3, 0.5]).as_matrix(), [0.04, 0.02, 0.0])
+
+
+def _entry(eid: str, cloud: FeatureCloud, task: str, emb: np.ndarray, obj: str = "thing"):
+    return MemoryEntry(
+        id=eid,
+        object_name=obj,
+        task=task,
+        cloud=cloud,
+        grasp=Grasp(G_MEMORY, 0.05),
+        task_embedding=emb,
+        text_model="test-text",
+    )
+
+
+def _memory() -> list[MemoryEntry]:
+    return [
+        _entry("thing-pour", synthetic_object(seed=0), "pour", POUR),
+        _entry("blob-cut", synthetic_object(seed=3), "cut", CUT, obj="blob"),
+    ]
+
+
+def _candidates_around(T: np.ndarray, n: int = 40, seed: int = 0) -> GraspSet:
+    """Grasps scattered around the true scene grasp ``T @ G_MEMORY``, the first one ON it."""
+    rng = np.random.default_rng(seed)
+    truth = T @ G_MEMORY
+    poses = [truth]
+    for _ in range(n - 1):
+        R = Rotation.from_rotvec(rng.normal(scale=0.6, size=3)).as_matrix()
+        poses.append(pose(truth[:3, :3] @ R, truth[:3, 3] + rng.normal(scale=0.03, size=3)))
+    q = rng.uniform(0, 1, n)
+    return GraspSet.from_poses(np.stack(poses), 0.05, {"s_geo": q})
+
+
+T_SCENE = pose(Rotation.from_euler("xyz", [0.7, -0.4, 2.0]).as_matrix(), [0.3, -0.2, 0.5])
+
+
+def _scene() -> FeatureCloud:
+    return synthetic_object(seed=1).transformed(T_SCENE)
+
+
+# ---- one query -------------------------------------------------------------------------------
+
+
+def test_a_query_with_precomputed_features_and_embedding_loads_no_model():
+    grim = Grim(_memory(), config=CFG)
+    cands = _candidates_around(T_SCENE)
+    pred = grim.predict(_scene(), "pour water", task_embedding=POUR, candidates=cands)
+    assert pred.retrieved_id == "thing-pour"
+    assert pred.retrieval.hits[0].task_score == pytest.approx(1.0)
+    # the transferred grasp is the memory grasp carried by the alignment, near the truth
+    assert np.allclose(pred.transferred.pose, pred.T_scene_from_memory @ G_MEMORY)
+    dt, da = grasp_error(pred.transferred.pose, T_SCENE @ G_MEMORY)
+    assert dt < 0.003 and da < 3.0
+    # the candidate lying on the truth wins, every candidate is ranked
+    assert pred.chosen_from == "candidate" and pred.chosen_index == 0
+    assert np.allclose(pred.chosen.pose, cands.poses()[0])
+    assert pred.ranked is not None and len(pred.ranked) == len(cands)
+    assert set(pred.timings_ms) >= {"retrieval", "entry", "pca", "coarse", "icp", "align"}
+    assert {"transfer", "rerank", "total"} <= set(pred.timings_ms)
+    assert "featurize" not in pred.timings_ms and "embed" not in pred.timings_ms
+    assert pred.notes == ()
+
+
+def test_scores_come_back_in_the_candidates_input_order():
+    cands = _candidates_around(T_SCENE)
+    pred = Grim(_memory(), config=CFG).predict(
+        _scene(), "pour", task_embedding=POUR, candidates=cands
+    )
+    assert pred.ranked is not None
+    scores = pred.scores
+    assert scores.shape == (len(cands),)
+    assert np.allclose(scores[pred.ranked.order], pred.ranked.s_final)
+    assert int(np.argmax(scores)) == pred.chosen_index
+
+
+def test_the_prediction_does_not_depend_on_the_order_of_the_candidates():
+    cands = _candidates_around(T_SCENE, n=30)
+    grim = Grim(_memory(), config=CFG)
+    a = grim.predict(_scene(), "pour", task_embedding=POUR, candidates=cands)
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation(len(cands))
+        b = grim.predict(_scene(), "pour", task_embedding=POUR, candidates=cands.take(perm))
+        assert np.array_equal(b.scores, a.scores[perm])
+        assert np.array_equal(b.chosen.pose, a.chosen.pose)
+        assert perm[b.chosen_index] == a.chosen_index
+
+
+def test_a_scene_that_is_the_memory_object_itself_gets_the_memory_grasp_back():
+    memory = _memory()
+    pred = Grim(memory, config=CFG).predict(
+        memory[0].cloud, "pour", task_embedding=POUR, candidates=GraspSet.empty()
+    )
+    assert np.allclose(pred.T_scene_from_memory, np.eye(4), atol=1e-6)
+    assert np.allclose(pred.transferred.pose, G_MEMORY, atol=1e-6)
+    assert pred.transferred.width == pytest.approx(0.05)
+
+
+def test_zero_candidates_is_a_valid_answer_that_says_so():
+    pred = Grim(_memory(), config=CFG).predict(
+        _scene(), "pour", task_embedding=POUR, candidates=GraspSet.empty()
+    )
+    assert pred.ranked is not None and pred.ranked.is_empty
+    assert pred.chosen_from == "transferred" and pred.chosen_index is None
+    assert pred.chosen is pred.transferred
+    assert any("no grasp candidates" in n for n in pred.notes)
+    assert pred.scores.shape == (0,)
+
+
+def test_without_refinement_the_transferred_grasp_is_the_answer():
+    cfg = dataclasses.replace(CFG, refine=False)
+    cands = _candidates_around(T_SCENE)
+    pred = Grim(_memory(), config=cfg).predict(
+        _scene(), "pour", task_embedding=POUR, candidates=cands
+    )
+    assert pred.chosen is pred.transferred and pred.chosen_from == "transferred"
+    assert pred.ranked is not None
+    assert np.allclose(pred.scores[pred.ranked.order], pred.ranked.s_position)
+    # and without given candidates none are sampled
+    pred = Grim(_memory(), config=cfg).predict(_scene(), "pour", task_embedding=POUR)
+    assert pred.candidates is None and pred.ranked is None
+    assert "candidates" not in pred.timings_ms
+
+
+def test_geometry_only_alignment_is_the_no_semantics_ablation():
+    cfg = dataclasses.replace(CFG, align=AlignConfig(use_features=False))
+    pred = Grim(_memory(), config=cfg).predict(
+        _scene(), "pour", task_embedding=POUR, candidates=GraspSet.empty()
+    )
+    assert np.all(pred.alignment.trace.feature_costs == 0.0)
+    dt, da = grasp_error(pred.transferred.pose, T_SCENE @ G_MEMORY)
+    assert dt < 0.005 and da < 5.0
+
+
+def test_held_out_filters_reach_the_retrieval():
+    grim = Grim(_memory(), config=CFG)
+    pred = grim.predict(
+        _scene(), "pour", task_embedding=POUR, candidates=GraspSet.empty(), exclude_tasks=["pour"]
+    )
+    assert pred.retrieved_id == "blob-cut" and pred.retrieval.excluded == 1
+    pred = grim.predict(
+        _scene(),
+        "pour",
+        task_embedding=POUR,
+        candidates=GraspSet.empty(),
+        exclude_objects=["Thing"],
+    )
+    assert pred.retrieved_id == "blob-cut"
+    with pytest.raises(PipelineError, match="nothing left"):
+        grim.predict(_scene(), "pour", task_embedding=POUR, exclude_objects=["thing", "blob"])
+
+
+def test_another_entry_than_the_top_hit_can_be_chosen():
+    grim = Grim(_memory(), config=CFG)
+    pred = grim.predict(
+        _scene(), "pour", task_embedding=POUR, candidates=GraspSet.empty(), entry_id="blob-cut"
+    )
+    assert pred.retrieved_id == "blob-cut" and pred.retrieval.best.entry_id == "thing-pour"
+    with pytest.raises(InputError, match="not among"):
+        grim.predict(_scene(), "pour", task_embedding=POUR, entry_id="nope")
+
+
+def test_a_store_on_disk_is_read_live(tmp_path):
+    store = MemoryStore(tmp_path / "mem")
+    grim = Grim(store, config=CFG)
+    with pytest.raises(PipelineError, match="memory is empty"):
+        grim.predict(_scene(), "pour", task_embedding=POUR)
+    for e in _memory():
+        store.add(e)  # added after the pipeline was built: it sees them
+    pred = grim.predict(_scene(), "pour", task_embedding=POUR, candidates=GraspSet.empty())
+    assert pred.retrieved_id == "thing-pour"
+    assert pred.entry.revision == 1
+
+
+# ---- the in-memory index ---------------------------------------------------------------------
+
+
+def test_an_index_over_entries_holds_unit_descriptors_of_the_common_model():
+    a = synthetic_object(seed=0)
+    other = synthetic_object(seed=1, model="other-model")
+    bare = FeatureCloud(a.points)
+    entries = [
+        _entry("a", a, "pour", POUR),
+        _entry("b", synthetic_object(seed=2), "cut", CUT),
+        _entry("c", other, "pour", POUR),
+        _entry("d", bare, "cut", CUT),
+    ]
+    idx = index_from_entries(entries)
+    assert idx.ids == ("a", "b", "c", "d") and idx.feature_model == "synthetic"
+    assert np.allclose(np.linalg.norm(idx.visual[:2], axis=1), 1.0)
+    assert np.all(idx.visual[2:] == 0.0)  # other model / no features: zero rows
+    m = a.mean_feature()
+    assert np.allclose(idx.visual[0], m / np.linalg.norm(m), atol=1e-6)
+    assert idx.text_model == "test-text" and np.allclose(idx.task_embeddings[0], POUR, atol=1e-6)
+    with pytest.raises(InputError, match="duplicate ids"):
+        index_from_entries([entries[0], entries[0]])
+
+
+# ---- refusals --------------------------------------------------------------------------------
+
+
+def test_an_empty_memory_is_refused():
+    with pytest.raises(PipelineError, match="memory is empty"):
+        Grim([], config=CFG).predict(_scene(), "pour", task_embedding=POUR)
+
+
+def test_scene_features_of_another_model_are_refused():
+    scene = synthetic_object(seed=1, model="dinov2").transformed(T_SCENE)
+    with pytest.raises(FeatureMismatchError, match="'dinov2'.*'synthetic'"):
+        Grim(_memory(), config=CFG).predict(scene, "pour", task_embedding=POUR)
+
+
+def test_an_embedding_of_another_dimension_is_refused():
+    with pytest.raises(FeatureMismatchError, match="dimension 5"):
+        Grim(_memory(), config=CFG).predict(_scene(), "pour", task_embedding=np.ones(5))
+
+
+def test_a_retrieved_entry_without_features_is_a_pipeline_error():
+    bare = _entry("bare", FeatureCloud(synthetic_object().points), "pour", POUR)
+    with pytest.raises(PipelineError, match="'bare' has no features"):
+        Grim([bare], config=CFG).predict(_scene(), "pour", task_embedding=POUR)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"task": "  "}, "task: must be a non-empty string"),
+        ({"scene_cloud": np.zeros((10, 3))}, "scene_cloud: expected a FeatureCloud"),
+        ({"candidates": np.eye(4)}, "candidates: expected a GraspSet"),
+        ({"task_embedding": np.array([np.nan] * 8)}, "non-finite"),
+    ],
+)
+def test_bad_queries_are_refused(kwargs, match):
+    args = {"scene_cloud": _scene(), "task": "pour", "task_embedding": POUR} | kwargs
+    with pytest.raises(InputError, match=match):
+        Grim(_memory(), config=CFG).predict(**args)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"alpha": 2.0}, "alpha"),
+        ({"sigma": 0.0}, "sigma"),
+        ({"w_geo": -1.0}, "w_geo"),
+        ({"n_candidates": -1}, "n_candidates"),
+        ({"align": {"top_k": 3}}, "AlignConfig"),
+        ({"backbone": ""}, "backbone"),
+    ],
+)
+def test_bad_configs_are_refused(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        GrimConfig(**kwargs)
+
+
+def test_a_bare_index_needs_an_entry_getter():
+    idx = index_from_entries(_memory())
+    with pytest.raises(InputError, match="get_entry"):
+        Grim(idx)
+    with pytest.raises(InputError, match="MemoryStore"):
+        Grim("memory_store")  # type: ignore[arg-type]
+    by_id = {e.id: e for e in _memory()}
+    pred = Grim(idx, config=CFG, get_entry=by_id.__getitem__).predict(
+        _scene(), "pour", task_embedding=POUR, candidates=GraspSet.empty()
+    )
+    assert pred.retrieved_id == "thing-pour"
+
+
+# ---- real data -------------------------------------------------------------------------------
+
+N_SEEDS = 20
+GRASP_ID = 0
+
+
+def _real_memory(mug) -> list[MemoryEntry]:
+    g = mug.grasps.take(mug.grasp_ids.index(GRASP_ID))
+    return [
+        MemoryEntry(
+            id="mug-0",
+            object_name="mug",
+            task="pour",
+            cloud=mug.memory,
+            grasp=Grasp(g.poses()[0], float(g.widths[0])),
+            task_embedding=POUR,
+            text_model="test-text",
+            provenance="TaskGrasp 018_mug fused_pc_clean, annotated grasp 0",
+        )
+    ]
+
+
+def _transfer_successes(memory, scene_local, mug, cfg) -> tuple[int, list]:
+    grim = Grim(memory, config=cfg)
+    g_local = memory[0].grasp.pose
+    ok, errs = 0, []
+    for seed in range(N_SEEDS):
+        T = off_grid_pose(seed)
+        pred = grim.predict(scene_local.transformed(T), "pour", task_embedding=POUR)
+        assert pred.chosen is pred.transferred  # refine=False: no candidates sampled
+        dt, da = grasp_error(pred.transferred.pose, transfer_grasp(Grasp(g_local), T).pose)
+        errs.append((round(dt * 100, 1), round(da, 1)))
+        ok += dt < 0.02 and da < 20.0
+    return ok, errs
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+@pytest.mark.parametrize("view", [0, 2])
+def test_on_the_real_mug_the_grasp_transfers_from_the_fused_scan_to_a_single_view(mug_scan, view):
+    """Issue 4's claim: memory = the fused cloud with annotated grasp 0; scene = the real
+    partial cloud of one view, in the same object frame, moved by a seeded random rotation off
+    the grid and a translation. The transferred grasp lands within 2 cm and 20 deg of the
+    annotated grasp moved the same way in >= 18 of 20 seeds (measured: 20/20 for both views,
+    median error 0.3 cm / 2.8 deg for view 0, 0.1 cm / 1.1 deg for view 2)."""
+    mug = mug_data(mug_scan)
+    cfg = dataclasses.replace(CFG, backbone="efficientnet-lite0", refine=False)
+    ok, errs = _transfer_successes(_real_memory(mug), mug.views[view], mug, cfg)
+    assert ok >= 18, f"view {view}: {ok}/{N_SEEDS} within 2 cm / 20 deg; (cm, deg) = {errs}"
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_on_the_real_mug_a_full_query_with_real_models_picks_a_sampled_candidate(mug_scan):
+    """Real models end to end: MiniLM embeds the task text, the scene arrives without
+    features and is featurized with EfficientNet-Lite0 (rendered views), candidates are
+    sampled on it, re-ranked against the transferred grasp, and the best one is chosen."""
+    from features_fixtures import efficientnet, minilm
+
+    from grim.features import featurize_cloud
+
+    mug = mug_data(mug_scan)
+    text = minilm()
+    mem = _real_memory(mug)[0]
+    # as `memory add` does: the memory cloud featurized from rendered views of itself
+    bare = FeatureCloud(mem.cloud.points, colors=mem.cloud.colors)
+    entry = dataclasses.replace(
+        mem,
+        cloud=featurize_cloud(bare, efficientnet()),
+        task_embedding=text.encode(["pour"])[0],
+        text_model=text.id,
+    )
+    T = off_grid_pose(123)
+    view = mug.views[2]
+    scene = FeatureCloud(view.points, colors=view.colors).transformed(T)
+    grim = Grim([entry], backbone=efficientnet(), text_encoder=text)
+    pred = grim.predict(scene, "pour water into the sink")
+    assert pred.scene.feature_model == "efficientnet-lite0"
+    assert {"featurize", "embed", "candidates"} <= set(pred.timings_ms)
+    assert pred.ranked is not None and len(pred.ranked) > 0
+    assert pred.chosen_from == "candidate"
+    assert np.all(np.isfinite(pred.scores))
+    assert pred.ranked.w_geo == pytest.approx(0.05)
+    dt, da = grasp_error(pred.transferred.pose, T @ entry.grasp.pose)
+    assert dt < 0.02 and da < 20.0
