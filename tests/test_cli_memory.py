@@ -259,3 +259,40 @@ def test_the_main_cli_serves_the_memory_group(store):
     r = run("memory", "--help", group=main)
     for cmd in ("list", "show", "add", "export", "import", "verify"):
         assert cmd in r.stdout
+
+
+def _hand_keypoints() -> np.ndarray:
+    """A plausible right hand (metres): wrist at the origin, fingers along +x, thumb along -y."""
+    kp = np.zeros((21, 3))
+    for j in range(1, 5):  # thumb
+        kp[j] = [0.02 + 0.015 * j, -0.03 - 0.008 * j, 0.0]
+    for f, y in zip(range(4), (-0.005, 0.005, 0.015, 0.025), strict=True):
+        for k in range(4):
+            kp[5 + 4 * f + k] = [0.08 + 0.02 * k, y + 0.02, 0.0]
+    return kp
+
+
+def test_add_from_hand_keypoints_stores_the_papers_gripper_pose(tmp_path, cloud_file):
+    from grim.hand import hand_keypoints_to_grasp
+
+    hand = tmp_path / "hand.npy"
+    np.save(hand, _hand_keypoints())
+    mem = tmp_path / "mem"
+    r = run(
+        "add", "--cloud", str(cloud_file), "--hand-keypoints", str(hand), "--task", "pour",
+        "--object", "mug", "--no-features", "--memory", str(mem),
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    e = MemoryStore(mem, create=False).get(r.stdout.strip())
+    expected = hand_keypoints_to_grasp(_hand_keypoints())
+    np.testing.assert_allclose(e.grasp.pose, expected.pose, atol=1e-12)
+    assert e.grasp.width == pytest.approx(expected.width)
+    assert "hand keypoints" in e.provenance
+
+
+def test_add_needs_exactly_one_of_grasp_and_hand_keypoints(tmp_path, cloud_file):
+    mem = tmp_path / "mem"
+    r = run("add", "--cloud", str(cloud_file), "--task", "pour", "--object", "mug",
+            "--no-features", "--memory", str(mem))  # fmt: skip
+    assert_one_line_error(r, "exactly one of --grasp and --hand-keypoints")
+    assert not mem.exists()

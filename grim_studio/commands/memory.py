@@ -139,9 +139,17 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
 @click.option(
     "--grasp",
     "grasp_path",
-    required=True,
+    default=None,
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="One grasp: a 4x4 .npy pose, or a graspnet row (17 floats).",
+)
+@click.option(
+    "--hand-keypoints",
+    "hand_path",
+    default=None,
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Instead of --grasp: 21 hand keypoints (MediaPipe/OpenPose order, metres, in the "
+    "cloud's frame; .npy/.json/.txt) turned into a gripper pose as in the paper.",
 )
 @click.option("--task", required=True, help="Task text, e.g. 'pour'.")
 @click.option("--object", "object_name", required=True, help="Object name, e.g. 'mug'.")
@@ -171,7 +179,8 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
 @memory_option
 def add_cmd(
     cloud_path: Path,
-    grasp_path: Path,
+    grasp_path: Path | None,
+    hand_path: Path | None,
     task: str,
     object_name: str,
     source: str,
@@ -180,18 +189,29 @@ def add_cmd(
     featurize: bool,
     memory_dir: Path,
 ) -> None:
-    """Add an entry from a cloud file and a grasp file; prints the new id."""
+    """Add an entry from a cloud file and a grasp (or hand keypoints) file; prints the new id."""
     from grim.io import load_cloud, load_grasps  # open3d is slow to import: only when needed
 
     if not task.strip() or not object_name.strip():
         raise InputError("--task and --object must not be empty")
+    if (grasp_path is None) == (hand_path is None):
+        raise InputError("give exactly one of --grasp and --hand-keypoints")
     cloud = load_cloud(cloud_path)
-    grasps = load_grasps(grasp_path, grasp_format)  # type: ignore[arg-type]
-    if len(grasps) != 1:
-        raise InputError(
-            f"{grasp_path}: holds {len(grasps)} grasps; `memory add` needs exactly one"
-        )
-    grasp = Grasp(grasps.poses()[0], float(grasps.widths[0]))
+    if hand_path is not None:
+        from grim.hand import hand_keypoints_to_grasp
+        from grim.io.hand import load_hand_keypoints
+
+        grasp = hand_keypoints_to_grasp(load_hand_keypoints(hand_path))
+        grasp_desc = f"{hand_path.name} (hand keypoints)"
+    else:
+        assert grasp_path is not None
+        grasps = load_grasps(grasp_path, grasp_format)  # type: ignore[arg-type]
+        if len(grasps) != 1:
+            raise InputError(
+                f"{grasp_path}: holds {len(grasps)} grasps; `memory add` needs exactly one"
+            )
+        grasp = Grasp(grasps.poses()[0], float(grasps.widths[0]))
+        grasp_desc = f"{grasp_path.name} ({grasp_format} grasp)"
     task_embedding, text_model = None, None
     if featurize:
         from grim.features.integration import featurize_entry_inputs
@@ -207,8 +227,7 @@ def add_cmd(
         source=source,  # type: ignore[arg-type]
         provenance=provenance
         if provenance is not None
-        else f"added by `grim-studio memory add` from {cloud_path.name} and "
-        f"{grasp_path.name} ({grasp_format} grasp)",
+        else f"added by `grim-studio memory add` from {cloud_path.name} and {grasp_desc}",
         task_embedding=task_embedding,
         text_model=text_model,
     )
