@@ -270,6 +270,9 @@ def lift_features(
 # ---- virtual views ---------------------------------------------------------------------------
 
 
+_MAX_SPLAT = 8
+
+
 def _fibonacci_directions(n: int) -> np.ndarray:
     """``n`` roughly uniform unit directions (deterministic)."""
     i = np.arange(n, dtype=np.float64) + 0.5
@@ -326,9 +329,10 @@ def render_views(
 
     Cameras sit on a Fibonacci sphere around the centroid, looking at it, at the distance where
     the bounding sphere fills ``fov_deg``; each view's focal length is then set so that the
-    cloud's projection fills 95% of the image on its widest side. Each point is splatted as a square of side
-    ``2 * splat_radius + 1`` pixels at its own depth (radius chosen from the point spacing when
-    ``None``); the nearest splat wins each pixel.
+    cloud's projection fills 95% of the image on its widest side. Each point is splatted as a
+    square of side ``2 * r + 1`` pixels at its own depth, with ``r = splat_radius`` or, when
+    ``None``, the projection of half the distance to the point's 8th nearest neighbour (1 to 8
+    pixels); the nearest splat wins each pixel.
 
     Colour: the point colours when given. A colourless cloud is shaded by its normals (estimated
     when not given, oriented towards each camera): grey ``0.25 + 0.75 * max(0, n . l)`` with the
@@ -363,18 +367,25 @@ def render_views(
     K = np.array([[f, 0.0, (size - 1) / 2.0], [0.0, f, (size - 1) / 2.0], [0.0, 0.0, 1.0]])
     spacing = _point_spacing(pts)
     if splat_radius is None:
-        # pixels between neighbouring points at the centre depth, once zoomed to fill the image
-        footprint = (0.95 * size / 2.0) * spacing / max(radius, 1e-9)
-        rad = int(np.clip(math.ceil(0.6 * footprint), 1, 6))
-    else:
-        rad = int(splat_radius)
-        if rad < 0:
-            raise InputError(f"splat_radius: must be >= 0, got {splat_radius}")
-    if cols is None and nrm is None:
-        nrm = _estimate_normals(pts, spacing)
+        # Each point covers half the distance to its 8th neighbour: wide enough to close the
+        # gaps of an irregular sampling, so that surfaces behind do not show through.
+        from scipy.spatial import cKDTree
 
-    offs = np.arange(-rad, rad + 1)
-    du, dv = (a.ravel() for a in np.meshgrid(offs, offs))
+        k = min(8, n - 1)
+        splat_world = (
+            0.75 * cKDTree(pts).query(pts, k=k + 1)[0][:, k] if k >= 1 else np.full(n, spacing)
+        )
+        fixed_rad = None
+    else:
+        fixed_rad = int(splat_radius)
+        if fixed_rad < 0:
+            raise InputError(f"splat_radius: must be >= 0, got {splat_radius}")
+    if nrm is None:
+        nrm = _estimate_normals(pts, spacing)
+    else:
+        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    splat_limit = 1.5 * (splat_world if fixed_rad is None else np.full(n, np.inf))
+
     bg = np.asarray(background, dtype=np.uint8)
     views: list[RGBDView] = []
     for i, direction in enumerate(_fibonacci_directions(int(n_views))):
@@ -402,23 +413,55 @@ def render_views(
             lam = np.abs(np.sum(nrm * to_cam, axis=1))  # normals oriented towards the camera
             grey = np.round(255.0 * (0.25 + 0.75 * lam)).astype(np.uint8)
             shade_rgb = np.repeat(grey[:, None], 3, axis=1)
-        # every (point, offset) pair; keep the nearest per pixel
-        uu = (u[:, None] + du[None, :]).ravel()
-        vv = (v[:, None] + dv[None, :]).ravel()
-        src = np.repeat(np.arange(n), len(du))
-        ok = np.repeat(front, len(du)) & (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
-        uu, vv, src = uu[ok], vv[ok], src[ok]
+        # splat radius in pixels per point, then every (point, offset) pair
+        if fixed_rad is None:
+            rad = np.clip(np.ceil(fv * splat_world / np.where(front, z, 1.0)), 1, _MAX_SPLAT)
+            rad = rad.astype(np.int64)
+        else:
+            rad = np.full(n, fixed_rad, dtype=np.int64)
+        # Surfel splats: each pixel of a splat takes the depth where its ray meets the point's
+        # tangent plane (so a slanted surface keeps its own depth across the splat and the
+        # depth test can be tight); pixels whose ray meets the plane too far from the point,
+        # or at a grazing angle, are dropped / kept flat.
+        n_cam = nrm @ R  # normals in the camera frame
+        n_cam *= np.where(np.sum(n_cam * p_cam, axis=1) > 0, -1.0, 1.0)[:, None]  # face camera
+        plane_d = np.sum(n_cam * p_cam, axis=1)  # n . x = plane_d on the tangent plane
+        parts_u, parts_v, parts_src, parts_z = [], [], [], []
+        for r in np.unique(rad[front]):
+            who = np.nonzero(front & (rad == r))[0]
+            offs = np.arange(-r, r + 1)
+            du, dv = (a.ravel() for a in np.meshgrid(offs, offs))
+            gu = u[who, None] + du[None, :]
+            gv = v[who, None] + dv[None, :]
+            rx = (gu - K[0, 2]) / fv
+            ry = (gv - K[1, 2]) / fv
+            nw = n_cam[who]
+            denom = nw[:, 0:1] * rx + nw[:, 1:2] * ry + nw[:, 2:3]
+            grazing = np.abs(denom) < 0.2
+            zs = np.where(grazing, z[who, None], plane_d[who, None] / np.where(grazing, 1.0, denom))
+            hit = np.stack([rx * zs, ry * zs, zs], axis=-1)
+            near = np.linalg.norm(hit - p_cam[who, None, :], axis=-1) <= splat_limit[who, None]
+            keep = near & (zs > 1e-6)
+            keep[:, len(du) // 2] = True  # a point always covers its own pixel
+            zs[:, len(du) // 2] = z[who]
+            parts_u.append(gu[keep])
+            parts_v.append(gv[keep])
+            parts_z.append(zs[keep])
+            parts_src.append(np.broadcast_to(who[:, None], keep.shape)[keep])
+        uu, vv, src, zz = (np.concatenate(p) for p in (parts_u, parts_v, parts_src, parts_z))
+        ok = (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
+        uu, vv, src, zz = uu[ok], vv[ok], src[ok], zz[ok]
         pix = vv * size + uu
-        order = np.lexsort((z[src], pix))
+        order = np.lexsort((zz, pix))
         pix_sorted = pix[order]
         first = np.ones(len(order), dtype=bool)
         first[1:] = pix_sorted[1:] != pix_sorted[:-1]
-        win_pix, win_src = pix_sorted[first], src[order][first]
+        win_pix, win_src, win_z = pix_sorted[first], src[order][first], zz[order][first]
         color = np.empty((size * size, 3), dtype=np.uint8)
         color[:] = bg
         depth = np.zeros(size * size, dtype=np.float32)
         color[win_pix] = shade_rgb[win_src]
-        depth[win_pix] = z[win_src]
+        depth[win_pix] = win_z
         views.append(
             RGBDView(
                 color=color.reshape(size, size, 3),
@@ -553,9 +596,10 @@ def recover_camera_pose(
     The view's depth is back-projected with ``K`` (camera frame); the cloud (a segmented subset
     of that back-projection, in the "world" frame of the view) is registered onto it:
     candidates from identity, centroid alignment and ``seeds`` runs of FPFH + RANSAC global
-    registration (open3d, seeded), tried in that order, each refined by point-to-point ICP at
-    ``3 * voxel`` then ``final_distance``; the first to reach ``good_fitness`` ends the search,
-    else the candidate with the highest fitness wins.
+    registration (open3d, seeded), tried in that order and each refined by point-to-point ICP on
+    the downsampled clouds (until one reaches ``good_fitness``); the two best are refined at
+    full resolution (ICP at ``final_distance`` against the depth points near them) and the
+    fitter wins.
 
     Returns ``(T_world_from_camera (4, 4), fitness, rmse)``: fitness is the share of cloud
     points with a depth point within ``final_distance`` metres, rmse their RMS distance.
@@ -613,17 +657,34 @@ def recover_camera_pose(
             )
             yield np.asarray(r.transformation)
 
-    best: tuple[float, float, np.ndarray] | None = None
     p2p = reg.TransformationEstimationPointToPoint()
+    # 1) coarse: every start refined on the downsampled clouds, ranked by a tight fitness
+    coarse: list[tuple[float, np.ndarray]] = []
     for T0 in _pose_candidates():
-        coarse = reg.registration_icp(s_down, t_down, 3 * voxel, T0, p2p)
-        if coarse.fitness < 0.3 or (best is not None and coarse.fitness < 0.5 * best[0]):
+        r1 = reg.registration_icp(s_down, t_down, 3 * voxel, T0, p2p)
+        r2 = reg.registration_icp(s_down, t_down, dist, r1.transformation, p2p)
+        coarse.append((float(r2.fitness), np.asarray(r2.transformation)))
+        if r2.fitness >= float(good_fitness):
+            break
+    coarse.sort(key=lambda c: -c[0])
+    # 2) fine: full resolution against the depth points near the coarse pose (a crop keeps the
+    #    KD-tree small), for the best starts
+    cam_np = np.asarray(tgt.points)
+    best: tuple[float, float, np.ndarray] | None = None
+    for fit_c, T_c in coarse[:2]:
+        if fit_c < 0.3:
+            break
+        moved = world @ T_c[:3, :3].T + T_c[:3, 3]
+        lo, hi = moved.min(axis=0) - 0.02, moved.max(axis=0) + 0.02
+        near = np.all((cam_np >= lo) & (cam_np <= hi), axis=1)
+        if near.sum() < 10:
             continue
+        tgt_near = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cam_np[near]))
         fine = reg.registration_icp(
             src,
-            tgt,
+            tgt_near,
             float(final_distance),
-            coarse.transformation,
+            T_c,
             p2p,
             reg.ICPConvergenceCriteria(max_iteration=50),
         )
