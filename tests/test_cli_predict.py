@@ -1,0 +1,245 @@
+"""``grim-studio predict``: the JSON it writes, grasp conventions, candidates files, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from core_fixtures import grasp_error, pose, synthetic_object
+from features_fixtures import minilm
+from scipy.spatial.transform import Rotation
+
+from grim.gripper import internal_to_acronym
+from grim.memory import MemoryStore
+from grim.types import Grasp, MemoryEntry
+from grim_studio.commands.predict import predict
+
+G_MEMORY = pose(Rotation.from_euler("xyz", [0.0, 0.3, 0.5]).as_matrix(), [0.04, 0.02, 0.0])
+T_SCENE = pose(Rotation.from_euler("xyz", [0.7, -0.4, 2.0]).as_matrix(), [0.3, -0.2, 0.5])
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict[str, Path]:
+    """A real store with two entries (synthetic objects whose features are a fixed function of
+    the position, real MiniLM task embeddings), a scene .npz carrying features of the same
+    "model", and a candidates file (4x4 stack, the first one on the true scene grasp)."""
+    root = tmp_path_factory.mktemp("cli-predict")
+    text = minilm()
+    store = MemoryStore(root / "memory")
+    for eid, seed, task, obj in (
+        ("thing-pour", 0, "pour", "thing"),
+        ("blob-cut", 3, "cut", "blob"),
+    ):
+        store.add(
+            MemoryEntry(
+                id=eid,
+                object_name=obj,
+                task=task,
+                cloud=synthetic_object(seed=seed),
+                grasp=Grasp(G_MEMORY, 0.05),
+                task_embedding=text.encode([task])[0],
+                text_model=text.id,
+            )
+        )
+    scene = synthetic_object(seed=1).transformed(T_SCENE)
+    scene_path = root / "scene.npz"
+    np.savez(
+        scene_path,
+        points=scene.points,
+        features=scene.features,
+        feature_model=np.array(scene.feature_model),
+    )
+    rng = np.random.default_rng(0)
+    truth = T_SCENE @ G_MEMORY
+    poses = [truth] + [
+        pose(
+            truth[:3, :3] @ Rotation.from_rotvec(rng.normal(scale=0.6, size=3)).as_matrix(),
+            truth[:3, 3] + rng.normal(scale=0.03, size=3),
+        )
+        for _ in range(11)
+    ]
+    cands = root / "cands.npy"
+    np.save(cands, np.stack(poses))
+    empty = root / "empty-memory"
+    MemoryStore(empty)
+    return {
+        "root": root,
+        "memory": root / "memory",
+        "scene": scene_path,
+        "cands": cands,
+        "empty": empty,
+    }
+
+
+def _run(world, *args: str) -> tuple[int, str]:
+    """Exit code and stdout (JSON, summary) -- or, on failure, stderr (the error line;
+    model-loading progress bars also go to stderr and are dropped here)."""
+    base = ["--scene", str(world["scene"]), "--memory", str(world["memory"])]
+    res = CliRunner().invoke(predict, [*base, *args])
+    if res.exit_code == 0:
+        return 0, res.stdout
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith(("Error", "Usage", "Try"))]
+    return res.exit_code, "\n".join(lines) if res.exit_code == 1 else res.stderr
+
+
+def test_predict_writes_the_whole_result_as_json(world):
+    out = world["root"] / "result.json"
+    code, text = _run(
+        world, "--task", "pour water", "--candidates", str(world["cands"]), "--out", str(out)
+    )
+    assert code == 0, text
+    assert "wrote" in text and "thing-pour" in text
+    doc = json.loads(out.read_text())
+    assert doc["retrieved_id"] == "thing-pour" and doc["grasp_format"] == "internal"
+    for key in ("transferred_grasp", "chosen_grasp", "T_scene_from_memory"):
+        assert np.asarray(doc[key]).shape == (4, 4)
+    # the transferred grasp is the memory grasp carried by the written alignment
+    T = np.asarray(doc["T_scene_from_memory"])
+    assert np.allclose(doc["transferred_grasp"], T @ G_MEMORY, atol=1e-9)
+    dt, da = grasp_error(T, T_SCENE)  # another sampling of the object: a few degrees
+    assert dt < 0.003 and da < 3.0
+    # ranked candidates with every score, best first; the candidate on the truth wins
+    cands = doc["candidates"]
+    assert doc["n_candidates"] == len(cands) == 12
+    finals = [c["s_final"] for c in cands]
+    assert finals == sorted(finals, reverse=True)
+    assert sorted(c["index"] for c in cands) == list(range(12))
+    assert doc["chosen_from"] == "candidate" and doc["chosen_index"] == 0 == cands[0]["index"]
+    assert np.allclose(doc["chosen_grasp"], np.load(world["cands"])[0])
+    for c in cands:
+        assert c["s_task"] == pytest.approx(c["s_orientation"] + c["s_position"])
+        assert c["s_geo"] is None  # a 4x4 file has no quality: w_geo = 0
+    assert doc["weights"]["w_geo"] == 0.0
+    assert {"embed", "retrieval", "pca", "coarse", "icp", "rerank", "total"} <= set(
+        doc["timings_ms"]
+    )
+
+
+def test_without_out_the_json_goes_to_stdout(world):
+    code, text = _run(world, "--task", "cut", "--candidates", str(world["cands"]), "--top", "3")
+    assert code == 0, text
+    doc = json.loads(text)
+    assert doc["retrieved_id"] == "blob-cut"
+    assert len(doc["candidates"]) == 3 and doc["n_candidates"] == 12
+
+
+def test_grasps_are_written_in_the_convention_asked_for(world):
+    code, text = _run(world, "--task", "pour", "--candidates", str(world["cands"]))
+    internal = json.loads(text)
+    code, text = _run(
+        world,
+        "--task",
+        "pour",
+        "--candidates",
+        str(world["cands"]),
+        "--candidates-format",
+        "internal",
+        "--grasp-format",
+        "acronym",
+    )
+    assert code == 0, text
+    acr = json.loads(text)
+    for key in ("chosen_grasp", "transferred_grasp"):
+        assert np.allclose(acr[key], internal_to_acronym(np.asarray(internal[key]))[0])
+    assert np.allclose(
+        acr["candidates"][0]["pose"],
+        internal_to_acronym(np.asarray(internal["candidates"][0]["pose"]))[0],
+    )
+    code, text = _run(
+        world,
+        "--task",
+        "pour",
+        "--candidates",
+        str(world["cands"]),
+        "--candidates-format",
+        "internal",
+        "--grasp-format",
+        "graspnet",
+    )
+    gn = json.loads(text)
+    assert np.allclose(gn["chosen_grasp"], internal["chosen_grasp"])  # graspnet pose = internal
+    row = np.asarray(gn["chosen_grasp_graspnet_row"])
+    assert row.shape == (17,)
+    assert np.allclose(row[4:13].reshape(3, 3), np.asarray(internal["chosen_grasp"])[:3, :3])
+
+
+def test_sampled_candidates_and_zero_candidates(world):
+    code, text = _run(world, "--task", "pour", "--n-candidates", "30")
+    assert code == 0, text
+    doc = json.loads(text)
+    assert 0 < doc["n_candidates"] <= 30 and doc["candidates"][0]["s_geo"] is not None
+    assert "candidates" in doc["timings_ms"]
+    code, text = _run(world, "--task", "pour", "--n-candidates", "0")
+    assert code == 0, text
+    doc = json.loads(text)
+    assert doc["n_candidates"] == 0 and doc["candidates"] == []
+    assert doc["chosen_from"] == "transferred"
+    assert doc["chosen_grasp"] == doc["transferred_grasp"]
+    assert any("no grasp candidates" in n for n in doc["notes"])
+
+
+def test_ablation_flags(world):
+    code, text = _run(world, "--task", "pour", "--no-refine", "--geometry-only")
+    assert code == 0, text
+    doc = json.loads(text)
+    assert doc["refine"] is False and doc["chosen_from"] == "transferred"
+    assert doc["candidates"] == [] and doc["n_candidates"] == 0
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--task", "  "], "--task: must not be empty"),
+        (
+            ["--task", "pour", "--exclude-object", "thing", "--exclude-object", "blob"],
+            "nothing left",
+        ),
+        (["--task", "pour", "--candidates", "/nonexistent/c.npy"], "/nonexistent/c.npy"),
+    ],
+)
+def test_errors_are_one_line_without_a_traceback(world, args, message):
+    code, text = _run(world, *args)
+    assert code == 1
+    assert message in text and "Traceback" not in text
+    assert text.startswith("Error: ") and text.count("\n") == 0
+
+
+def test_a_missing_scene_or_memory_is_named(world, tmp_path):
+    res = CliRunner().invoke(
+        predict,
+        ["--scene", str(tmp_path / "nope.ply"), "--task", "pour", "--memory", str(world["memory"])],
+    )
+    assert res.exit_code == 1 and "nope.ply" in res.output
+    res = CliRunner().invoke(
+        predict,
+        ["--scene", str(world["scene"]), "--task", "pour", "--memory", str(tmp_path / "nomem")],
+    )
+    assert res.exit_code == 1 and "nomem" in res.output and not (tmp_path / "nomem").exists()
+    res = CliRunner().invoke(
+        predict, ["--scene", str(world["scene"]), "--task", "pour", "--memory", str(world["empty"])]
+    )
+    assert res.exit_code == 1 and "memory is empty" in res.output
+
+
+def test_an_out_file_in_a_missing_folder_is_refused_and_nothing_is_written(world, tmp_path):
+    out = tmp_path / "no" / "such" / "r.json"
+    code, text = _run(world, "--task", "pour", "--n-candidates", "0", "--out", str(out))
+    assert code == 1 and "does not exist" in text
+    assert not out.parent.exists()
+
+
+def test_an_unknown_grasp_format_is_a_usage_error(world):
+    code, text = _run(world, "--task", "pour", "--grasp-format", "ros")
+    assert code == 2 and "internal" in text and "acronym" in text
+
+
+def test_predict_is_wired_into_the_main_cli():
+    from grim_studio.cli import main
+
+    if "predict" not in main.commands:
+        pytest.skip("the lead has not registered `predict` in grim_studio.cli yet")
+    res = CliRunner().invoke(main, ["predict", "--help"])
+    assert res.exit_code == 0 and "--grasp-format" in res.output
