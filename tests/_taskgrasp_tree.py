@@ -14,7 +14,10 @@ others get the negative labels ``-1``, ``0`` and ``-2`` in turn. One pair is rej
 
 from __future__ import annotations
 
+import atexit
+import functools
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -155,3 +158,98 @@ def _write_splits(root: Path, lines: list[str], data: Path) -> None:
         (d / "test_split.txt").write_text("".join(ln + "\n" for ln in test))
         (d / "train_split.txt").write_text("".join(ln + "\n" for ln in train))
         (d / "val_split.txt").write_text("")
+
+
+# Plain class names the memory entries use (free text, as a person would type them).
+OBJECT_NAMES = {
+    "018_mug": "coffee mug",
+    "003_pan": "frying pan",
+    "064_spatula": "spatula",
+    "081_tongs": "tongs",
+}
+
+
+def build_memory(
+    tree: Tree,
+    store_dir: Path,
+    backbone: object,
+    text_encoder: object,
+    *,
+    n_points: int = 1500,
+    n_virtual_views: int = 3,
+    image_size: int = 224,
+) -> list[str]:
+    """A real memory store holding, for every accepted pair of the tree, the object's cloud (a
+    different subsample than the scan's, featurized from rendered views by ``backbone``), the
+    pair's reference grasp, the task (embedded by ``text_encoder``) and the object's plain name.
+    Returns the entry ids."""
+    from grim.features import featurize_cloud
+    from grim.memory import MemoryStore
+    from grim.types import FeatureCloud, Grasp, MemoryEntry
+
+    rng = np.random.default_rng(11)
+    store = MemoryStore(store_dir, create=True)
+    entries = []
+    for obj in OBJECTS:
+        pc = tree.clouds[obj]
+        pick = np.sort(rng.choice(len(pc), min(n_points, len(pc)), replace=False))
+        cloud = FeatureCloud(points=pc[pick, :3], colors=pc[pick, 3:])
+        cloud = featurize_cloud(
+            cloud, backbone, n_virtual_views=n_virtual_views, image_size=image_size
+        )
+        for task in OBJECTS[obj][1]:
+            ref = tree.references[(obj, task)]
+            entries.append(
+                MemoryEntry(
+                    id=f"{obj.replace('_', '-')}-{task.replace(' ', '-')}",
+                    object_name=OBJECT_NAMES[obj],
+                    task=task,
+                    cloud=cloud,
+                    grasp=Grasp(tree.grasps[obj][ref]),
+                    source="import",
+                    provenance="test fixture: a TaskGrasp object and its hand-made reference grasp",
+                    task_embedding=text_encoder.encode([task])[0],
+                    text_model=str(text_encoder.id),
+                )
+            )
+    store.add_many(entries)
+    return [e.id for e in entries]
+
+
+@dataclass(frozen=True)
+class World:
+    """A tree and a memory built from it, shared by the evaluation tests of one session.
+
+    Attributes:
+        tree: the official-layout TaskGrasp folder.
+        memory: the memory store folder (:func:`build_memory`).
+        views: rendered views per cloud used for the memory (pass the same to the scorer).
+        image_size: their side in pixels.
+    """
+
+    tree: Tree
+    memory: Path
+    views: int = 3
+    image_size: int = 224
+
+
+@functools.lru_cache(maxsize=2)
+def eval_world(data: Path) -> World:
+    """Build (once per test process) a tree with 3000-point clouds and its memory, featurized
+    by the process-wide default models of :mod:`grim.eval.scorers` (so scorers running in this
+    process reuse them). The folder is removed when the process exits."""
+    from grim.eval.scorers import shared_backbone, shared_text_encoder
+
+    root = Path(tempfile.mkdtemp(prefix="grim-eval-world-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
+    tree = build_tree(data, root / "taskgrasp", max_points=3000)
+    world = World(tree=tree, memory=root / "memory")
+    build_memory(
+        tree,
+        world.memory,
+        shared_backbone("efficientnet-lite0"),
+        shared_text_encoder("minilm"),
+        n_virtual_views=world.views,
+        image_size=world.image_size,
+    )
+    return world

@@ -8,11 +8,13 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
-from _taskgrasp_tree import build_tree
+from _taskgrasp_tree import OBJECTS, build_tree, eval_world
 from click.testing import CliRunner
 
 from grim.eval.metrics import METRIC_NAMES
+from grim.eval.taskgrasp import TaskGraspDataset
 from grim_studio.commands.eval import eval_group
 
 
@@ -139,3 +141,54 @@ def test_eval_taskgrasp_bad_root_and_fold_are_one_line_errors(tree, tmp_path: Pa
         ["taskgrasp", "--root", str(tree.root), "--fold", "2", "--method", "random"],
     )
     assert result.exit_code != 0 and "test_split.txt" in str(result.exception)
+
+
+METHODS = ("grim", "no-semantic", "no-refine", "random")
+
+
+@pytest.mark.slow
+def test_eval_taskgrasp_every_method_and_held_out_setting_end_to_end(
+    shared_data: Path, tmp_path: Path
+) -> None:
+    """The real pipeline on the official-layout tree with a real memory store: every method
+    under held-out objects and held-out tasks, plus the all-memory setting as a frame check
+    (with the test object itself in memory, ranking by nearness to the transferred grasp --
+    the rule the hand-made labels follow -- must be close to perfect)."""
+    world = eval_world(shared_data)
+    out = tmp_path / "out"
+    base = ["taskgrasp", "--root", str(world.tree.root), "--fold", "0", "--out", str(out)]
+    base += ["--memory", str(world.memory), "--workers", "1", "--json"]
+    base += ["--views", str(world.views), "--image-size", str(world.image_size)]
+    ds = TaskGraspDataset.open(world.tree.root)
+    reports = {}
+    for split in ("o", "t", "i"):
+        for method in METHODS if split != "i" else ("grim", "no-refine"):
+            result = _invoke([*base, "--split", split, "--method", method])
+            assert result.exit_code == 0, result.output
+            rep = json.loads(result.output)
+            reports[(method, split)] = rep
+            assert rep["n_pairs"] == len(ds.test_pairs(split, 0))
+            for rec_file in (out / "cache" / method / split / "0").glob("*.json"):
+                rec = json.loads(rec_file.read_text())
+                for p in rec["pairs"]:
+                    assert len(p["scores"]) == 25 and np.all(np.isfinite(p["scores"]))
+                    if method == "random":
+                        continue
+                    held = ds.held_out(split, (rec["object_id"], p["task"]))
+                    # The memory never answered from the held-out class or task.
+                    assert not held.excludes_object(p["info"]["retrieved_object"])
+                    assert not held.excludes_task(p["info"]["retrieved_task"])
+                    if split == "o":
+                        assert p["info"]["excluded_entries"] > 0
+    summary = (out / "report.md").read_text()
+    for method in METHODS:
+        assert f"| {method} |" in summary
+    i_refine = reports[("no-refine", "i")]
+    assert i_refine["mean"]["per_pair_mAP"] > 0.95
+    assert (
+        reports[("grim", "i")]["mean"]["per_pair_mAP"]
+        > i_refine["random"]["mean"]["per_pair_mAP"] + 0.2
+    )
+    # Features were computed once per object and reused by the other methods and splits.
+    n_objects = len(OBJECTS)
+    assert len(list((out / "features_cache" / "scene_features").glob("*.npz"))) == n_objects

@@ -120,7 +120,8 @@ class ScorerSpec:
         method: one of :data:`METHODS`.
         memory_dir: the memory store folder (pipeline methods).
         seed: seed of the ``random`` method.
-        options: extra keyword arguments for the pipeline scorer (backbone, text model ...).
+        options: keyword arguments for :class:`grim.eval.scorers.GrimScorer` (``backbone``,
+            ``cache_dir``, ``max_points``, ``n_virtual_views`` ...).
     """
 
     method: str

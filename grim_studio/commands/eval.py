@@ -192,6 +192,25 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
     show_default=True,
     help="Worker processes (objects are scored in parallel).",
 )
+@click.option(
+    "--backbone",
+    default=None,
+    help="Image backbone for the scenes [default: the one the memory was featurized with].",
+)
+@click.option(
+    "--views",
+    type=click.IntRange(1, 64),
+    default=6,
+    show_default=True,
+    help="Rendered views per scene when featurizing it (TaskGrasp stores no camera poses).",
+)
+@click.option(
+    "--image-size",
+    type=click.IntRange(64, 2048),
+    default=448,
+    show_default=True,
+    help="Side in pixels of the rendered views the backbone sees.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the run report as JSON.")
 def taskgrasp_cmd(
     root: Path,
@@ -201,6 +220,9 @@ def taskgrasp_cmd(
     memory_dir: Path,
     out_dir: Path,
     workers: int,
+    backbone: str | None,
+    views: int,
+    image_size: int,
     as_json: bool,
 ) -> None:
     """Score the test pairs of TaskGrasp's shipped splits and report both metric families."""
@@ -210,7 +232,18 @@ def taskgrasp_cmd(
 
     ds = TaskGraspDataset.open(root)
     folds = resolve_folds(ds, split, fold)
-    spec = ScorerSpec(method, None if method == "random" else str(memory_dir))
+    if method == "random":
+        spec = ScorerSpec(method)
+    else:
+        # Scene features and task embeddings are cached beside the results, so the other
+        # methods and splits featurize each object only once.
+        options = {
+            "backbone": backbone,
+            "n_virtual_views": views,
+            "image_size": image_size,
+            "cache_dir": str(out_dir / "features_cache"),
+        }
+        spec = ScorerSpec(method, str(memory_dir), options=options)
     results = [
         run_fold(
             root,
