@@ -1,0 +1,120 @@
+"""Quickstart: load the shipped memory, predict a task-oriented grasp on an example scene.
+
+    python examples/quickstart.py [--scene examples/scenes/mug_and_bowl] [--task drink]
+
+Steps (one library call each): read the RGB-D frame (:func:`grim.io.load_rgbd`), cut the target
+object out of it with the scene's instance mask (:func:`grim.io.rgbd_to_cloud`), lift image
+features onto it from the same frame (:func:`grim.features.featurize_cloud`), and ask GRIM
+(:class:`grim.pipeline.Grim`) for a grasp. The grasp is printed in the scene's world frame
+(``z`` up, the table at ``z = 0``) in GRIM's gripper convention (:mod:`grim.gripper`: origin
+between the finger pads, ``+x`` approach, ``+y`` closing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from grim.features.backbones import get_backbone
+from grim.features.lifting import featurize_cloud
+from grim.io import load_rgbd, rgbd_to_cloud
+from grim.memory import MemoryStore
+from grim.pipeline import Grim
+from grim.types import FeatureCloud, RGBDView
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "examples" / "scenes"
+
+
+@dataclass(frozen=True)
+class ExampleScene:
+    """An example scene folder, read.
+
+    Attributes:
+        folder: where it was read from.
+        meta: the parsed ``scene.json``.
+        view: the RGB-D frame (``T_world_from_camera`` set).
+        mask: ``(H, W)`` uint8 instance mask (0 = background, ``k`` = object ``k``).
+        target: the target object's cloud (world frame, coloured, no features yet).
+    """
+
+    folder: Path
+    meta: dict
+    view: RGBDView
+    mask: np.ndarray
+    target: FeatureCloud
+
+    @property
+    def target_object(self) -> dict:
+        """The target's record in ``scene.json`` (key, name, pose ...)."""
+        return self.meta["objects"][self.meta["target"]]
+
+    @property
+    def tasks(self) -> list[str]:
+        return [t["task"] for t in self.meta["tasks"]]
+
+
+def load_example_scene(folder: Path) -> ExampleScene:
+    """Read an example scene written by ``examples/render_scenes.py``."""
+    import cv2
+
+    meta = json.loads((folder / "scene.json").read_text(encoding="utf-8"))
+    files = meta["files"]
+    view = load_rgbd(
+        folder / files["color"],
+        folder / files["depth"],
+        folder / files["intrinsics"],
+        depth_scale=meta["depth_scale"],
+        pose=folder / files["camera_pose"],
+    )
+    mask = cv2.imread(str(folder / files["mask"]), cv2.IMREAD_UNCHANGED)
+    target_id = meta["objects"][meta["target"]]["mask_id"]
+    target, _ = rgbd_to_cloud(view, mask=mask == target_id)
+    return ExampleScene(folder, meta, view, mask, target)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scene", type=Path, default=SCENES / "mug_and_bowl")
+    parser.add_argument("--task", default=None, help="task text (default: the scene's first)")
+    parser.add_argument("--memory", type=Path, default=ROOT / "memory_store")
+    args = parser.parse_args()
+
+    scene = load_example_scene(args.scene)
+    task = args.task or scene.tasks[0]
+    store = MemoryStore(args.memory, create=False)
+    backbone = get_backbone("efficientnet-lite0")  # the backbone the shipped memory was built with
+    # features from the real frame the object was seen in (no virtual renders needed)
+    cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
+
+    grim = Grim(store, backbone=backbone)
+    pred = grim.predict(cloud, task)
+
+    grasp = pred.chosen
+    R, t = grasp.pose[:3, :3], grasp.pose[:3, 3]
+    hit = pred.retrieval.best
+    print(f"scene   {scene.meta['name']}: {scene.meta['description']}")
+    print(
+        f"object  {scene.target_object['name']} ({len(scene.target)} points from the depth frame)"
+    )
+    print(f"task    {task!r}")
+    print(
+        f"memory  {len(store)} entries; retrieved {pred.retrieved_id!r} ({pred.entry.task!r} on a {pred.entry.object_name}), similarity {hit.joint:.3f} (visual {hit.visual:.3f}, task {hit.task_score:.3f})"
+    )
+    print(f"grasp   ({pred.chosen_from}) in the world frame, gripper convention of grim.gripper:")
+    print(f"  centre   [{t[0]:+.4f}, {t[1]:+.4f}, {t[2]:+.4f}] m")
+    print(f"  approach [{R[0, 0]:+.3f}, {R[1, 0]:+.3f}, {R[2, 0]:+.3f}]")
+    print(f"  closing  [{R[0, 1]:+.3f}, {R[1, 1]:+.3f}, {R[2, 1]:+.3f}]")
+    print(f"  width    {grasp.width * 1000:.1f} mm")
+    print("  pose (T_world_from_gripper):")
+    for row in grasp.pose:
+        print("    " + "  ".join(f"{v:+.4f}" for v in row))
+    print(f"time    {pred.timings_ms['total'] / 1000:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
