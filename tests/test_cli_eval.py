@@ -192,3 +192,19 @@ def test_eval_taskgrasp_every_method_and_held_out_setting_end_to_end(
     # Features were computed once per object and reused by the other methods and splits.
     n_objects = len(OBJECTS)
     assert len(list((out / "features_cache" / "scene_features").glob("*.npz"))) == n_objects
+
+
+def test_eval_is_wired_into_grim_studio(shared_data: Path) -> None:
+    from grim_studio.cli import main
+
+    res = shared_data / "graspgpt_results"
+    misc = shared_data / "taskgrasp" / "misc.pkl"
+    result = CliRunner().invoke(
+        main, ["eval", "metrics", "--pairs", str(res / "t_split_0.json"), "--misc", str(misc)]
+    )
+    assert result.exit_code == 0, result.output
+    assert "per_pair_mAP  0.828" in result.output
+    # GRIM's own errors become one line and exit code 1, not a traceback.
+    bad = CliRunner().invoke(main, ["eval", "taskgrasp", "--root", str(res)])
+    assert bad.exit_code == 1
+    assert "not a TaskGrasp dataset folder" in bad.output and "Traceback" not in bad.output

@@ -4,6 +4,7 @@ summary puts ours beside the paper's numbers (method x setting), and the PR plot
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -77,3 +78,15 @@ def test_one_run_is_one_method_and_one_split() -> None:
         report.run_report([_fold("grim", "o", 0, 1), _fold("grim", "t", 0, 1)])
     with pytest.raises(InputError, match="no fold results"):
         report.run_report([])
+
+
+def test_without_matplotlib_the_numbers_are_still_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # matplotlib is the optional `eval` extra: simulate an install without it.
+    for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    paths = report.write_run([_fold("grim", "t", 0, seed=1)], tmp_path)
+    assert "png" not in paths and not list(tmp_path.glob("*.png"))
+    assert paths["json"].is_file() and paths["summary_md"].is_file()

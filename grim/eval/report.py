@@ -20,6 +20,7 @@ here (the ``eval`` extra).
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,8 @@ import numpy as np
 from grim.errors import InputError, LoadError
 from grim.eval.metrics import METRIC_NAMES, precision_recall_curve
 from grim.eval.runner import FoldResult, write_json_atomic
+
+log = logging.getLogger(__name__)
 
 SETTINGS: tuple[tuple[str, str], ...] = (
     ("i", "All data"),
@@ -212,8 +215,9 @@ def plot_precision_recall(results: Sequence[FoldResult], path: Path | str) -> Pa
 
 
 def write_run(results: Sequence[FoldResult], out: Path | str, dataset: str = "") -> dict[str, Path]:
-    """Write ``report_<method>_<split>.{json,md,png}`` under ``out``, then refresh the folder's
-    summary (:func:`write_summary`). Returns the paths written."""
+    """Write ``report_<method>_<split>.{json,md}`` and ``pr_<method>_<split>.png`` under
+    ``out``, then refresh the folder's summary (:func:`write_summary`). Returns the paths
+    written (without ``"png"`` when matplotlib is not installed: a warning is logged)."""
     out = Path(out)
     report = run_report(results, dataset)
     stem = f"report_{report['method']}_{report['split']}"
@@ -224,7 +228,14 @@ def write_run(results: Sequence[FoldResult], out: Path | str, dataset: str = "")
     }
     write_json_atomic(paths["json"], report)
     paths["md"].write_text(run_markdown(report) + "\n", encoding="utf-8")
-    plot_precision_recall(results, paths["png"])
+    try:
+        plot_precision_recall(results, paths["png"])
+    except ImportError:  # matplotlib is the `eval` extra; the numbers do not need it
+        log.warning(
+            "matplotlib is not installed: no precision-recall plot (pip install "
+            "'grim-studio[eval]')"
+        )
+        del paths["png"]
     paths.update(write_summary(out))
     return paths
 
