@@ -41,11 +41,16 @@ and a neighbour's ``v`` (both centred on the joint mean by the PCA): ``"cosine"`
 ``1 - cos(u, v)`` in ``[0, 2]``; ``"sqeuclidean"`` is ``|u - v|^2 / (2 * total PCA variance)``,
 which is ~1 on average for unrelated points. See :class:`AlignConfig` for the measured choice.
 
-Speed: the coarse search subsamples the memory cloud (``coarse_points``, seeded) and the scene
-cloud (``target_points``), builds ONE KD-tree on the target and queries every rotation's points
-in ONE batched call; ICP runs all starts at once in NumPy (one KD-tree query per iteration for all
-starts, batched Kabsch). ``icp_backend="open3d"`` runs open3d's point-to-point ICP instead, one
-iteration at a time from the previous transform so that every iteration is recorded.
+Speed: the coarse search queries at most ``coarse_points`` (128, seeded subsample) points of the
+query cloud against ONE KD-tree of at most ``target_points`` (2048) points of the other, all 208
+rotations in ONE batched call; ICP runs the 10 starts at once in NumPy on ``icp_points`` (128)
+points (one KD-tree query per iteration for all starts, batched Kabsch), then the chosen run is
+polished on ``icp_polish_points`` (1024). Measured on the real mug (fused cloud vs a partial
+view, 20 off-grid seeds): 128 coarse / 128 ICP points keep 20/20 successes with 1.1 deg median
+error after the polish, at a third of the CPU time of 256 / 256 without it.
+``icp_backend="open3d"`` runs open3d's point-to-point ICP instead, one iteration per call from
+the previous transform so that every iteration is recorded (same result; slower, see
+``benchmarks/bench_pipeline.py``). BLAS is limited to one thread inside :func:`align`.
 """
 
 from __future__ import annotations
@@ -116,6 +121,9 @@ class AlignConfig:
         icp_backend: ``"numpy"`` (all starts batched) or ``"open3d"``.
         icp_points: at most this many query points in ICP (seeded subsample).
         icp_max_iterations: iteration cap per ICP run.
+        icp_polish_points: the chosen run then continues on this many query points (seeded
+            subsample) -- the 10 starts are refined on few points, the winner on many.
+        icp_polish_iterations: iteration cap of that polish (0: no polish).
         icp_max_distance: correspondence cut-off, as a fraction of the scene's RMS radius.
         icp_tolerance: a run stops when one iteration moves its pose by less than this: the
             rotation angle in radians plus the translation in normalised units.
@@ -140,12 +148,14 @@ class AlignConfig:
     dissimilarity: Dissimilarity = "cosine"
     normalization: Normalization = "scene_rms"
     direction: Direction = "scene_to_memory"
-    coarse_points: int = 256
+    coarse_points: int = 128
     target_points: int = 2048
     icp: bool = True
     icp_backend: IcpBackend = "numpy"
-    icp_points: int = 256
+    icp_points: int = 128
     icp_max_iterations: int = 30
+    icp_polish_points: int = 1024
+    icp_polish_iterations: int = 10
     icp_max_distance: float = 0.25
     icp_tolerance: float = 1e-3
     icp_select: IcpSelect = "gated"
@@ -168,10 +178,9 @@ class AlignConfig:
         ):
             val = getattr(self, name)
             need(isinstance(val, int) and val >= 1, f"{name} must be an integer >= 1, got {val!r}")
-        need(
-            isinstance(self.icp_max_iterations, int) and self.icp_max_iterations >= 0,
-            f"icp_max_iterations must be an integer >= 0, got {self.icp_max_iterations!r}",
-        )
+        for name in ("icp_max_iterations", "icp_polish_iterations", "icp_polish_points"):
+            val = getattr(self, name)
+            need(isinstance(val, int) and val >= 0, f"{name} must be an integer >= 0, got {val!r}")
         for name in ("w_geo", "w_feat", "icp_tolerance", "icp_gate"):
             val = getattr(self, name)
             need(np.isfinite(val) and val >= 0, f"{name} must be finite and >= 0, got {val!r}")
@@ -205,6 +214,10 @@ class IcpRun:
             the query points (``c`` the ICP cut-off), i.e. ``fitness * (rmse / c)^2 +
             (1 - fitness)``, in ``[0, 1]``.
         in_gate: whether ``truncated_error`` is within ``icp_gate`` of the best run's.
+        polish_from: for the chosen run, the row where the polish on ``icp_polish_points``
+            points began (rows from it on are measured on those points); else ``None``.
+            ``cost``, ``truncated_error`` and ``in_gate`` are what the selection saw, before the
+            polish.
     """
 
     start: int
@@ -215,6 +228,7 @@ class IcpRun:
     cost: float
     truncated_error: float
     in_gate: bool
+    polish_from: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("transforms", "fitness", "rmse"):
@@ -417,6 +431,16 @@ def _step_size(T_old: np.ndarray, T_new: np.ndarray) -> np.ndarray:
     return np.arccos(cos) + np.linalg.norm(T_new[:, :3, 3] - T_old[:, :3, 3], axis=1)
 
 
+_PARALLEL_QUERY_MIN = 8192
+
+
+def _workers(n_queries: int) -> int:
+    """KD-tree query threads: all cores for big batches; one for small ones, where starting
+    the threads costs more than it saves (measured on the 2-core machine: a 2,560-point ICP
+    query takes 2.3 ms on one thread, 2.7 ms on two)."""
+    return -1 if n_queries >= _PARALLEL_QUERY_MIN else 1
+
+
 def _to_h(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.zeros(R.shape[:-2] + (4, 4))
     T[..., :3, :3] = R
@@ -452,7 +476,7 @@ class _Problem:
         all poses' points in ONE KD-tree query."""
         s, nq = len(R), len(self.query)
         pts = np.einsum("sij,nj->sni", R, self.query) + t[:, None, :]
-        d, idx = self.tree.query(pts.reshape(-1, 3), k=self.k, workers=-1)
+        d, idx = self.tree.query(pts.reshape(-1, 3), k=self.k, workers=_workers(s * nq))
         d = d.reshape(s, nq, self.k)
         geo = (d * d).mean(axis=(1, 2))
         if self.query_feat is None or self.tree_feat is None:
@@ -497,7 +521,9 @@ def _icp_numpy(
     while active.size:
         R, t = cur[active, :3, :3], cur[active, :3, 3]
         pts = np.matmul(src, np.swapaxes(R, 1, 2)) + t[:, None, :]
-        d, idx = tree.query(pts.reshape(-1, 3), k=1, workers=-1, distance_upper_bound=max_dist)
+        d, idx = tree.query(
+            pts.reshape(-1, 3), k=1, workers=_workers(pts.size // 3), distance_upper_bound=max_dist
+        )
         d = d.reshape(len(active), n)
         inl = np.isfinite(d)
         cnt = inl.sum(axis=1)
@@ -735,20 +761,13 @@ def _align(
         src_icp = q_all[ii]
         full_tree = cKDTree(t_all) if len(t_all) > len(t_pts) else tree
         T0_q = T_start_norm if cfg.direction == "memory_to_scene" else _inv_h(T_start_norm)
-        if cfg.icp_backend == "numpy":
-            runs = _icp_numpy(
-                src_icp,
-                full_tree,
-                t_all,
-                T0_q,
-                max_dist,
-                cfg.icp_max_iterations,
-                cfg.icp_tolerance,
-            )
-        else:
-            runs = _icp_open3d(
-                src_icp, t_all, T0_q, max_dist, cfg.icp_max_iterations, cfg.icp_tolerance
-            )
+
+        def run_icp(src: np.ndarray, T0: np.ndarray, iters: int) -> list[IcpHistory]:
+            if cfg.icp_backend == "numpy":
+                return _icp_numpy(src, full_tree, t_all, T0, max_dist, iters, cfg.icp_tolerance)
+            return _icp_open3d(src, t_all, T0, max_dist, iters, cfg.icp_tolerance)
+
+        runs = run_icp(src_icp, T0_q, cfg.icp_max_iterations)
         finals_q = np.stack([r[0][-1] for r in runs])
         finals_sm = finals_q if cfg.direction == "memory_to_scene" else _inv_h(finals_q)
         g2, f2 = prob.costs(*q_pose(finals_sm[:, :3, :3], finals_sm[:, :3, 3]))
@@ -767,6 +786,21 @@ def _align(
             chosen = int(np.flatnonzero(tie)[0])
         else:
             chosen = int(np.lexsort((rmse_end, -fit_end))[0])
+        # polish the chosen run on more points (its record goes on: rows >= polish_from)
+        polish_from = None
+        n_polish = min(cfg.icp_polish_points, len(q_all))
+        if cfg.icp_polish_iterations > 0 and n_polish > len(src_icp):
+            src_fine = q_all[_subsample(len(q_all), n_polish, rng)]
+            Ts, fit, rmse, conv = runs[chosen]
+            P_T, P_f, P_r, P_conv = run_icp(src_fine, Ts[-1:], cfg.icp_polish_iterations)[0]
+            if len(P_T) > 1:
+                polish_from = len(Ts)
+                runs[chosen] = (
+                    np.concatenate([Ts, P_T[1:]]),
+                    np.concatenate([fit, P_f[1:]]),
+                    np.concatenate([rmse, P_r[1:]]),
+                    P_conv,
+                )
         for j, (Ts, fit, rmse, conv) in enumerate(runs):
             Ts_sm = Ts if cfg.direction == "memory_to_scene" else _inv_h(Ts)
             icp_runs.append(
@@ -779,15 +813,19 @@ def _align(
                     cost=float(run_costs[j]),
                     truncated_error=float(trunc[j]),
                     in_gate=bool(gate[j]),
+                    polish_from=polish_from if j == chosen else None,
                 )
             )
         T_final = icp_runs[chosen].T_scene_from_memory
-        fitness, rmse_m = float(fit_end[chosen]), float(rmse_end[chosen] * scale)
+        fitness = float(icp_runs[chosen].fitness[-1])
+        rmse_m = float(icp_runs[chosen].rmse[-1])
     else:
         chosen = 0
         T_best_q = q_pose(rots[top[:1]], np.zeros((1, 3)))
         pts = np.einsum("sij,nj->sni", T_best_q[0], q_all)[0]
-        d, _ = cKDTree(t_all).query(pts, k=1, workers=-1, distance_upper_bound=max_dist)
+        d, _ = cKDTree(t_all).query(
+            pts, k=1, workers=_workers(len(pts)), distance_upper_bound=max_dist
+        )
         inl = np.isfinite(d)
         fitness = float(inl.mean())
         rmse_m = float(np.sqrt((d[inl] ** 2).mean()) * scale) if inl.any() else 0.0

@@ -422,7 +422,7 @@ class Grim:
         if entry_id is None:
             hit_id = retrieval.best.entry_id
         else:
-            kept = {h.entry_id for h in retrieval.hits}
+            kept = set(retrieval.entry_ids)
             if entry_id not in kept:
                 raise InputError(
                     f"entry_id {entry_id!r} is not among the {len(kept)} entries left by the "

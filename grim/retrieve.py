@@ -14,6 +14,7 @@ zero row in the index, so that component scores 0 for it (it can still be retrie
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -51,26 +52,71 @@ class RetrievalHit:
     index_row: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RetrievalResult:
     """The ranked memory for one query.
 
+    The scores are kept as arrays (``rows``, ``joint``, ``visual``, ``task_scores``, best
+    first); :attr:`hits` builds the per-entry records from them on first use.
+
     Attributes:
-        hits: the hits, best first (all kept entries, or the ``top_k`` best).
+        index: the index that was searched.
+        rows: ``(H,)`` index rows of the kept entries, best first (all kept, or ``top_k``).
+        joint: ``(H,)`` their joint scores.
+        visual: ``(H,)`` their visual cosines.
+        task_scores: ``(H,)`` their task cosines.
         excluded: how many entries the object / task filters removed.
         n_entries: entries in the memory before filtering.
         alpha: the visual weight used.
     """
 
-    hits: tuple[RetrievalHit, ...]
+    index: MemoryIndex
+    rows: np.ndarray
+    joint: np.ndarray
+    visual: np.ndarray
+    task_scores: np.ndarray
     excluded: int
     n_entries: int
     alpha: float
 
+    def __post_init__(self) -> None:
+        for name in ("rows", "joint", "visual", "task_scores"):
+            arr = np.array(getattr(self, name), copy=True)
+            arr.flags.writeable = False
+            object.__setattr__(self, name, arr)
+
+    def __len__(self) -> int:
+        return int(len(self.rows))
+
+    def hit(self, rank: int) -> RetrievalHit:
+        """The hit at ``rank`` (0 = best)."""
+        r = int(self.rows[rank])
+        idx = self.index
+        return RetrievalHit(
+            entry_id=idx.ids[r],
+            object_name=idx.object_names[r],
+            task=idx.tasks[r],
+            joint=float(self.joint[rank]),
+            visual=float(self.visual[rank]),
+            task_score=float(self.task_scores[rank]),
+            rank=int(rank),
+            index_row=r,
+        )
+
+    @functools.cached_property
+    def hits(self) -> tuple[RetrievalHit, ...]:
+        """Every kept hit as a record, best first."""
+        return tuple(self.hit(k) for k in range(len(self.rows)))
+
     @property
     def best(self) -> RetrievalHit:
         """The top hit (there is always at least one)."""
-        return self.hits[0]
+        return self.hit(0)
+
+    @property
+    def entry_ids(self) -> tuple[str, ...]:
+        """Ids of the kept hits, best first."""
+        return tuple(self.index.ids[int(r)] for r in self.rows)
 
 
 def _norm_key(text: str) -> str:
@@ -186,17 +232,13 @@ def retrieve(
     order = rows[np.argsort(-joint[rows], kind="stable")]
     if top_k is not None:
         order = order[:top_k]
-    hits = tuple(
-        RetrievalHit(
-            entry_id=index.ids[r],
-            object_name=index.object_names[r],
-            task=index.tasks[r],
-            joint=float(joint[r]),
-            visual=float(visual[r]),
-            task_score=float(task[r]),
-            rank=rank,
-            index_row=int(r),
-        )
-        for rank, r in enumerate(order)
+    return RetrievalResult(
+        index=index,
+        rows=order,
+        joint=joint[order],
+        visual=visual[order],
+        task_scores=task[order],
+        excluded=excluded,
+        n_entries=m,
+        alpha=alpha,
     )
-    return RetrievalResult(hits=hits, excluded=excluded, n_entries=m, alpha=alpha)

@@ -135,6 +135,25 @@ def test_every_icp_iteration_is_recorded_from_its_coarse_start():
     assert set(tr.timings_ms) == {"pca", "coarse", "icp"}
 
 
+def test_the_chosen_run_is_polished_on_more_points_and_the_rest_are_not():
+    memory = _object()
+    scene = memory.transformed(
+        _pose(Rotation.from_euler("xyz", [0.3, 0.6, -1.2]).as_matrix(), [0, 0, 0])
+    )
+    res = align(memory, scene, AlignConfig(icp_points=64, icp_polish_points=512))
+    runs = res.trace.icp_runs
+    chosen = runs[res.trace.chosen]
+    assert chosen.polish_from is not None and 1 <= chosen.polish_from <= chosen.n_iterations
+    assert all(r.polish_from is None for i, r in enumerate(runs) if i != res.trace.chosen)
+    # fitness on 64 points moves in steps of 1/64, on 512 points in steps of 1/512
+    pre, post = chosen.fitness[: chosen.polish_from], chosen.fitness[chosen.polish_from :]
+    assert np.allclose(pre * 64, np.round(pre * 64)) and np.allclose(
+        post * 512, np.round(post * 512)
+    )
+    off = align(memory, scene, AlignConfig(icp_points=64, icp_polish_iterations=0))
+    assert all(r.polish_from is None for r in off.trace.icp_runs)
+
+
 def test_open3d_icp_and_the_batched_numpy_icp_agree():
     memory = _object()
     T_true = _pose(Rotation.from_euler("xyz", [0.5, 0.1, -0.7]).as_matrix(), [0.05, 0, 0])

@@ -95,7 +95,7 @@ def prediction_to_json(pred: Any, grasp_format: str = "internal", top: int | Non
                 "visual": h.visual,
                 "task_score": h.task_score,
             }
-            for h in pred.retrieval.hits[:10]
+            for h in (pred.retrieval.hit(k) for k in range(min(10, len(pred.retrieval))))
         ],
         "excluded_entries": pred.retrieval.excluded,
         "grasp_format": grasp_format,
