@@ -28,6 +28,7 @@ import dataclasses
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -148,29 +149,39 @@ def _warp_crop(color: np.ndarray, left: float, top: float, side: float, size: in
     )
 
 
-def _sample(fmap: np.ndarray, uv: np.ndarray, width: float, height: float) -> np.ndarray:
-    """Bilinear samples ``(M, C)`` of a ``(C, h, w)`` map covering a ``width x height`` image."""
+def _sample_torch(fmap: Any, uv: np.ndarray, width: float, height: float) -> Any:
+    """Bilinear samples, a ``(M, C)`` float32 tensor, of a ``(C, h, w)`` tensor map covering a
+    ``width x height`` image, at pixel coordinates ``uv`` (centres at integers)."""
     import torch
     import torch.nn.functional as F
 
     gx = (uv[:, 0] + 0.5) / width * 2.0 - 1.0
     gy = (uv[:, 1] + 0.5) / height * 2.0 - 1.0
     grid = torch.from_numpy(np.stack([gx, gy], axis=1).astype(np.float32)).view(1, 1, -1, 2)
-    fm = torch.from_numpy(np.ascontiguousarray(fmap, dtype=np.float32))[None]
-    out = F.grid_sample(fm, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    return out[0, :, 0, :].T.numpy()
+    out = F.grid_sample(
+        fmap[None], grid, mode="bilinear", padding_mode="border", align_corners=False
+    )
+    return out[0, :, 0, :].T.contiguous()
+
+
+def _sample(fmap: np.ndarray, uv: np.ndarray, width: float, height: float) -> np.ndarray:
+    """NumPy version of :func:`_sample_torch`: ``(M, C)`` float32 samples."""
+    import torch
+
+    fm = torch.from_numpy(np.ascontiguousarray(fmap, dtype=np.float32))
+    return np.asarray(_sample_torch(fm, uv, width, height).numpy())
 
 
 def _nn_fill(points: np.ndarray, features: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Copy, IN PLACE, the feature of the nearest seen point onto every unseen point."""
     from scipy.spatial import cKDTree
 
-    out = features.copy()
-    miss = ~seen
-    if np.any(miss):
-        tree = cKDTree(points[seen])
-        _, nn = tree.query(points[miss], k=1)
-        out[miss] = features[seen][nn]
-    return out
+    miss = np.nonzero(~seen)[0]
+    if len(miss):
+        hit = np.nonzero(seen)[0]
+        _, nn = cKDTree(points[hit]).query(points[miss], k=1)
+        features[miss] = features[hit[nn]]
+    return features
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -218,7 +229,11 @@ def lift_features(
         raise InputError(f"crop_margin: must be in [0, 2], got {crop_margin}")
 
     n = len(pts)
-    acc = np.zeros((n, int(backbone.feature_dim)), dtype=np.float64)
+    import torch
+    import torch.nn.functional as F
+
+    # float32 torch accumulators: with 1280-d features NumPy float64 copies dominated the time
+    acc = torch.zeros((n, int(backbone.feature_dim)), dtype=torch.float32)
     count = np.zeros(n, dtype=np.int32)
 
     # (visible indices, uv in the backbone's input image, input image, input size)
@@ -243,12 +258,15 @@ def lift_features(
         )
 
     def consume(batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
-        fmaps = backbone.extract_batch([img for _, _, img in batch])
-        for (idx, uv_in, img), fmap in zip(batch, fmaps, strict=True):
-            h, w = img.shape[:2]
-            f = _unit_rows(_sample(fmap, uv_in, float(w), float(h)).astype(np.float64))
-            acc[idx] += f
-            count[idx] += 1
+        fmaps = torch.from_numpy(
+            np.ascontiguousarray(backbone.extract_batch([img for _, _, img in batch]), np.float32)
+        )
+        with torch.inference_mode():
+            for (idx, uv_in, img), fmap in zip(batch, fmaps, strict=True):
+                h, w = img.shape[:2]
+                f = F.normalize(_sample_torch(fmap, uv_in, float(w), float(h)), dim=1)
+                acc.index_add_(0, torch.from_numpy(idx), f)
+                count[idx] += 1
 
     if crop_size is None:
         for job in jobs:  # whole images may differ in size: one at a time
@@ -259,9 +277,9 @@ def lift_features(
             consume(jobs[start : start + step])
 
     seen = count > 0
-    feats = np.zeros_like(acc)
-    feats[seen] = acc[seen] / count[seen, None]
-    feats = _unit_rows(_nn_fill(pts, feats, seen)).astype(np.float32)
+    with torch.inference_mode():
+        mean = F.normalize(acc, dim=1).numpy()  # the mean direction: same as normalising sum
+    feats = _nn_fill(pts, np.array(mean, dtype=np.float32, copy=False), seen)
     return LiftResult(
         features=feats, seen_count=count, filled=~seen, feature_model=str(backbone.id)
     )
