@@ -41,6 +41,26 @@ and a neighbour's ``v`` (both centred on the joint mean by the PCA): ``"cosine"`
 ``1 - cos(u, v)`` in ``[0, 2]``; ``"sqeuclidean"`` is ``|u - v|^2 / (2 * total PCA variance)``,
 which is ~1 on average for unrelated points. See :class:`AlignConfig` for the measured choice.
 
+Measured on real data (``benchmarks/bench_pipeline.py --accuracy``: TaskGrasp 018_mug, memory =
+fused scan with annotated grasp 0, scene = one real partial view lifted from its own image, 20
+seeded rotations off the grid; success = transferred grasp within 2 cm and 20 deg):
+
+=====================================  =========  =======================
+case                                   success    median error
+=====================================  =========  =======================
+fused -> view 0                        20/20      0.3 cm / 2.4 deg
+fused -> view 0, geometry only         11/20      1.1 cm / 10.8 deg
+fused -> view 2                        20/20      0.08 cm / 0.6 deg
+fused -> view 2, geometry only         20/20      0.08 cm / 0.6 deg
+view 0 -> view 2 (partial-partial)     0/20       2.7 cm / 28.7 deg
+view 0 -> view 2, geometry only        4/20       2.5 cm / 26.9 deg
+=====================================  =========  =======================
+
+Partial-to-partial fails in a consistent way: the two views see different sides of the mug, and
+point-to-point ICP started AT the true pose drifts 17-21 deg about the mug's axis (to a pose
+where 92 % of view 2 lies within 1 cm of view 0, against 87 % at the truth), so no start and no
+selection rule recovers it; a cut-off of 5 mm still drifts 6 deg.
+
 Speed: the coarse search queries at most ``coarse_points`` (128, seeded subsample) points of the
 query cloud against ONE KD-tree of at most ``target_points`` (2048) points of the other, all 208
 rotations in ONE batched call; ICP runs the 10 starts at once in NumPy on ``icp_points`` (128)

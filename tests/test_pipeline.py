@@ -339,7 +339,8 @@ def test_on_the_real_mug_the_grasp_transfers_from_the_fused_scan_to_a_single_vie
     partial cloud of one view, in the same object frame, moved by a seeded random rotation off
     the grid and a translation. The transferred grasp lands within 2 cm and 20 deg of the
     annotated grasp moved the same way in >= 18 of 20 seeds (measured: 20/20 for both views,
-    median error 0.3 cm / 2.8 deg for view 0, 0.1 cm / 1.1 deg for view 2)."""
+    median error 0.3 cm / 2.4 deg for view 0, 0.08 cm / 0.6 deg for view 2; the geometry-only
+    ablation and the partial-to-partial case are measured in benchmarks/bench_pipeline.py)."""
     mug = mug_data(mug_scan)
     cfg = dataclasses.replace(CFG, backbone="efficientnet-lite0", refine=False)
     ok, errs = _transfer_successes(_real_memory(mug), mug.views[view], mug, cfg)
