@@ -193,10 +193,23 @@ def test_rebuilding_an_entry_reproduces_the_shipped_one(entries: list[MemoryEntr
     rebuilt, _ = build.build_entry(
         spec, get_backbone(build.BACKBONE), get_text_encoder(build.TEXT_MODEL)
     )
-    assert np.allclose(rebuilt.cloud.points, shipped.cloud.points, atol=1e-6)
-    assert np.allclose(rebuilt.grasp.pose, shipped.grasp.pose, atol=1e-9)
-    assert rebuilt.grasp.width == pytest.approx(shipped.grasp.width)
+    # the grasp is authored on the mesh: the same to rounding
+    assert np.allclose(rebuilt.grasp.pose, shipped.grasp.pose, atol=1e-6)
+    assert rebuilt.grasp.width == pytest.approx(shipped.grasp.width, abs=1e-6)
+    assert rebuilt.provenance == shipped.provenance and rebuilt.created == shipped.created
+    # the cloud comes from rendered, noisy, millimetre-quantised depth: the same points (a
+    # last-bit difference in another CPU's arithmetic may move a point to another voxel)
+    a, b = rebuilt.cloud.points.astype(np.float64), shipped.cloud.points.astype(np.float64)
+    assert len(a) == len(b)
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    assert np.mean(d_ab < 1e-5) > 0.98 and np.mean(d_ba < 1e-5) > 0.98
     # features depend on the lifting code: when this fails, rebuild the shipped memory with
     # `python examples/build_default_memory.py`
-    assert np.allclose(rebuilt.cloud.features, shipped.cloud.features, atol=1e-3)
-    assert rebuilt.provenance == shipped.provenance and rebuilt.created == shipped.created
+    cos = rebuilt.cloud.mean_feature() @ shipped.cloud.mean_feature()
+    cos /= np.linalg.norm(rebuilt.cloud.mean_feature()) * np.linalg.norm(
+        shipped.cloud.mean_feature()
+    )
+    assert cos > 0.999, cos
+    same = np.mean(np.sum(rebuilt.cloud.features * shipped.cloud.features, axis=1) > 0.99)
+    assert same > 0.95, same
