@@ -360,6 +360,8 @@ def render_views(
     Returns views with ``T_world_from_camera`` set, in the points' frame; ``depth`` is the
     z-buffer (0 = background).
     """
+    import torch
+
     pts = as_array(points, "points", shape=(None, 3), min_rows=1)
     n = len(pts)
     cols = None if colors is None else as_array(colors, "colors", shape=(n, 3), dtype=None)
@@ -403,6 +405,7 @@ def render_views(
     else:
         nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     splat_limit = 1.5 * (splat_world if fixed_rad is None else np.full(n, np.inf))
+    limit2 = (splat_limit**2).astype(np.float32)
 
     bg = np.asarray(background, dtype=np.uint8)
     views: list[RGBDView] = []
@@ -444,6 +447,8 @@ def render_views(
         n_cam = nrm @ R  # normals in the camera frame
         n_cam *= np.where(np.sum(n_cam * p_cam, axis=1) > 0, -1.0, 1.0)[:, None]  # face camera
         plane_d = np.sum(n_cam * p_cam, axis=1)  # n . x = plane_d on the tangent plane
+        n_cam32, p_cam32 = n_cam.astype(np.float32), p_cam.astype(np.float32)
+        z32, plane_d32 = z.astype(np.float32), plane_d.astype(np.float32)
         parts_u, parts_v, parts_src, parts_z = [], [], [], []
         for r in np.unique(rad[front]):
             who = np.nonzero(front & (rad == r))[0]
@@ -451,15 +456,17 @@ def render_views(
             du, dv = (a.ravel() for a in np.meshgrid(offs, offs))
             gu = u[who, None] + du[None, :]
             gv = v[who, None] + dv[None, :]
-            rx = (gu - K[0, 2]) / fv
-            ry = (gv - K[1, 2]) / fv
-            nw = n_cam[who]
+            rx = ((gu - K[0, 2]) / fv).astype(np.float32)
+            ry = ((gv - K[1, 2]) / fv).astype(np.float32)
+            nw = n_cam32[who]
             denom = nw[:, 0:1] * rx + nw[:, 1:2] * ry + nw[:, 2:3]
             grazing = np.abs(denom) < 0.2
-            zs = np.where(grazing, z[who, None], plane_d[who, None] / np.where(grazing, 1.0, denom))
-            hit = np.stack([rx * zs, ry * zs, zs], axis=-1)
-            near = np.linalg.norm(hit - p_cam[who, None, :], axis=-1) <= splat_limit[who, None]
-            keep = near & (zs > 1e-6)
+            zs = np.where(
+                grazing, z32[who, None], plane_d32[who, None] / np.where(grazing, 1, denom)
+            )
+            pw = p_cam32[who]
+            d2 = (rx * zs - pw[:, 0:1]) ** 2 + (ry * zs - pw[:, 1:2]) ** 2 + (zs - pw[:, 2:3]) ** 2
+            keep = (d2 <= limit2[who, None]) & (zs > 1e-6)
             keep[:, len(du) // 2] = True  # a point always covers its own pixel
             zs[:, len(du) // 2] = z[who]
             parts_u.append(gu[keep])
@@ -469,17 +476,22 @@ def render_views(
         uu, vv, src, zz = (np.concatenate(p) for p in (parts_u, parts_v, parts_src, parts_z))
         ok = (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
         uu, vv, src, zz = uu[ok], vv[ok], src[ok], zz[ok]
-        pix = vv * size + uu
-        order = np.lexsort((zz, pix))
-        pix_sorted = pix[order]
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = pix_sorted[1:] != pix_sorted[:-1]
-        win_pix, win_src, win_z = pix_sorted[first], src[order][first], zz[order][first]
+        # z-buffer: the nearest depth per pixel (scatter-min), then the winning point
+        # (ties: the highest point index, so the result is deterministic)
+        pix_t = torch.from_numpy(vv * size + uu)
+        z_t = torch.from_numpy(np.ascontiguousarray(zz, dtype=np.float32))
+        src_t = torch.from_numpy(np.ascontiguousarray(src, dtype=np.int64))
+        zmin = torch.full((size * size,), float("inf")).scatter_reduce_(0, pix_t, z_t, "amin")
+        win = z_t == zmin[pix_t]
+        owner = torch.full((size * size,), -1, dtype=torch.int64)
+        owner.scatter_reduce_(0, pix_t[win], src_t[win], "amax")
+        owner_np = owner.numpy()
+        win_pix = np.nonzero(owner_np >= 0)[0]
         color = np.empty((size * size, 3), dtype=np.uint8)
         color[:] = bg
         depth = np.zeros(size * size, dtype=np.float32)
-        color[win_pix] = shade_rgb[win_src]
-        depth[win_pix] = win_z
+        color[win_pix] = shade_rgb[owner_np[win_pix]]
+        depth[win_pix] = zmin.numpy()[win_pix]
         views.append(
             RGBDView(
                 color=color.reshape(size, size, 3),
