@@ -7,6 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8080
+SCENE ?= examples/scenes/mug_and_bowl
 
 setup:
 	@tools/bootstrap.sh run
@@ -15,7 +16,7 @@ setup-dev:
 	@tools/bootstrap.sh dev
 
 serve: setup
-	$(BIN)/grim-studio serve --memory memory_store --host $(HOST) --port $(PORT)
+	$(BIN)/grim-studio serve --memory memory_store --scene $(SCENE) --host $(HOST) --port $(PORT)
 
 lint: setup-dev
 	$(BIN)/ruff check grim grim_studio tests benchmarks examples
