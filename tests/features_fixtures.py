@@ -10,6 +10,7 @@ development machine, under load, torch's intra-op threads made the backbones 10-
 
 from __future__ import annotations
 
+import atexit
 import functools
 import shutil
 import tempfile
@@ -43,7 +44,9 @@ def minilm() -> TextEncoder:
 
 @functools.cache
 def _tmp_root() -> Path:
-    return Path(tempfile.mkdtemp(prefix="grim-features-tests-"))
+    root = Path(tempfile.mkdtemp(prefix="grim-features-tests-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
+    return root
 
 
 @functools.cache
