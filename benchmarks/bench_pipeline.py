@@ -24,7 +24,9 @@ Rows, stage by stage (median of the repeats, milliseconds):
 * ``icp(open3d backend)`` -- our ICP stage with ``icp_backend="open3d"`` (same starts, one open3d
   call per iteration so that every iteration is recorded), to compare the two ICP backends.
 
-``grim_ms`` / ``literal_ms`` are the sums of retrieval, PCA, coarse search, ICP and re-ranking.
+``grim_ms`` / ``literal_ms`` are the sums of retrieval, PCA, coarse search, ICP and re-ranking
+(wall time); ``cpu_ms`` is the process CPU time of the same work (both threads of the KD-tree
+queries counted), less sensitive to the other users of the shared machine.
 Targets (issue 4): ``grim_ms`` <= 150 ms median at 2048 points and >= 15x faster than literal.
 
 ``--accuracy`` also measures the real-data claims over 20 off-grid seeds: memory = fused scan
@@ -311,15 +313,20 @@ def run_speed(scan: Scan, bb, text, repeat: int) -> list[dict]:
         desc = scene.mean_feature()
         g_ours, g_lit, g_o3d = [], [], []
         ours(index, desc, emb, memory, scene, scan.grasp0, cands, cfg)  # warm-up
+        cpu_ours, cpu_lit = [], []
         for r in range(repeat):
+            c0 = time.process_time()
             g_ours.append(ours(index, desc, emb, memory, scene, scan.grasp0, cands, cfg))
+            cpu_ours.append((time.process_time() - c0) * 1e3)
             if r < max(1, repeat // 2):
                 # one BLAS thread for the literal code too, as align uses (fair to it: a threaded
                 # BLAS made its joint PCA 5x slower on the loaded machine)
                 with BLAS.limit(limits=1, user_api="blas"):
+                    c0 = time.process_time()
                     g_lit.append(
                         literal(index, desc, emb, memory, scene, scan.grasp0, cands, icp_dist)
                     )
+                    cpu_lit.append((time.process_time() - c0) * 1e3)
             res = align(memory, scene, dataclasses.replace(cfg, icp_backend="open3d"))
             g_o3d.append(res.trace.timings_ms["icp"])
         med = {s: float(np.median([g[s] for g in g_ours])) for s in STAGES}
@@ -337,6 +344,10 @@ def run_speed(scan: Scan, bb, text, repeat: int) -> list[dict]:
                     s: {"grim": round(med[s], 2), "literal": round(lmed[s], 2)} for s in STAGES
                 },
                 "icp_open3d_backend_ms": round(float(np.median(g_o3d)), 1),
+                "cpu_ms": {
+                    "grim": round(float(np.median(cpu_ours)), 1),
+                    "literal": round(float(np.median(cpu_lit)), 1),
+                },
                 "grasp_error": {
                     "grim": [round(e_ours[0] * 100, 2), round(e_ours[1], 2)],
                     "literal": [round(e_lit[0] * 100, 2), round(e_lit[1], 2)],
@@ -422,6 +433,8 @@ def main() -> None:
     print(f"| speed-up | {cells} |")
     cells = " | ".join(f"{r['icp_open3d_backend_ms']:.1f} | " for r in rows)
     print(f"| icp, open3d backend | {cells} |")
+    cells = " | ".join(f"{r['cpu_ms']['grim']:.1f} | {r['cpu_ms']['literal']:.1f}" for r in rows)
+    print(f"| process CPU time, all stages | {cells} |")
     for r in rows:
         ge = r["grasp_error"]
         print(
