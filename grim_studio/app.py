@@ -125,6 +125,14 @@ class Models:
                 )
             return self._backbone
 
+    def preload(self) -> None:
+        """Load both models now (errors are logged; the first use reports them again)."""
+        try:
+            self.text_encoder()
+            self.backbone()
+        except Exception:
+            log.exception("could not preload the models")
+
     def text_encoder(self) -> Any:
         from grim.features import get_text_encoder
 
@@ -161,14 +169,18 @@ class StudioApp:
     """
 
     def __init__(
-        self, config: StudioConfig, server: viser.ViserServer, memory: SharedMemory
+        self,
+        config: StudioConfig,
+        server: viser.ViserServer,
+        memory: SharedMemory,
+        models: Models | None = None,
     ) -> None:
         from grim_studio.panels.session import ClientSession
 
         self.config = config
         self.server = server
         self.memory = memory
-        self.models = Models(config.backbone, config.text_model)
+        self.models = Models(config.backbone, config.text_model) if models is None else models
         self.timings = _Timings()
         self._session_cls = ClientSession
         self._sessions: dict[int, ClientSession] = {}
@@ -313,6 +325,8 @@ def create_app(
     text_model: str | None = None,
     max_display_points: int = 100_000,
     poll_interval_s: float = 1.0,
+    models: Models | None = None,
+    preload_models: bool = False,
     verbose: bool = False,
 ) -> StudioApp:
     """Start a studio server and return it (running; call :meth:`StudioApp.stop`).
@@ -329,6 +343,9 @@ def create_app(
         text_model: text encoder id (default: GRIM's offline default).
         max_display_points: display-only downsampling threshold.
         poll_interval_s: how often to look for writes by other processes.
+        models: share already loaded models (tests); by default the app loads its own.
+        preload_models: load the backbone and text encoder in a background thread now, so
+            the first query does not wait for them.
         verbose: let viser print its banner.
 
     Raises:
@@ -357,7 +374,10 @@ def create_app(
         server.gui.configure_theme(
             show_share_button=False, control_width="large", brand_color=(34, 110, 180)
         )
-        return StudioApp(config, server, memory)
+        app = StudioApp(config, server, memory, models)
     except Exception:
         server.stop()
         raise
+    if preload_models:
+        threading.Thread(target=app.models.preload, name="grim-preload", daemon=True).start()
+    return app

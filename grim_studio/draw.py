@@ -72,13 +72,22 @@ def cloud_colors(
     return np.tile(np.asarray(tint, dtype=np.uint8), (n_points, 1))
 
 
-def point_size_for(points: np.ndarray) -> float:
-    """A point size (metres) that makes a cloud look solid: ~1/120 of its diameter, clamped."""
-    if len(points) == 0:
+def point_size_for(points: np.ndarray, shown: int | None = None) -> float:
+    """A point size (metres) that makes a cloud look solid without overdraw: 1.5 times the
+    30th-percentile nearest-neighbour spacing of the drawn points (measured on a fixed subset;
+    the low percentile follows the dense near-camera part of a depth frame), clamped to 1-8 mm.
+    ``shown`` is how many of the points are drawn (spacing grows when fewer are)."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 2:
         return 0.003
-    ext = np.ptp(np.asarray(points, dtype=np.float64), axis=0)
-    diameter = float(np.linalg.norm(ext))
-    return float(np.clip(diameter / 120.0, 0.0015, 0.02))
+    from scipy.spatial import cKDTree
+
+    sample = pts[display_indices(len(pts), 2000, seed=1)]
+    d, _ = cKDTree(pts).query(sample, k=2)
+    spacing = float(np.percentile(d[:, 1], 30))
+    n_shown = len(pts) if shown is None else max(int(shown), 1)
+    spacing *= np.sqrt(len(pts) / n_shown)  # a surface thinned by f has spacing / sqrt(f)
+    return float(np.clip(1.5 * spacing, 0.001, 0.008))
 
 
 # ---- poses -----------------------------------------------------------------------------------
@@ -239,18 +248,27 @@ def world_to_pixel(
 
 
 def html_table(
-    headers: Sequence[str], rows: Sequence[Sequence[object]], highlight: int | None = None
+    headers: Sequence[str],
+    rows: Sequence[Sequence[object]],
+    highlight: int | None = None,
+    max_height_px: int | None = None,
 ) -> str:
-    """A compact HTML table (every cell escaped); row ``highlight`` is shaded."""
+    """A compact HTML table (every cell escaped); row ``highlight`` is shaded; with
+    ``max_height_px`` it scrolls inside a box of that height."""
     head = "".join(
-        f'<th style="text-align:left;padding:2px 6px">{html.escape(str(h))}</th>' for h in headers
+        f'<th style="text-align:left;padding:2px 6px;position:sticky;top:0;background:white">'
+        f"{html.escape(str(h))}</th>"
+        for h in headers
     )
     body = []
     for i, row in enumerate(rows):
         style = ' style="background:rgba(34,139,230,0.15)"' if i == highlight else ""
         cells = "".join(f'<td style="padding:2px 6px">{html.escape(str(c))}</td>' for c in row)
         body.append(f"<tr{style}>{cells}</tr>")
-    return (
+    table = (
         '<table style="border-collapse:collapse;font-size:0.8em;width:100%">'
         f"<thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
     )
+    if max_height_px is None:
+        return table
+    return f'<div style="max-height:{int(max_height_px)}px;overflow-y:auto">{table}</div>'

@@ -53,7 +53,16 @@ def test_serve_answers_http_until_interrupted(tmp_path: Path) -> None:
     code = "from grim_studio.commands.serve import serve; serve()"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-c", code, "--memory", str(tmp_path / "mem"), "--port", "0"],
+        [
+            sys.executable,
+            "-c",
+            code,
+            "--memory",
+            str(tmp_path / "mem"),
+            "--port",
+            "0",
+            "--no-preload",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

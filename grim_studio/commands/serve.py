@@ -57,6 +57,12 @@ def _is_loopback(host: str) -> bool:
 @click.option(
     "--text-model", default=None, help="Task text encoder [default: GRIM's offline default]."
 )
+@click.option(
+    "--preload/--no-preload",
+    default=True,
+    show_default=True,
+    help="Load the models in the background at start, so the first query does not wait.",
+)
 def serve(
     memory_dir: Path,
     scene: Path | None,
@@ -67,6 +73,7 @@ def serve(
     examples_dir: Path | None,
     backbone: str | None,
     text_model: str | None,
+    preload: bool,
 ) -> None:
     """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
     from grim_studio.app import create_app
@@ -87,6 +94,7 @@ def serve(
         examples_dir=examples_dir,
         backbone=backbone,
         text_model=text_model,
+        preload_models=preload,
     )
     click.echo(
         f"GRIM Studio: {app.url}  (memory {memory_dir}{', read-only' if read_only else ''}; Ctrl-C stops)"

@@ -41,7 +41,8 @@ class AlignmentPanel:
         cb = session.callback
 
         self.info = gui.add_markdown("Run a query (Query tab) to see its alignment here.")
-        self.mode = gui.add_button_group("Step through", ("Coarse", "ICP"))
+        self.active = "coarse"
+        """Which slider the playback buttons drive: the one moved last."""
         with gui.add_folder("Coarse candidates"):
             self.coarse = gui.add_slider("Candidate (by cost)", 0, 1, 1, 0, disabled=True)
             self.coarse_info = gui.add_markdown("")
@@ -52,18 +53,22 @@ class AlignmentPanel:
                     uplot.Series(label="cost", stroke="#228be6", width=1.5),
                     uplot.Series(
                         label="top 10",
+                        auto=False,  # NaN gaps must not enter the auto range
                         stroke="#e8590c",
                         width=0,
                         points=uplot.Series_Points(show=True, size=7, fill="#e8590c"),
                     ),
                     uplot.Series(
                         label="current",
+                        auto=False,
                         stroke="#c2255c",
                         width=0,
                         points=uplot.Series_Points(show=True, size=11, fill="#c2255c"),
                     ),
                 ),
-                title="Coarse cost over candidates",
+                scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)},
+                axes=(uplot.Axis(label="candidate rank"), uplot.Axis(label="cost")),
+                title="Coarse cost over candidates (orange: top 10)",
                 aspect=1.6,
                 visible=False,
             )
@@ -79,13 +84,18 @@ class AlignmentPanel:
                     uplot.Series(label="RMSE (mm)", stroke="#1c7ed6", width=1.5, scale="mm"),
                     uplot.Series(
                         label="current",
+                        auto=False,
                         stroke="#c2255c",
                         width=0,
                         scale="fit",
                         points=uplot.Series_Points(show=True, size=10, fill="#c2255c"),
                     ),
                 ),
-                scales={"fit": uplot.Scale(auto=True), "mm": uplot.Scale(auto=True)},
+                scales={
+                    "x": uplot.Scale(time=False),
+                    "fit": uplot.Scale(auto=True),
+                    "mm": uplot.Scale(auto=True),
+                },
                 axes=(
                     uplot.Axis(),
                     uplot.Axis(scale="fit", side=3, label="fitness"),
@@ -96,23 +106,14 @@ class AlignmentPanel:
                 visible=False,
             )
         with gui.add_folder("Playback"):
-            self.prev_button = gui.add_button(
-                "Step back", icon=viser.Icon.PLAYER_TRACK_PREV, disabled=True
-            )
-            self.play_button = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY, disabled=True)
-            self.pause_button = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE, disabled=True)
-            self.next_button = gui.add_button(
-                "Step", icon=viser.Icon.PLAYER_TRACK_NEXT, disabled=True
-            )
+            self.playback_info = gui.add_markdown("Drives the slider moved last (coarse).")
+            self.playback = gui.add_button_group("Playback", ("Back", "Play", "Pause", "Step"))
             self.final_button = gui.add_button("Show the final pose", disabled=True)
 
         self.coarse.on_update(cb(lambda _: self.show_coarse(int(self.coarse.value))))
         self.icp.on_update(cb(lambda _: self.show_icp(int(self.icp.value))))
         self.icp_start.on_update(cb(self._on_icp_start))
-        self.prev_button.on_click(cb(lambda _: self.step(-1)))
-        self.next_button.on_click(cb(lambda _: self.step(+1)))
-        self.play_button.on_click(cb(lambda _: self.play()))
-        self.pause_button.on_click(cb(lambda _: self.stop_playing()))
+        self.playback.on_click(cb(lambda _: self._on_playback(str(self.playback.value))))
         self.final_button.on_click(cb(lambda _: self.show_final()))
 
     # ---- loading a trace -------------------------------------------------------------------
@@ -126,12 +127,17 @@ class AlignmentPanel:
         self._rank_of[self.order] = np.arange(len(self.order))
         n = trace.n_distinct
         n_grid = len(trace.euler_grid)
-        tops = ", ".join(f"#{int(self._rank_of[d])}" for d in trace.top_indices)
+        k = len(trace.top_indices)
+        if trace.icp_runs:
+            start = int(self._rank_of[int(trace.top_indices[trace.icp_runs[trace.chosen].start])])
+            kept = f"ICP from each; the kept run started at rank #{start}"
+        else:
+            kept = "ICP is off; the cheapest is kept"
         self.info.content = (
             f"**{n} distinct candidate rotations** from the {n_grid}-triple Euler grid "
-            f"({n_grid - n} triples repeat another). Top {len(trace.top_indices)} by cost: ranks {tops}. "
-            f"Normalisation length {1e3 * trace.scale:.1f} mm; "
-            + " · ".join(f"{k} {v:.0f} ms" for k, v in trace.timings_ms.items())
+            f"({n_grid - n} triples repeat another), sorted by cost. The {k} cheapest (orange) "
+            f"are refined: {kept}. Length unit {1e3 * trace.scale:.1f} mm; "
+            + " · ".join(f"{key} {v:.0f} ms" for key, v in trace.timings_ms.items())
         )
         with self.session.client.atomic():
             self.coarse.max = max(n - 1, 1)
@@ -154,14 +160,7 @@ class AlignmentPanel:
                 self.icp_start.disabled = True
                 self.icp.disabled = True
                 self.icp_plot.visible = False
-            for b in (
-                self.prev_button,
-                self.play_button,
-                self.pause_button,
-                self.next_button,
-                self.final_button,
-            ):
-                b.disabled = False
+            self.final_button.disabled = False
         if runs:
             self._load_icp_run(trace.chosen, show=False)
         setv(self.coarse, 0)
@@ -188,14 +187,7 @@ class AlignmentPanel:
             self.icp_start.disabled = True
             self.cost_plot.visible = False
             self.icp_plot.visible = False
-            for b in (
-                self.prev_button,
-                self.play_button,
-                self.pause_button,
-                self.next_button,
-                self.final_button,
-            ):
-                b.disabled = True
+            self.final_button.disabled = True
 
     # ---- stepping --------------------------------------------------------------------------
 
@@ -232,7 +224,7 @@ class AlignmentPanel:
             current = np.full_like(costs, np.nan)
             current[rank] = costs[rank]
             self.cost_plot.data = (ranks, costs, tops, current)
-        setv(self.mode, "Coarse")
+        self._set_active("coarse")
         self.session.record_time("coarse_step", time.perf_counter() - t0)
 
     def _on_icp_start(self, _: viser.GuiEvent) -> None:
@@ -272,7 +264,7 @@ class AlignmentPanel:
                 + (" · converged" if run.converged and k == run.n_iterations else "")
             )
             self.icp_plot.data = (it, fit, rmse, current)
-        setv(self.mode, "ICP")
+        self._set_active("icp")
 
     def show_final(self) -> None:
         """The pose GRIM kept (the chosen ICP run's last iteration, or the best coarse pose)."""
@@ -289,10 +281,28 @@ class AlignmentPanel:
             setv(self.coarse, 0)
             self.show_coarse(0)
 
+    def _set_active(self, which: str) -> None:
+        if which != self.active:
+            self.active = which
+            name = "coarse candidates" if which == "coarse" else "ICP iterations"
+            self.playback_info.content = f"Drives the slider moved last ({name})."
+
+    def _on_playback(self, action: str) -> None:
+        if action == "Back":
+            self.stop_playing()
+            self.step(-1)
+        elif action == "Step":
+            self.stop_playing()
+            self.step(+1)
+        elif action == "Play":
+            self.play()
+        elif action == "Pause":
+            self.stop_playing()
+
     def step(self, delta: int) -> bool:
         """One step of the active slider; ``False`` at the end."""
         self._need_trace()
-        slider = self.icp if self.mode.value == "ICP" and not self.icp.disabled else self.coarse
+        slider = self.icp if self.active == "icp" and not self.icp.disabled else self.coarse
         new = int(slider.value) + delta
         if not slider.min <= new <= slider.max:
             return False

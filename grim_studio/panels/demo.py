@@ -128,6 +128,8 @@ class DemoPanel:
         self.arm_button.color = "orange" if on else None
         if on:
             self.info.content = "Click on the scene object where the fingers should close."
+            # The candidate grippers would hide the object and catch the clicks.
+            self.session.grasps_panel.show_candidates_now(False)
         self.session.update_click_mode()
 
     def _object_normals(self) -> np.ndarray:

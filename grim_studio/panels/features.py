@@ -21,6 +21,9 @@ from grim_studio.panels.session import setv
 if TYPE_CHECKING:
     from grim_studio.panels.session import ClientSession
 
+MAX_OBJECT_POINTS = 100_000
+"""A target object larger than this is almost surely the whole scene: pick the object first."""
+
 RGB = "RGB"
 PCA = "PCA features"
 
@@ -33,11 +36,11 @@ class FeaturesPanel:
         self._pca_cache: tuple[tuple[int, str, int], np.ndarray, np.ndarray] | None = None
         gui = session.client.gui
         cb = session.callback
-        self.mode = gui.add_button_group("Colour by", (RGB, PCA))
+        self.mode = gui.add_dropdown("Colour by", (RGB, PCA), initial_value=RGB)
         self.info = gui.add_markdown("The scene object is featurized on the first query, or here.")
         self.featurize_button = gui.add_button("Featurize the scene object", disabled=True)
         self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
-        self.mode.on_click(cb(lambda _: self._set_mode(self.mode.value)))
+        self.mode.on_update(cb(lambda _: self._set_mode(str(self.mode.value))))
         self.featurize_button.on_click(cb(lambda _: self.ensure_featurized(force=True)))
         self._mode = RGB
 
@@ -63,6 +66,11 @@ class FeaturesPanel:
             return scene.featurized
         models = self.session.app.models
         obj = scene.object_cloud
+        if len(obj) > MAX_OBJECT_POINTS:
+            raise InputError(
+                f"the target object has {len(obj):,} points -- that is the whole scene. Pick the "
+                "object first (Scene tab: Find objects then click it, or a crop box)"
+            )
         self.progress.visible = True
         setv(self.progress, 0.0)
         stop = threading.Event()
@@ -81,7 +89,8 @@ class FeaturesPanel:
             with self.session.busy("Featurizing the scene object", f"{len(obj):,} points"):
                 backbone = models.backbone()
                 with models.lock:
-                    feat = featurize_cloud(obj, backbone)
+                    # Lift from the real RGB-D view(s) the scene came from, else from rendered ones.
+                    feat = featurize_cloud(obj, backbone, views=list(scene.views) or None)
         finally:
             stop.set()
             ticker.join()
@@ -109,9 +118,11 @@ class FeaturesPanel:
                 setv(self.mode, RGB)
                 raise InputError("load a scene first (Scene tab)")
             self.ensure_featurized()
+        changed = mode != self._mode
         self._mode = mode
-        setv(self.mode, mode)
-        self._apply()
+        setv(self.mode, mode)  # a no-op when the user chose it (no callback loop)
+        if changed:
+            self._apply()
 
     def _apply(self) -> None:
         self.session.scene_panel.recolor()
@@ -147,12 +158,16 @@ class FeaturesPanel:
 
     def scene_colors(self) -> np.ndarray | None:
         """``(N, 3)`` colours of the whole scene cloud in PCA mode (object points PCA-coloured,
-        the rest grey), or ``None`` for RGB."""
+        the rest in faded RGB), or ``None`` for RGB."""
         scene = self.session.scene
         if self._mode != PCA or scene is None or scene.featurized is None:
             return None
         obj_colors, _ = self._joint(self.session.memory_view.entry)
-        out = np.full((len(scene.cloud), 3), 190, dtype=np.uint8)
+        rgb = scene.cloud.colors
+        if rgb is None:
+            out = np.full((len(scene.cloud), 3), 190, dtype=np.uint8)
+        else:  # the rest of the scene in faded RGB, so the object's PCA colours stand out
+            out = (0.3 * rgb.astype(np.float64) + 0.7 * 215.0).astype(np.uint8)
         out[scene.object_index] = obj_colors
         return out
 

@@ -47,12 +47,12 @@ class GraspsPanel:
         cb = session.callback
         self.info = gui.add_markdown("Run a query (Query tab) to see the candidate grasps.")
         self.score = gui.add_dropdown("Colour by", tuple(SCORES), initial_value="S_final")
-        self.count = gui.add_slider("Candidates shown (best first)", 1, 500, 1, 50, disabled=True)
+        self.count = gui.add_slider("Shown (best first)", 1, 500, 1, 15, disabled=True)
         self.colorbar = gui.add_html("")
-        self.show_candidates = gui.add_checkbox("Show candidates", True)
-        self.show_transferred = gui.add_checkbox("Show the transferred grasp (magenta)", True)
-        self.show_chosen = gui.add_checkbox("Show the chosen grasp (red)", True)
-        self.show_memory = gui.add_checkbox("Show the memory cloud", True)
+        self.show_candidates = gui.add_checkbox("Candidates", True)
+        self.show_transferred = gui.add_checkbox("Transferred (magenta)", True)
+        self.show_chosen = gui.add_checkbox("Chosen (red)", True)
+        self.show_memory = gui.add_checkbox("Memory cloud", True)
         self.clicked_info = gui.add_markdown("")
         self.table = gui.add_html("")
         self.score.on_update(cb(lambda _: self._draw_candidates()))
@@ -92,7 +92,7 @@ class GraspsPanel:
         """The candidates best first (a :class:`~grim.types.GraspSet` with score fields)."""
         if self.ranked is None:
             raise InputError("run a query first")
-        return self.ranked.grasps
+        return self.ranked.candidates
 
     def clear(self) -> None:
         self.ranked = None
@@ -140,7 +140,7 @@ class GraspsPanel:
             batched_wxyzs=rotations_to_wxyz(grasps.rotations[self._shown]),
             batched_positions=grasps.translations[self._shown],
             batched_colors=colors,
-            opacity=0.9,
+            opacity=0.6,
             visible=bool(self.show_candidates.value),
             cast_shadow=False,
             receive_shadow=False,
@@ -184,6 +184,11 @@ class GraspsPanel:
             scale=1.08,
             visible=bool(self.show_chosen.value),
         )
+
+    def show_candidates_now(self, visible: bool) -> None:
+        """Show or hide the candidate grippers (and tick the box accordingly)."""
+        setv(self.show_candidates, visible)
+        self._visibility()
 
     def _visibility(self) -> None:
         for key, box in (

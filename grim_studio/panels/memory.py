@@ -18,7 +18,6 @@ if TYPE_CHECKING:
 
 ALL = "(all)"
 NONE = "(memory is empty)"
-TABLE_ROWS = 40
 
 
 def entry_label(summary: Any) -> str:
@@ -123,18 +122,10 @@ class MemoryPanel:
             f"showing {k} · {len(self.deleted)} in the trash"
         )
         rows = [
-            (s.id, s.object_name, s.task, s.source, s.revision, f"{s.n_points:,}")
-            for s in self.filtered[:TABLE_ROWS]
+            (s.object_name, s.task, s.source.replace("_", " "), s.revision) for s in self.filtered
         ]
-        more = (
-            f"<div style='font-size:0.8em'>… and {k - TABLE_ROWS} more</div>"
-            if k > TABLE_ROWS
-            else ""
-        )
         self.table.content = (
-            html_table(("id", "object", "task", "source", "rev", "points"), rows) + more
-            if rows
-            else ""
+            html_table(("object", "task", "source", "rev"), rows, max_height_px=230) if rows else ""
         )
         labels = tuple(entry_label(s) for s in self.filtered)
         if labels:

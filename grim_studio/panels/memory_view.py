@@ -40,11 +40,31 @@ class MemoryView:
         self._grasp: viser.MeshHandle | None = None
         self._display_idx: np.ndarray | None = None
         self.pose = np.eye(4)
+        self.tinted = False
+        """Draw the cloud in flat orange instead of its own colours (overlaid on the scene)."""
+
+    def _colors(self, colors: np.ndarray | None) -> np.ndarray:
+        assert self.entry is not None
+        cloud = self.entry.cloud
+        if colors is not None:
+            return colors
+        if self.tinted:
+            return cloud_colors(None, len(cloud), MEMORY_CLOUD_TINT)
+        return cloud_colors(cloud.colors, len(cloud), MEMORY_CLOUD_TINT)
 
     def show(
-        self, entry: MemoryEntry, T_world_from_memory: np.ndarray, colors: np.ndarray | None = None
+        self,
+        entry: MemoryEntry,
+        T_world_from_memory: np.ndarray,
+        colors: np.ndarray | None = None,
+        *,
+        tint: bool = False,
     ) -> None:
-        """Draw ``entry`` at a pose (re-sends the cloud only when the entry changes)."""
+        """Draw ``entry`` at a pose (re-sends the cloud only when the entry changes).
+
+        ``tint`` draws it flat orange (when overlaid on the scene) unless ``colors`` are given."""
+        retint = tint != self.tinted
+        self.tinted = tint
         if (
             self.entry is None
             or self.entry.id != entry.id
@@ -56,17 +76,13 @@ class MemoryView:
             self._display_idx = display_indices(
                 len(cloud), self.session.app.config.max_display_points
             )
-            cols = (
-                cloud_colors(cloud.colors, len(cloud), MEMORY_CLOUD_TINT)
-                if colors is None
-                else colors
-            )
+            cols = self._colors(colors)
             wxyz, pos = pose_to_wxyz_position(T_world_from_memory)
             self.handle = self.session.add_cloud(
                 MEMORY_NODE,
                 cloud.points[self._display_idx],
                 cols[self._display_idx],
-                point_size=point_size_for(cloud.points),
+                point_size=point_size_for(cloud.points, len(self._display_idx)),
                 point_shape="circle",
                 wxyz=wxyz,
                 position=pos,
@@ -85,6 +101,8 @@ class MemoryView:
             self.pose = np.asarray(T_world_from_memory, dtype=np.float64).copy()
         else:
             self.set_pose(T_world_from_memory)
+            if retint or colors is not None:
+                self.recolor(colors)
         self.handle.visible = True
 
     def set_pose(self, T_world_from_memory: np.ndarray) -> None:
@@ -101,11 +119,7 @@ class MemoryView:
         """Re-send only the point colours (``None``: the entry's own colours)."""
         if self.handle is None or self.entry is None or self._display_idx is None:
             return
-        cloud = self.entry.cloud
-        cols = (
-            cloud_colors(cloud.colors, len(cloud), MEMORY_CLOUD_TINT) if colors is None else colors
-        )
-        self.handle.colors = cols[self._display_idx]
+        self.handle.colors = self._colors(colors)[self._display_idx]
 
     def show_grasp(self, visible: bool) -> None:
         if self._grasp is not None:

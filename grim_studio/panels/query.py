@@ -81,6 +81,13 @@ class QueryPanel:
         self.run_button.on_click(cb(lambda _: self.run_query()))
         self.use_button.on_click(cb(lambda _: self._use_choice()))
 
+    def suggest(self, tasks: tuple[str, ...], description: str = "") -> None:
+        """Tasks suggested by an example scene: the first fills an empty task field."""
+        if tasks and not self.task.value.strip():
+            setv(self.task, tasks[0])
+        hint = f"Suggested tasks: {', '.join(f'*{t}*' for t in tasks)}." if tasks else ""
+        self.summary.content = " ".join(p for p in (description, hint, "Run the query.") if p)
+
     def scene_changed(self) -> None:
         self.run_button.disabled = self.session.scene is None
         self.table.content = ""
@@ -143,7 +150,6 @@ class QueryPanel:
             (
                 h.rank + 1,
                 h.entry_id,
-                h.object_name,
                 h.task,
                 f"{h.joint:.3f}",
                 f"{h.visual:.3f}",
@@ -152,7 +158,7 @@ class QueryPanel:
             for h in r.hits[:TABLE_ROWS]
         ]
         self.table.content = html_table(
-            ("#", "entry", "object", "task", "joint", "visual", "task"), rows, highlight=0
+            ("#", "entry", "task", "joint", "visual", "task sim."), rows, highlight=0
         )
         labels = tuple(hit_label(h) for h in r.hits)
         self.choice.options = labels
@@ -174,10 +180,9 @@ class QueryPanel:
 
     def transfer_from(self, entry_id: str) -> QueryResult:
         """Align the entry to the scene object, sample candidates and re-rank them."""
-        from grim.transfer import rerank
-
         from grim.align import align
         from grim.candidates import sample_candidates
+        from grim.transfer import rerank, transfer_grasp
 
         session = self.session
         q = self._need_query()
@@ -193,12 +198,17 @@ class QueryPanel:
                 )
                 q.timings_ms["candidates"] = 1e3 * (time.perf_counter() - t0)
             t0 = time.perf_counter()
-            q.ranked = rerank(q.candidates, entry.grasp, alignment.T_scene_from_memory)
+            q.ranked = rerank(
+                transfer_grasp(entry.grasp, alignment.T_scene_from_memory), q.candidates
+            )
             q.timings_ms["rerank"] = 1e3 * (time.perf_counter() - t0)
         q.entry = entry
         q.alignment = alignment
         session.memory_view.show(
-            entry, alignment.T_scene_from_memory, colors=session.features_panel.memory_colors(entry)
+            entry,
+            alignment.T_scene_from_memory,
+            colors=session.features_panel.memory_colors(entry),
+            tint=True,
         )
         session.alignment_panel.set_trace(alignment.trace)
         session.grasps_panel.set_result(q)

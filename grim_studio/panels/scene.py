@@ -7,14 +7,16 @@ over ``max_display_points`` are drawn from a fixed subset; every computation use
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
 
 from grim.errors import InputError, LoadError
-from grim.types import FeatureCloud
+from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import (
     cloud_colors,
     display_indices,
@@ -35,11 +37,10 @@ MAX_UPLOAD_BYTES = 200 * 1024 * 1024
 SCENE_NODE = "/scene/cloud"
 CROP_NODE = "/scene/crop"
 
-# Distinct colours for clusters (tab10).
+# Distinct colours for clusters (tab10 without its orange, which marks the memory cloud).
 _PALETTE = np.array(
     [
         [31, 119, 180],
-        [255, 127, 14],
         [44, 160, 44],
         [214, 39, 40],
         [148, 103, 189],
@@ -66,6 +67,112 @@ def list_examples(folder: Path) -> list[Path]:
         if (p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES) or p.is_dir():
             out.append(p)
     return out
+
+
+def parse_intrinsics(text: str) -> np.ndarray | str:
+    """``"fx, fy, cx, cy"`` as four numbers, or a ``.npy``/``.json`` path, for
+    :func:`grim.io.load_intrinsics`."""
+    text = text.strip()
+    if not text:
+        raise InputError("intrinsics: give fx, fy, cx, cy (four numbers) or a .npy / .json path")
+    if text.lower().endswith((".npy", ".json")):
+        return text
+    try:
+        vals = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError as exc:
+        raise InputError(f"intrinsics {text!r}: not four numbers fx, fy, cx, cy") from exc
+    if len(vals) != 4:
+        raise InputError(
+            f"intrinsics {text!r}: expected four numbers fx, fy, cx, cy, got {len(vals)}"
+        )
+    return np.asarray(vals)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """An RGB-D frame folder read for the studio: the cloud, its view, and what the folder's
+    ``scene.json`` says (the target object's points, suggested tasks)."""
+
+    name: str
+    cloud: FeatureCloud
+    view: RGBDView
+    target: np.ndarray | None
+    tasks: tuple[str, ...]
+    description: str
+
+
+def read_frame_folder(folder: Path) -> Frame:
+    """Read an RGB-D frame folder: ``scene.json`` (as written by ``examples/render_scenes.py``:
+    ``files`` {color, depth, intrinsics, camera_pose, mask}, ``depth_scale``, ``target``,
+    ``objects`` [{mask_id, target}], ``tasks`` [{task}]), or, without one, the conventional
+    names ``color.png``, ``depth.png``/``depth.npy``, ``intrinsics.json``/``.npy`` and an
+    optional ``camera_pose.npy``. The files themselves are read by :mod:`grim.io`."""
+    from grim.io import load_rgbd, rgbd_to_cloud
+
+    meta: dict[str, Any] = {}
+    if (folder / "scene.json").is_file():
+        try:
+            meta = json.loads((folder / "scene.json").read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise LoadError(f"{folder / 'scene.json'}: not valid JSON ({exc})") from exc
+        if not isinstance(meta, dict):
+            raise LoadError(f"{folder / 'scene.json'}: expected a JSON object")
+    raw_files = meta.get("files")
+    files: dict[str, Any] = raw_files if isinstance(raw_files, dict) else {}
+
+    def pick(key: str, *names: str) -> Path | None:
+        if isinstance(files.get(key), str):
+            return folder / files[key]
+        for n in names:
+            if (folder / n).is_file():
+                return folder / n
+        return None
+
+    color = pick("color", "color.png", "color.jpg")
+    depth = pick("depth", "depth.png", "depth.npy")
+    intr = pick("intrinsics", "intrinsics.json", "intrinsics.npy", "K.npy")
+    if color is None or depth is None or intr is None:
+        raise LoadError(
+            f"{folder}: not an RGB-D frame folder (needs scene.json, or color.png + depth.png/.npy "
+            "+ intrinsics.json/.npy)"
+        )
+    pose = pick("camera_pose", "camera_pose.npy")
+    view = load_rgbd(
+        color, depth, str(intr), depth_scale=float(meta.get("depth_scale", 1000.0)), pose=pose
+    )
+    cloud, pixels = rgbd_to_cloud(view)
+    target = None
+    mask_path = pick("mask", "mask.png")
+    raw_objects = meta.get("objects")
+    objects: list[Any] = raw_objects if isinstance(raw_objects, list) else []
+    targets = [
+        o
+        for o in objects
+        if isinstance(o, dict) and o.get("target") and isinstance(o.get("mask_id"), int)
+    ]
+    if mask_path is not None and mask_path.is_file() and targets:
+        from PIL import Image
+
+        try:
+            mask = np.asarray(Image.open(mask_path))
+        except OSError as exc:
+            raise LoadError(f"{mask_path}: not an image ({exc})") from exc
+        if mask.shape[:2] == view.shape:
+            ids = mask[pixels[:, 0], pixels[:, 1]]
+            target = np.flatnonzero(ids == int(targets[0]["mask_id"]))
+    tasks = tuple(
+        str(t["task"])
+        for t in meta.get("tasks", [])
+        if isinstance(t, dict) and isinstance(t.get("task"), str)
+    )
+    return Frame(
+        name=str(meta.get("name") or folder.name),
+        cloud=cloud,
+        view=view,
+        target=target,
+        tasks=tasks,
+        description=str(meta.get("description", "")),
+    )
 
 
 class ScenePanel:
@@ -103,7 +210,7 @@ class ScenePanel:
             self.intrinsics = gui.add_text(
                 "Intrinsics", "", hint="fx, fy, cx, cy -- or a path to a 3x3 .npy"
             )
-            self.depth_scale = gui.add_number("Metres per depth unit", 0.001, min=1e-6, step=0.0001)
+            self.depth_scale = gui.add_number("Depth units per metre", 1000.0, min=1e-3, step=1.0)
             self.load_rgbd_button = gui.add_button("Load RGB-D frame")
         with gui.add_folder("Target object"):
             self.object_info = gui.add_markdown("Load a scene first.")
@@ -142,18 +249,20 @@ class ScenePanel:
         return names.index(self.example.value)
 
     def load_path(self, path: Path) -> None:
-        """Load a cloud file or an RGB-D frame folder from the server's disk."""
-        from grim.io import load_cloud, load_rgbd, rgbd_to_cloud
+        """Load a cloud file, or an RGB-D frame folder (an example scene), from the server."""
+        from grim.io import load_cloud
 
-        if not str(path):
+        if not str(path) or str(path) == ".":
             raise InputError("path: type the path of a cloud file or an RGB-D frame folder")
         if not path.exists():
             raise LoadError(f"{path}: no such file or folder")
         if path.is_dir():
-            cloud = rgbd_to_cloud(load_rgbd(path))
+            frame = read_frame_folder(path)
+            self.set_cloud(frame.cloud, frame.name, views=(frame.view,), target=frame.target)
+            if frame.tasks:
+                self.session.suggest_tasks(frame.tasks, frame.description)
         else:
-            cloud = load_cloud(path)
-        self.set_cloud(cloud, path.name)
+            self.set_cloud(load_cloud(path), path.name)
 
     def _on_upload(self, event: viser.GuiEvent) -> None:
         from grim.io import load_cloud_bytes
@@ -173,48 +282,47 @@ class ScenePanel:
         from grim.io import load_rgbd, rgbd_to_cloud
 
         rgb, depth = Path(self.rgb_path.value.strip()), Path(self.depth_path.value.strip())
-        K = self._parse_intrinsics(self.intrinsics.value.strip())
-        view = load_rgbd(rgb, depth, K, depth_scale=float(self.depth_scale.value))
-        self.set_cloud(rgbd_to_cloud(view), rgb.stem)
+        if not str(rgb) or not str(depth) or str(rgb) == "." or str(depth) == ".":
+            raise InputError("RGB-D: give the colour image and the depth file")
+        view = load_rgbd(
+            rgb,
+            depth,
+            parse_intrinsics(self.intrinsics.value),
+            depth_scale=float(self.depth_scale.value),
+        )
+        cloud, _pixels = rgbd_to_cloud(view)
+        self.set_cloud(cloud, rgb.stem, views=(view,))
 
-    @staticmethod
-    def _parse_intrinsics(text: str) -> np.ndarray:
-        if not text:
-            raise InputError(
-                "intrinsics: give fx, fy, cx, cy (four numbers) or the path of a 3x3 .npy"
-            )
-        if text.endswith(".npy"):
-            K = np.load(text, allow_pickle=False)
-            if K.shape != (3, 3):
-                raise InputError(f"intrinsics {text}: expected a 3x3 matrix, got shape {K.shape}")
-            return K.astype(np.float64)
-        try:
-            vals = [float(v) for v in text.replace(",", " ").split()]
-        except ValueError as exc:
-            raise InputError(f"intrinsics {text!r}: not four numbers fx, fy, cx, cy") from exc
-        if len(vals) != 4:
-            raise InputError(
-                f"intrinsics {text!r}: expected four numbers fx, fy, cx, cy, got {len(vals)}"
-            )
-        fx, fy, cx, cy = vals
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-    def set_cloud(self, cloud: FeatureCloud, name: str) -> None:
-        """Make ``cloud`` this tab's scene (the whole cloud is the target object until picked)."""
+    def set_cloud(
+        self,
+        cloud: FeatureCloud,
+        name: str,
+        *,
+        views: tuple[RGBDView, ...] = (),
+        target: np.ndarray | None = None,
+    ) -> None:
+        """Make ``cloud`` this tab's scene. The target object is ``target`` (point indices, e.g.
+        from an example's object mask) or, until the user picks one, the whole cloud."""
         session = self.session
-        session.scene = SceneState(cloud=cloud, name=name, object_index=np.arange(len(cloud)))
+        index = np.arange(len(cloud)) if target is None or len(target) < 10 else np.asarray(target)
+        session.scene = SceneState(cloud=cloud, name=name, object_index=index, views=views)
         self._display_idx = display_indices(len(cloud), session.app.config.max_display_points)
         self._remove_crop()
         setv(self.crop_toggle, False)
         self.picking = False
         self._draw_cloud()
-        self._frame_camera(cloud.points)
-        for h in (self.segment_button, self.pick_button, self.crop_toggle, self.whole_button):
+        self._frame_camera(session.scene.object_cloud.points)
+        for h in (self.segment_button, self.crop_toggle, self.whole_button):
             h.disabled = False
         self.pick_button.disabled = True
         self._update_info()
         session.scene_changed()
-        session.notify("Scene loaded", f"{name}: {len(cloud):,} points", seconds=3)
+        how = (
+            ""
+            if len(index) == len(cloud)
+            else f", target object {len(index):,} points (from the example's mask)"
+        )
+        session.notify("Scene loaded", f"{name}: {len(cloud):,} points{how}", seconds=4)
 
     # ---- drawing ---------------------------------------------------------------------------
 
@@ -228,7 +336,7 @@ class ScenePanel:
         if base is None:
             base = cloud_colors(scene.cloud.colors, n)
         colors = np.array(base, dtype=np.uint8, copy=True)
-        if scene.labels is not None and len(scene.object_index) == n:
+        if scene.labels is not None:
             lab = scene.labels
             colors = np.where(
                 lab[:, None] >= 0, _PALETTE[np.maximum(lab, 0) % len(_PALETTE)], _FADED
@@ -247,7 +355,7 @@ class ScenePanel:
             SCENE_NODE,
             pts,
             self.display_colors(),
-            point_size=point_size_for(scene.cloud.points),
+            point_size=point_size_for(scene.cloud.points, len(self._display_idx)),
             point_shape="circle",
         )
 
@@ -289,18 +397,19 @@ class ScenePanel:
     # ---- picking the target object -----------------------------------------------------------
 
     def _on_segment(self, _: viser.GuiEvent) -> None:
-        from grim.geometry import segment_objects
+        from grim.segmentation import segment_objects
 
         scene = self._need_scene()
+        poses = [v.T_world_from_camera for v in scene.views if v.T_world_from_camera is not None]
+        viewpoint = poses[0][:3, 3] if poses else (np.zeros(3) if scene.views else None)
         with self.session.busy("Finding objects", "removing the dominant plane and clustering"):
-            labels = np.asarray(segment_objects(scene.cloud), dtype=int)
+            seg = segment_objects(scene.cloud, viewpoint=viewpoint)
+        labels = np.asarray(seg.labels, dtype=int)
         if labels.shape != (len(scene.cloud),):
             raise InputError(
                 f"segmentation returned {labels.shape} labels for {len(scene.cloud)} points"
             )
-        scene.object_index = np.arange(len(scene.cloud))
-        scene.labels = labels
-        scene.featurized = None
+        scene.labels = labels  # the target object stays until a cluster is picked
         if labels.max(initial=-1) < 0:
             self.session.notify(
                 "No objects found", "Everything was plane or noise; try a crop box.", color="yellow"
@@ -308,7 +417,6 @@ class ScenePanel:
         self.pick_button.disabled = labels.max(initial=-1) < 0
         self.recolor()
         self._update_info()
-        self.session.scene_changed()
 
     def _on_pick_toggle(self, _: viser.GuiEvent) -> None:
         self.set_picking(not self.picking)

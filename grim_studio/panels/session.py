@@ -31,7 +31,7 @@ from grim.errors import (
     ModelUnavailableError,
     PipelineError,
 )
-from grim.types import FeatureCloud
+from grim.types import FeatureCloud, RGBDView
 
 if TYPE_CHECKING:
     from grim_studio.app import StudioApp
@@ -107,6 +107,7 @@ class SceneState:
         labels: ``(N,)`` cluster label per point after segmentation (``-1`` = plane / noise),
             or ``None``.
         featurized: the target object with per-point features (``None`` until featurized).
+        views: the RGB-D views the cloud came from (features are lifted from them), or ``()``.
     """
 
     cloud: FeatureCloud
@@ -114,6 +115,7 @@ class SceneState:
     object_index: np.ndarray
     labels: np.ndarray | None = None
     featurized: FeatureCloud | None = None
+    views: tuple[RGBDView, ...] = ()
 
     @property
     def object_cloud(self) -> FeatureCloud:
@@ -310,6 +312,12 @@ class ClientSession:
         self.alignment_panel.clear()
         self.grasps_panel.clear()
         self.demo_panel.scene_changed()
+
+    def suggest_tasks(self, tasks: tuple[str, ...], description: str = "") -> None:
+        """An example scene suggests tasks: fill the query (and demo) task when empty."""
+        self.query_panel.suggest(tasks, description)
+        if tasks and not self.demo_panel.task.value.strip():
+            setv(self.demo_panel.task, tasks[0])
 
     def memory_changed(self) -> None:
         """The memory store changed (this tab, another tab or another process)."""
