@@ -46,11 +46,13 @@ def _register() -> None:
     from grim_studio.commands.eval import eval_group
     from grim_studio.commands.featurize import featurize, refeaturize
     from grim_studio.commands.memory import memory
+    from grim_studio.commands.predict import predict
     from grim_studio.commands.serve import serve
 
     memory.add_command(refeaturize)
     main.add_command(memory)
     main.add_command(featurize)
+    main.add_command(predict)
     main.add_command(serve)
     main.add_command(eval_group)
 
