@@ -8,26 +8,11 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import Any
 
 import click
 
-from grim.errors import GrimError
 from grim_studio import __version__
-
-
-class GrimGroup(click.Group):
-    """A click group that turns :class:`GrimError` (and OSError) into a one-line error."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except (GrimError, OSError) as exc:
-            raise click.ClickException(str(exc)) from exc
-
-    def group(self, *args: Any, **kwargs: Any) -> Any:
-        kwargs.setdefault("cls", GrimGroup)
-        return super().group(*args, **kwargs)
+from grim_studio.commands._common import GrimGroup
 
 
 @click.group(cls=GrimGroup, context_settings={"help_option_names": ["-h", "--help"]})

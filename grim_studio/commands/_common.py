@@ -9,7 +9,36 @@ from typing import Any
 
 import click
 
+from grim.errors import GrimError
+
 DEFAULT_MEMORY = "memory_store"
+
+
+def _one_line(invoke: Any, self: Any, ctx: click.Context) -> Any:
+    try:
+        return invoke(self, ctx)
+    except (GrimError, OSError) as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
+class GrimCommand(click.Command):
+    """A command whose GrimError/OSError becomes one clear ``Error:`` line and exit 1 (also when
+    the command runs on its own, outside the ``grim-studio`` group)."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        return _one_line(click.Command.invoke, self, ctx)
+
+
+class GrimGroup(click.Group):
+    """A group that does the same for every sub-command, and makes its sub-groups alike."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        return _one_line(click.Group.invoke, self, ctx)
+
+    def group(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("cls", GrimGroup)
+        return super().group(*args, **kwargs)
+
 
 memory_option = click.option(
     "--memory",

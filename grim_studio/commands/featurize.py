@@ -21,23 +21,13 @@ from typing import Any
 import click
 import numpy as np
 
-from grim.errors import GrimError, InputError, PipelineError
-from grim_studio.commands._common import echo_json, memory_option, progress_enabled
+from grim.errors import InputError, PipelineError
+from grim_studio.commands._common import GrimCommand, echo_json, memory_option, progress_enabled
 
 _BACKBONE_HELP = (
     "Image backbone: efficientnet-lite0 (offline default), efficientnet-lite0-head, "
     "dinov2:FOLDER_OR_HUB_ID."
 )
-
-
-class _GrimCommand(click.Command):
-    """Turns GrimError/OSError into one clear line (also when run outside the main group)."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except (GrimError, OSError) as exc:
-            raise click.ClickException(str(exc)) from exc
 
 
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -59,7 +49,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
         raise
 
 
-@click.command("featurize", cls=_GrimCommand)
+@click.command("featurize", cls=GrimCommand)
 @click.option(
     "--cloud",
     "cloud_path",
@@ -167,7 +157,7 @@ def featurize(
         )
 
 
-@click.command("refeaturize", cls=_GrimCommand)
+@click.command("refeaturize", cls=GrimCommand)
 @click.option("--backbone", default="efficientnet-lite0", show_default=True, help=_BACKBONE_HELP)
 @memory_option
 @click.option("--force", is_flag=True, help="Also redo entries already featurized by the backbone.")

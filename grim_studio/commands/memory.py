@@ -15,22 +15,11 @@ from typing import Any
 
 import click
 
-from grim.errors import GrimError, InputError
+from grim.errors import InputError
+from grim.io import GRASP_FORMATS
 from grim.memory import ON_CONFLICT, MemoryStore, export_bundle, import_bundle, read_bundle
 from grim.types import SOURCES, Grasp, MemoryEntry
-from grim_studio.commands._common import echo_json, memory_option
-
-GRASP_FORMATS = ("internal", "taskgrasp", "graspnet", "acronym")
-
-
-class _MemoryGroup(click.Group):
-    """Turns GrimError/OSError into one clear line (also when this group runs on its own)."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except (GrimError, OSError) as exc:
-            raise click.ClickException(str(exc)) from exc
+from grim_studio.commands._common import GrimGroup, echo_json, memory_option
 
 
 def _open(memory_dir: Path, *, create: bool) -> MemoryStore:
@@ -65,7 +54,7 @@ def _entry_json(entry: MemoryEntry, n_revisions: int) -> dict[str, Any]:
     }
 
 
-@click.group("memory", cls=_MemoryGroup)
+@click.group("memory", cls=GrimGroup)
 def memory() -> None:
     """Inspect and edit the memory store; export and import bundles."""
 

@@ -33,21 +33,10 @@ from typing import Any
 import click
 import numpy as np
 
-from grim.errors import GrimError, InputError
+from grim.errors import InputError
+from grim.io import GRASP_FORMATS
 from grim.types import Grasp, GraspSet
-from grim_studio.commands._common import memory_option
-
-GRASP_FORMATS = ("internal", "taskgrasp", "graspnet", "acronym")
-
-
-class _GrimCommand(click.Command):
-    """Turns GrimError/OSError into one clear line (also when run outside the main group)."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except (GrimError, OSError) as exc:
-            raise click.ClickException(str(exc)) from exc
+from grim_studio.commands._common import GrimCommand, memory_option
 
 
 def _finite(x: float) -> float | None:
@@ -160,7 +149,7 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
         raise
 
 
-@click.command("predict", cls=_GrimCommand)
+@click.command("predict", cls=GrimCommand)
 @click.option(
     "--scene",
     "scene_path",
