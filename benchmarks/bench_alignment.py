@@ -97,7 +97,10 @@ from grim.types import FeatureCloud  # noqa: E402
 SHARED = Path(os.environ.get("GRIM_SHARED_DATA", ROOT.parent / "shared" / "data"))
 DEFAULT_CACHE = ROOT / ".cache" / "bench_alignment"
 BACKBONE = "efficientnet-lite0"
-CACHE_VERSION = "1"  # bump when the way features are made changes
+CACHE_VERSION = "1"  # bump when the way this script makes features changes
+# the library code that makes features: its source is part of every cache key, so that a change
+# there recomputes the cache instead of mixing old and new features
+FEATURE_SOURCES = ("grim/features/lifting.py", "grim/features/backbones.py", "grim/io/rgbd.py")
 
 MAX_POINTS = 10_000
 ROT_THRESHOLD_DEG = 10.0
@@ -252,6 +255,8 @@ class FeatureCache:
 
     def key(self, *parts: Any) -> str:
         h = hashlib.sha1(f"{CACHE_VERSION}|{self.backbone_name}".encode())
+        for src in FEATURE_SOURCES:
+            h.update(file_digest(ROOT / src).encode())
         for p in parts:
             if isinstance(p, np.ndarray):
                 h.update(str(p.dtype).encode() + str(p.shape).encode())
@@ -642,6 +647,7 @@ def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) ->
             "compute_s": round(cache.compute_s, 1),
         },
         "wall_s": round(time.perf_counter() - t_start, 1),
+        "code": _code_state(),
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "settings": {
             "backbone": BACKBONE,
@@ -654,6 +660,25 @@ def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) ->
             "off_grid_deg": OFF_GRID_DEG,
             "crop": {"keep": CROP_KEEP, "dropout": CROP_DROPOUT},
         },
+    }
+
+
+def _code_state() -> dict:
+    """The commit and the digest of grim/align.py the numbers came from."""
+    import subprocess
+
+    def git(*a: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *a], cwd=ROOT, capture_output=True, text=True, check=False
+            ).stdout.strip()
+        except OSError:
+            return ""
+
+    return {
+        "commit": git("rev-parse", "--short", "HEAD"),
+        "align_py_sha1": file_digest(ROOT / "grim" / "align.py")[:12],
+        "align_py_modified": bool(git("status", "--porcelain", "--", "grim/align.py")),
     }
 
 
@@ -731,7 +756,10 @@ def markdown(result: dict) -> str:
         + ", ".join(f"{g} {n}" for g, n in result["pairs_per_seed"].items())
         + f"; wall {result['wall_s']} s; load average {result['load_average']}; "
         f"feature sets cached {result['feature_cache']['hits']}, computed "
-        f"{result['feature_cache']['computed']} ({result['feature_cache']['compute_s']} s)."
+        f"{result['feature_cache']['computed']} ({result['feature_cache']['compute_s']} s); "
+        f"commit {result['code']['commit']}, grim/align.py {result['code']['align_py_sha1']}"
+        + (" (uncommitted changes)" if result["code"]["align_py_modified"] else "")
+        + "."
     )
     return "\n".join(out)
 
