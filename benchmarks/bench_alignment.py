@@ -438,7 +438,7 @@ def _fpfh(points: np.ndarray, voxel: float) -> tuple[Any, Any]:
     reg = o3d.pipelines.registration
     down = _o3d_cloud(points).voxel_down_sample(voxel)
     down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-    f = reg.compute_fpfh_feature(
+    f = reg.compute_fpfh_feature(  # type: ignore[call-arg]
         down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
     )
     return down, f
