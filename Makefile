@@ -35,7 +35,7 @@ test: setup-dev
 	$(BIN)/python -m pytest
 
 bench: setup-dev
-	$(BIN)/python benchmarks/run_all.py
+	set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
