@@ -19,8 +19,8 @@ serve: setup
 	$(BIN)/grim-studio serve --memory memory_store --scene $(SCENE) --host $(HOST) --port $(PORT)
 
 lint: setup-dev
-	$(BIN)/ruff check grim grim_studio tests benchmarks examples
-	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples
+	$(BIN)/ruff check grim grim_studio tests benchmarks examples tools
+	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples tools
 
 typecheck: setup-dev
 	$(BIN)/mypy grim grim_studio
@@ -29,8 +29,8 @@ pytest: setup-dev
 	$(BIN)/python -m pytest
 
 test: setup-dev
-	$(BIN)/ruff check grim grim_studio tests benchmarks examples
-	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples
+	$(BIN)/ruff check grim grim_studio tests benchmarks examples tools
+	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples tools
 	$(BIN)/mypy grim grim_studio
 	$(BIN)/python -m pytest
 

@@ -1,0 +1,36 @@
+"""The README tells the truth about what the scripts produced and how to start."""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+
+from update_readme import FRAGMENTS, splice  # noqa: E402
+
+
+def test_generated_fragments_in_the_readme_are_the_current_ones():
+    readme = (ROOT / "README.md").read_text()
+    for name in FRAGMENTS:
+        fragment = (ROOT / "docs" / f"{name}.md").read_text()
+        assert splice(readme, name, fragment) == readme, (
+            f"README.md's {name} section is stale: run python tools/update_readme.py"
+        )
+
+
+def test_the_first_section_gives_exactly_the_two_set_up_commands():
+    readme = (ROOT / "README.md").read_text()
+    first_block = re.search(r"```bash\n(.*?)```", readme, re.S)
+    assert first_block is not None
+    commands = [line.split("#")[0].strip() for line in first_block.group(1).splitlines()]
+    assert [c for c in commands if c] == ["make serve", "make test"]
+    assert readme.index(first_block.group(0)) < readme.index("\n## ")
+
+
+def test_ci_runs_exactly_make_test():
+    lines = (ROOT / ".ci" / "run").read_text().splitlines()
+    steps = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+    assert steps[-1] == "make test"
