@@ -73,9 +73,9 @@ def cloud_colors(
 
 
 def point_size_for(points: np.ndarray, shown: int | None = None) -> float:
-    """A point size (metres) that makes a cloud look solid without overdraw: 1.5 times the
+    """A point size (metres) that makes a cloud look solid without overdraw: 1.3 times the
     30th-percentile nearest-neighbour spacing of the drawn points (measured on a fixed subset;
-    the low percentile follows the dense near-camera part of a depth frame), clamped to 1-8 mm.
+    the low percentile follows the dense near-camera part of a depth frame), clamped to 1-6 mm.
     ``shown`` is how many of the points are drawn (spacing grows when fewer are)."""
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 2:
@@ -87,7 +87,7 @@ def point_size_for(points: np.ndarray, shown: int | None = None) -> float:
     spacing = float(np.percentile(d[:, 1], 30))
     n_shown = len(pts) if shown is None else max(int(shown), 1)
     spacing *= np.sqrt(len(pts) / n_shown)  # a surface thinned by f has spacing / sqrt(f)
-    return float(np.clip(1.5 * spacing, 0.001, 0.008))
+    return float(np.clip(1.3 * spacing, 0.001, 0.006))
 
 
 # ---- poses -----------------------------------------------------------------------------------

@@ -202,6 +202,9 @@ class AlignmentPanel:
         """Move the memory cloud to coarse candidate ``rank`` (a pose update only)."""
         t0 = time.perf_counter()
         trace = self._need_trace()
+        if int(self.coarse.value) != rank:  # move the slider; its callback comes back here
+            setv(self.coarse, int(rank))
+            return
         T = self.candidate_pose(rank)
         self.session.memory_view.set_pose(T)
         d = int(self.order[rank])
@@ -253,6 +256,9 @@ class AlignmentPanel:
             return
         run = trace.icp_runs[self._icp_run]
         k = int(np.clip(iteration, 0, run.n_iterations))
+        if int(self.icp.value) != k:  # move the slider; its callback comes back here
+            setv(self.icp, k)
+            return
         self.session.memory_view.set_pose(run.transforms[k])
         it, fit, rmse = self._icp_data
         current = np.full_like(fit, np.nan)

@@ -10,7 +10,6 @@ revision of the retrieved entry, mapped into that entry's frame with the alignme
 
 from __future__ import annotations
 
-import dataclasses
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -332,13 +331,14 @@ class DemoPanel:
             changes["task"] = task
             changes["text_model"] = enc.id
         saved = session.app.memory.write(lambda s: s.correct(entry.id, **changes))
-        q.entry = saved
         self.saved.append(saved)
+        session.memory_panel.refresh()
+        # Show GRIM's answer with the corrected entry (the retrieval ranking is kept).
+        session.query_panel.transfer_from(saved.id)
         session.notify(
             "Correction saved",
             f"{saved.id} is now revision {saved.revision}",
             color="green",
             seconds=5,
         )
-        session.memory_panel.refresh()
-        return dataclasses.replace(saved)
+        return saved

@@ -32,6 +32,8 @@ CANDIDATES_NODE = "/grasps/candidates"
 TRANSFERRED_NODE = "/grasps/transferred"
 CHOSEN_NODE = "/grasps/chosen"
 TOP_K = 10
+WIDTH_BIN = 0.005
+"""Candidates are drawn at their opening rounded to this (one batched mesh per bin)."""
 
 
 class GraspsPanel:
@@ -120,6 +122,8 @@ class GraspsPanel:
         return np.asarray(grasps.fields[key], dtype=np.float64)
 
     def _draw_candidates(self) -> None:
+        """The ``k`` best candidates as gripper meshes, one batched node per 5 mm width bin
+        (each gripper drawn at its own opening, to the nearest bin), coloured by the score."""
         if self.ranked is None:
             return
         grasps = self.ranked_grasps()
@@ -129,27 +133,40 @@ class GraspsPanel:
         shown_vals = vals[self._shown]
         lo, hi = float(shown_vals.min()), float(shown_vals.max())
         colors = score_colors(shown_vals, lo, hi)
-        verts, faces = gripper_mesh(DEFAULT_GRIPPER.max_width)
-        old = self._nodes.pop("candidates", None)
-        if old is not None:
-            old.remove()
-        handle = self.session.client.scene.add_batched_meshes_simple(
-            CANDIDATES_NODE,
-            verts,
-            faces,
-            batched_wxyzs=rotations_to_wxyz(grasps.rotations[self._shown]),
-            batched_positions=grasps.translations[self._shown],
-            batched_colors=colors,
-            opacity=0.6,
-            visible=bool(self.show_candidates.value),
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        handle.on_click(self.session.callback(self._on_click))
-        self._nodes["candidates"] = handle
+        for key in [key for key in self._nodes if key.startswith("candidates")]:
+            self._nodes.pop(key).remove()
+        bins = np.round(grasps.widths[self._shown] / WIDTH_BIN).astype(int)
+        opacity = 0.85 if k <= 10 else 0.6
+        for b in np.unique(bins):
+            members = self._shown[bins == b]
+            verts, faces = gripper_mesh(
+                float(np.clip(b * WIDTH_BIN, 0.0, DEFAULT_GRIPPER.max_width))
+            )
+            handle = self.session.client.scene.add_batched_meshes_simple(
+                f"{CANDIDATES_NODE}/w{int(b)}",
+                verts,
+                faces,
+                batched_wxyzs=rotations_to_wxyz(grasps.rotations[members]),
+                batched_positions=grasps.translations[members],
+                batched_colors=colors[bins == b],
+                opacity=opacity,
+                visible=bool(self.show_candidates.value),
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            handle.on_click(self.session.callback(self._click_handler(members)))
+            self._nodes[f"candidates/w{int(b)}"] = handle
         self.colorbar.content = colorbar_html(
             f"{self.score.value} of the {k} shown candidates", lo, hi
         )
+
+    def _click_handler(self, members: np.ndarray) -> Any:
+        def on_click(event: viser.SceneNodePointerEvent) -> None:
+            idx = event.instance_index
+            if idx is not None and 0 <= idx < len(members):
+                self.inspect(int(members[idx]))
+
+        return on_click
 
     def _draw_special(self) -> None:
         scn = self.session.client.scene
@@ -192,23 +209,19 @@ class GraspsPanel:
 
     def _visibility(self) -> None:
         for key, box in (
-            ("candidates", self.show_candidates),
             ("transferred", self.show_transferred),
             ("chosen", self.show_chosen),
         ):
             if key in self._nodes:
                 self._nodes[key].visible = bool(box.value)
+        for key, node in self._nodes.items():
+            if key.startswith("candidates"):
+                node.visible = bool(self.show_candidates.value)
         mv = self.session.memory_view
         if mv.handle is not None:
             mv.handle.visible = bool(self.show_memory.value)
 
     # ---- inspection ------------------------------------------------------------------------
-
-    def _on_click(self, event: viser.SceneNodePointerEvent) -> None:
-        idx = event.instance_index
-        if idx is None or not 0 <= idx < len(self._shown):
-            return
-        self.inspect(int(self._shown[idx]))
 
     def inspect(self, i: int) -> dict[str, float]:
         """Show (and return) the score components of candidate ``i`` (0 = best)."""

@@ -171,8 +171,15 @@ class MemoryPanel:
 
     def show_entry(self, entry: MemoryEntry) -> None:
         """Draw ``entry`` beside the scene object (to its +x side), with its grasp."""
+        from grim_studio.draw import wxyz_position_to_pose
+
+        cam = self.session.client.camera
+        right = wxyz_position_to_pose(cam.wxyz, cam.position)[:3, 0]
+        right = right - right[2] * np.array([0.0, 0.0, 1.0])  # keep the two objects level
+        if np.linalg.norm(right) < 1e-6:
+            right = np.array([1.0, 0.0, 0.0])
         T = beside_pose(
-            entry, self.session.scene.object_cloud.points if self.session.scene else None
+            entry, self.session.scene.object_cloud.points if self.session.scene else None, right
         )
         self.session.memory_view.show(
             entry, T, colors=self.session.features_panel.memory_colors(entry)
@@ -233,18 +240,23 @@ class MemoryPanel:
         self.refresh()
 
 
-def beside_pose(entry: MemoryEntry, scene_object: np.ndarray | None) -> np.ndarray:
-    """``T_world_from_memory`` that puts the entry's cloud next to the scene object (+x side),
-    centroids level, a gap of a quarter of the larger object between them."""
+def beside_pose(
+    entry: MemoryEntry, scene_object: np.ndarray | None, right: np.ndarray | None = None
+) -> np.ndarray:
+    """``T_world_from_memory`` that puts the entry's cloud next to the scene object: towards
+    ``-right`` (the screen's left, away from the control panel; default ``-x``), centres level,
+    a gap of a quarter of the larger object between them."""
     mem = entry.cloud.points.astype(np.float64)
-    mlo, mhi = mem.min(axis=0), mem.max(axis=0)
+    m_centre = (mem.min(axis=0) + mem.max(axis=0)) / 2.0
     T = np.eye(4)
     if scene_object is None or len(scene_object) == 0:
-        T[:3, 3] = -(mlo + mhi) / 2.0
+        T[:3, 3] = -m_centre
         return T
-    slo, shi = scene_object.min(axis=0), scene_object.max(axis=0)
-    size = max(float(np.max(shi - slo)), float(np.max(mhi - mlo)))
-    target_centre = (slo + shi) / 2.0
-    target_centre[0] = shi[0] + 0.25 * size + (mhi[0] - mlo[0]) / 2.0
-    T[:3, 3] = target_centre - (mlo + mhi) / 2.0
+    s_centre = (scene_object.min(axis=0) + scene_object.max(axis=0)) / 2.0
+    side = -np.array([1.0, 0.0, 0.0]) if right is None else -np.asarray(right, dtype=np.float64)
+    side = side / np.linalg.norm(side)
+    half = lambda pts, c: float(np.max(np.abs((pts - c) @ side)))  # noqa: E731
+    gap = 0.25 * max(float(np.ptp(scene_object, axis=0).max()), float(np.ptp(mem, axis=0).max()))
+    offset = half(scene_object, s_centre) + gap + half(mem, m_centre)
+    T[:3, 3] = s_centre + offset * side - m_centre
     return T

@@ -1,28 +1,30 @@
 """Query panel: the task text and α, the retrieval ranking as a table (joint, visual and task
 scores), and the choice of the entry to transfer from (the top hit or another).
 
-Running a query featurizes the scene object (once), embeds the task, ranks the memory with
-:func:`grim.retrieve.retrieve`, then aligns, samples candidates and re-ranks them for the chosen
-entry with GRIM's stages; every intermediate is kept in :class:`QueryResult` for the other
-panels.
+A query runs GRIM's pipeline (:meth:`grim.pipeline.Grim.predict`) on the featurized scene
+object -- the same code as ``grim-studio predict`` -- and keeps its :class:`Prediction` (the
+retrieval, the alignment trace, the transferred grasp, the ranked candidates) for the other
+panels. Choosing another entry re-runs it with ``entry_id`` and the same candidates.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import viser
 
 from grim.errors import InputError
-from grim.types import FeatureCloud, MemoryEntry
+from grim.types import FeatureCloud, GraspSet, MemoryEntry
 from grim_studio.draw import html_table
 from grim_studio.panels.session import setv
 
 if TYPE_CHECKING:
     from grim.align import AlignmentResult
+    from grim.pipeline import Prediction
     from grim.retrieve import RetrievalResult
+    from grim.transfer import RankedGrasps
     from grim_studio.panels.session import ClientSession
 
 TABLE_ROWS = 10
@@ -30,29 +32,47 @@ TABLE_ROWS = 10
 
 @dataclass
 class QueryResult:
-    """One query of a tab, with every intermediate GRIM produced.
+    """One query of a tab.
 
     Attributes:
         task: the task text.
         alpha: the visual weight of the retrieval.
         scene_object: the featurized scene object (scene frame).
-        retrieval: the ranked memory.
-        entry: the memory entry grasps are transferred from.
-        alignment: its alignment to the scene object (``T_scene_from_memory`` and the trace).
-        candidates: the candidate grasps on the scene object (scene frame).
-        ranked: the re-ranked candidates (see :mod:`grim.transfer`), or ``None``.
-        timings_ms: wall time of each stage.
+        task_embedding: ``(E,)`` the task's embedding (reused when another entry is chosen).
+        excluded_objects: object names the retrieval left out.
+        prediction: the pipeline's :class:`~grim.pipeline.Prediction` for the entry in use.
+        timings_ms: wall time of each stage (the studio's featurizing and embedding, then the
+            pipeline's stages).
     """
 
     task: str
     alpha: float
     scene_object: FeatureCloud
-    retrieval: RetrievalResult
-    entry: MemoryEntry | None = None
-    alignment: AlignmentResult | None = None
-    candidates: Any = None
-    ranked: Any = None
+    task_embedding: np.ndarray
+    excluded_objects: tuple[str, ...] = ()
+    prediction: Prediction | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def retrieval(self) -> RetrievalResult:
+        assert self.prediction is not None
+        return self.prediction.retrieval
+
+    @property
+    def entry(self) -> MemoryEntry | None:
+        return None if self.prediction is None else self.prediction.entry
+
+    @property
+    def alignment(self) -> AlignmentResult | None:
+        return None if self.prediction is None else self.prediction.alignment
+
+    @property
+    def candidates(self) -> GraspSet | None:
+        return None if self.prediction is None else self.prediction.candidates
+
+    @property
+    def ranked(self) -> RankedGrasps | None:
+        return None if self.prediction is None else self.prediction.ranked
 
 
 def hit_label(hit: Any) -> str:
@@ -78,6 +98,8 @@ class QueryPanel:
         self.table = gui.add_html("")
         self.choice = gui.add_dropdown("Transfer from", ("(run a query first)",), disabled=True)
         self.use_button = gui.add_button("Use this entry", disabled=True)
+        self._ranking_note = ""
+        self._transfer_note = ""
         self.run_button.on_click(cb(lambda _: self.run_query()))
         self.use_button.on_click(cb(lambda _: self._use_choice()))
 
@@ -103,8 +125,8 @@ class QueryPanel:
     # ---- running ---------------------------------------------------------------------------
 
     def run_query(self) -> QueryResult:
-        """Featurize, embed, retrieve; then transfer from the top hit."""
-        from grim.retrieve import retrieve
+        """Featurize the scene object (once) and embed the task, then run GRIM from the top hit."""
+        import time
 
         session = self.session
         task = self.task.value.strip()
@@ -120,28 +142,21 @@ class QueryPanel:
         t0 = time.perf_counter()
         enc = models.text_encoder()
         with models.lock:
-            emb = enc.encode([task])[0]
-        timings["embed_task"] = 1e3 * (time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        index = session.app.memory.read(lambda s: s.index())
-        excluded = [o.strip() for o in self.exclude.value.split(",") if o.strip()]
-        alpha = float(self.alpha.value)
-        retrieval = retrieve(
-            index,
-            scene_obj.mean_feature(),
-            emb,
-            alpha=alpha,
-            exclude_objects=excluded,
-            feature_model=scene_obj.feature_model,
-            text_model=enc.id,
-        )
-        timings["retrieve"] = 1e3 * (time.perf_counter() - t0)
+            emb = np.asarray(enc.encode([task])[0], dtype=np.float64)
+        timings["embed"] = 1e3 * (time.perf_counter() - t0)
+        excluded = tuple(o.strip() for o in self.exclude.value.split(",") if o.strip())
         result = QueryResult(
-            task=task, alpha=alpha, scene_object=scene_obj, retrieval=retrieval, timings_ms=timings
+            task=task,
+            alpha=float(self.alpha.value),
+            scene_object=scene_obj,
+            task_embedding=emb,
+            excluded_objects=excluded,
+            timings_ms=timings,
         )
         session.query = result
+        self._ranking_note = ""
+        self.transfer_from(None)
         self._show_retrieval(result)
-        self.transfer_from(retrieval.best.entry_id)
         return result
 
     def _show_retrieval(self, result: QueryResult) -> None:
@@ -165,11 +180,12 @@ class QueryPanel:
         setv(self.choice, labels[0])
         self.choice.disabled = False
         self.use_button.disabled = False
-        self.summary.content = (
+        self._ranking_note = (
             f"Ranked **{len(r.hits)}** of {r.n_entries} entries for “{result.task}” "
             f"(α = {r.alpha:.2f}{f', {r.excluded} left out' if r.excluded else ''}). "
             f"joint = α·visual + (1−α)·task."
         )
+        self.summary.content = self._ranking_note + "  \n" + self._transfer_note
 
     def _use_choice(self) -> None:
         q = self._need_query()
@@ -178,46 +194,51 @@ class QueryPanel:
             raise InputError("choose one of the ranked entries")
         self.transfer_from(q.retrieval.hits[labels.index(self.choice.value)].entry_id)
 
-    def transfer_from(self, entry_id: str) -> QueryResult:
-        """Align the entry to the scene object, sample candidates and re-rank them."""
-        from grim.align import align
-        from grim.candidates import sample_candidates
-        from grim.transfer import rerank, transfer_grasp
+    def transfer_from(self, entry_id: str | None) -> QueryResult:
+        """Run GRIM with the entry ``entry_id`` (``None``: the retrieval's top hit): align it,
+        transfer its grasp, re-rank the candidates (sampled once per query)."""
+        from grim.pipeline import Grim, GrimConfig
 
         session = self.session
         q = self._need_query()
-        entry = session.app.memory.read(lambda s: s.get(entry_id))
-        with session.busy("Aligning and transferring", f"{entry.object_name} · {entry.task}"):
-            t0 = time.perf_counter()
-            alignment = align(entry.cloud, q.scene_object)
-            q.timings_ms["align"] = 1e3 * (time.perf_counter() - t0)
-            if q.candidates is None:
-                t0 = time.perf_counter()
-                q.candidates = sample_candidates(
-                    session.scene.object_cloud if session.scene else q.scene_object
-                )
-                q.timings_ms["candidates"] = 1e3 * (time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            q.ranked = rerank(
-                transfer_grasp(entry.grasp, alignment.T_scene_from_memory), q.candidates
+        models = session.app.models
+        memory = session.app.memory
+        grim = Grim(  # the memory as the pipeline sees it, every read under the server's lock
+            memory.read(lambda st: st.index()),
+            get_entry=lambda eid: memory.read(lambda st: st.get(eid)),
+            backbone=models.backbone(),
+            text_encoder=models.text_encoder(),
+            config=GrimConfig(alpha=q.alpha),
+        )
+        what = "the top hit" if entry_id is None else entry_id
+        with session.busy("Aligning and transferring", f"from {what}"):
+            pred = grim.predict(
+                q.scene_object,
+                q.task,
+                task_embedding=q.task_embedding,
+                candidates=q.candidates,
+                exclude_objects=q.excluded_objects,
+                entry_id=entry_id,
             )
-            q.timings_ms["rerank"] = 1e3 * (time.perf_counter() - t0)
-        q.entry = entry
-        q.alignment = alignment
+        q.prediction = pred
+        q.timings_ms.update({k: float(v) for k, v in pred.timings_ms.items()})
+        entry = pred.entry
         session.memory_view.show(
             entry,
-            alignment.T_scene_from_memory,
+            pred.T_scene_from_memory,
             colors=session.features_panel.memory_colors(entry),
             tint=True,
         )
-        session.alignment_panel.set_trace(alignment.trace)
+        session.alignment_panel.set_trace(pred.alignment.trace)
         session.grasps_panel.set_result(q)
         session.demo_panel.query_changed()
-        stages = " · ".join(f"{k} {v:.0f} ms" for k, v in q.timings_ms.items())
-        self.summary.content = (
-            self.summary.content.split("  \n")[0]
-            + f"  \nTransferred from **{entry.id}** · {stages}"
+        keys = ("featurize", "embed", "retrieval", "align", "candidates", "rerank")
+        stages = " · ".join(f"{k} {q.timings_ms[k]:.0f} ms" for k in keys if k in q.timings_ms)
+        note = " ".join(pred.notes)
+        self._transfer_note = f"Transferred from **{entry.id}** · {stages}" + (
+            f"  \n{note}" if note else ""
         )
+        self.summary.content = self._ranking_note + "  \n" + self._transfer_note
         return q
 
     def _need_query(self) -> QueryResult:

@@ -31,6 +31,9 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 VIEWPORT = {"width": 1400, "height": 900}
+DISPLAY_POINTS = 40_000
+"""Display budget of the test servers: SwiftShader renders on the CPU, and a 100k-point frame
+takes seconds on two shared cores (clicks wait for it); the studio's default is 100k."""
 EXAMPLE = "mug_and_bowl"
 """The example scene the flow uses (a mug: its handle for *drink*, its body for *pour*)."""
 
@@ -59,7 +62,10 @@ def chromium() -> Path:
 
 @pytest.fixture(scope="session")
 def artifacts() -> Path:
+    """``test-artifacts/e2e/``, emptied of the previous run's screenshots."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    for old in ARTIFACTS.glob("*.png"):
+        old.unlink()
     return ARTIFACTS
 
 
@@ -87,6 +93,7 @@ def browser(chromium: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterato
             viewport=VIEWPORT,  # type: ignore[arg-type]
             accept_downloads=True,
         )
+        ctx.set_default_timeout(90_000)  # software rendering on a loaded machine is slow
         try:
             yield ctx
         finally:

@@ -25,7 +25,7 @@ from grim_studio.app import create_app
 from grim_studio.draw import pose_to_wxyz_position
 from grim_studio.panels.memory_view import MEMORY_NODE
 
-from .conftest import EXAMPLE
+from .conftest import DISPLAY_POINTS, EXAMPLE
 from .driver import StudioDriver, wait_until
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
@@ -45,7 +45,13 @@ def test_query_step_teach_save_export_import_and_refuse(
     metrics: dict[str, Any],
     tmp_path: Path,
 ) -> None:
-    app = create_app(memory_dir, port=0, examples_dir=examples_dir, models=models)
+    app = create_app(
+        memory_dir,
+        port=0,
+        examples_dir=examples_dir,
+        models=models,
+        max_display_points=DISPLAY_POINTS,
+    )
     page = browser.new_page()
     try:
         d = StudioDriver(page, app, artifacts, "flow")
@@ -116,6 +122,29 @@ def test_query_step_teach_save_export_import_and_refuse(
         d.sync()
         d.shot("align-coarse-step3")
 
+        # Play advances the slider on its own; Pause stops it.
+        d.click("Play")
+        wait_until(lambda: int(s.alignment_panel.coarse.value) >= 6, what="playback to advance")
+        d.click("Pause")
+        time.sleep(0.6)
+        paused_at = int(s.alignment_panel.coarse.value)
+        time.sleep(1.0)
+        assert int(s.alignment_panel.coarse.value) == paused_at, "Pause did not stop playback"
+        assert s.cloud_uploads(MEMORY_NODE) == uploads_before
+
+        # ---- grasps: click a gripper to see its score components -------------------------------
+        d.tab("Grasps")
+        d.slider("Shown (best first)").focus()
+        d.slider("Shown (best first)").press("Home")
+        wait_until(lambda: int(s.grasps_panel.count.value) == 1, what="one candidate shown")
+        best = s.query.ranked.candidates.poses()[0]
+        palm = best[:3, 3] - 0.045 * best[:3, 0]  # the palm sits 45 mm behind the grasp centre
+        d.set_camera(palm - 0.35 * best[:3, 0] + np.array([0.0, 0.0, 0.05]), palm)
+        d.click_world(palm)
+        wait_until(lambda: s.grasps_panel.clicked == 0, what="the click on the best candidate")
+        d.wait_text("Candidate #1")
+        d.shot("grasps-clicked")
+
         # ---- teach: click the object, move the gizmo, save -----------------------------------
         d.tab("Teach")
         obj = s.scene.object_cloud.points.astype(np.float64)
@@ -163,6 +192,22 @@ def test_query_step_teach_save_export_import_and_refuse(
 
         store = MemoryStore(memory_dir, create=False)
         assert len(store.ids()) == n_before + 1
+        # The same gripper as a correction of the retrieved entry: a new revision whose grasp,
+        # mapped by the alignment, is the demonstrated one.
+        retrieved = s.query.entry
+        T = s.query.alignment.T_scene_from_memory.copy()
+        demo_pose = s.demo_panel.pose.copy()
+        d.click("Save correction of the retrieved entry")
+        wait_until(lambda: len(s.demo_panel.saved) == 2, what="the correction to be saved")
+        corrected = MemoryStore(memory_dir, create=False).get(retrieved.id)
+        assert corrected.revision == retrieved.revision + 1
+        assert np.allclose(T @ corrected.grasp.pose, demo_pose, atol=1e-6)
+        assert (
+            MemoryStore(memory_dir)
+            .get(retrieved.id, revision=retrieved.revision)
+            .grasp.pose.tolist()
+            == retrieved.grasp.pose.tolist()
+        )
         on_disk = store.get(saved.id)
         assert on_disk.source == "expert_demo"
         assert on_disk.cloud.features is not None and len(on_disk.cloud) == len(

@@ -13,7 +13,7 @@ import pytest
 from grim.memory import MemoryStore
 from grim_studio.app import create_app
 
-from .conftest import EXAMPLE
+from .conftest import DISPLAY_POINTS, EXAMPLE
 from .driver import StudioDriver, wait_until
 
 pytestmark = pytest.mark.e2e
@@ -34,7 +34,12 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
     browser: Any, memory_dir: Path, examples_dir: Path, models: Any, artifacts: Path
 ) -> None:
     app = create_app(
-        memory_dir, port=0, examples_dir=examples_dir, models=models, poll_interval_s=0.5
+        memory_dir,
+        port=0,
+        examples_dir=examples_dir,
+        models=models,
+        max_display_points=DISPLAY_POINTS,
+        poll_interval_s=0.5,
     )
     pages = [browser.new_page(), browser.new_page()]
     try:
@@ -86,6 +91,12 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
                     what=f"{i} in the list",
                 )
         drivers[1].shot("memory-after-two-saves")
+        # A write by another process (the CLI, a script) shows up too: the server polls the
+        # store's generation counter.
+        MemoryStore(memory_dir, create=False).delete(saved[0])
+        for d in drivers:
+            d.wait_text(f"{n0 + 1} entries")
+            d.wait_text("1 in the trash")
     finally:
         for p in pages:
             p.close()
@@ -96,7 +107,14 @@ def test_read_only_hides_every_control_that_writes(
     browser: Any, memory_dir: Path, examples_dir: Path, models: Any, artifacts: Path
 ) -> None:
     before = sorted(p.name for p in memory_dir.rglob("*"))
-    app = create_app(memory_dir, port=0, examples_dir=examples_dir, models=models, read_only=True)
+    app = create_app(
+        memory_dir,
+        port=0,
+        examples_dir=examples_dir,
+        models=models,
+        max_display_points=DISPLAY_POINTS,
+        read_only=True,
+    )
     page = browser.new_page()
     try:
         d = StudioDriver(page, app, artifacts, "readonly")
@@ -127,7 +145,13 @@ def test_a_corrupt_scene_upload_is_reported_and_the_server_keeps_serving(
     tmp_path: Path,
     real_view_npy: Path,
 ) -> None:
-    app = create_app(memory_dir, port=0, examples_dir=examples_dir, models=models)
+    app = create_app(
+        memory_dir,
+        port=0,
+        examples_dir=examples_dir,
+        models=models,
+        max_display_points=DISPLAY_POINTS,
+    )
     page = browser.new_page()
     try:
         d = StudioDriver(page, app, artifacts, "corrupt-scene")
