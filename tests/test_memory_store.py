@@ -386,7 +386,9 @@ def run(op, a):
     elif op == "loop":
         for i in range(10_000):
             store.add(make_entry(i))
-            Path(a["progress"]).write_text(str(i + 1))
+            # atomically: a kill inside a plain write_text would leave it empty
+            Path(a["progress"] + ".tmp").write_text(str(i + 1))
+            os.replace(a["progress"] + ".tmp", a["progress"])
 
 for line in sys.stdin:
     cmd = json.loads(line)

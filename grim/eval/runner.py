@@ -33,6 +33,7 @@ from typing import Any, Literal, Protocol, get_args
 
 import numpy as np
 
+from grim._atomic import atomic_write
 from grim.errors import InputError, LoadError, PipelineError
 from grim.eval.metrics import (
     PairResult,
@@ -311,12 +312,7 @@ def _worker_run(job: ObjectJob, cache_file: str) -> str:
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON to ``path`` via a temporary file, fsync and rename (never half-written)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(obj).encode())
 
 
 # ---- a run -----------------------------------------------------------------------------------

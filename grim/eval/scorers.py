@@ -23,8 +23,8 @@ matches (:meth:`grim.eval.taskgrasp.HeldOut.excluded_names`) are excluded from r
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 from collections.abc import Mapping
 from dataclasses import asdict, replace
 from functools import lru_cache
@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from grim._atomic import atomic_write
 from grim.errors import InputError, LoadError
 from grim.eval.runner import PairScore
 from grim.eval.taskgrasp import HeldOut
@@ -202,9 +203,9 @@ class GrimScorer:
         if path is None:
             return
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, key=np.array(key), value=value, model=np.array(model))
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.savez(buf, key=np.array(key), value=value, model=np.array(model))
+        atomic_write(path, buf.getvalue(), durable=False)  # a cache, validated on read
 
     def scene(self, scan: Any) -> FeatureCloud:
         """The scan's object-centred cloud (subsampled), with features of the backbone."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import uuid
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -126,32 +125,3 @@ def as_load_error(label: str) -> Iterator[None]:
         yield
     except InputError as exc:
         raise LoadError(f"{label}: {exc}") from exc
-
-
-def _fsync_dir(folder: Path) -> None:
-    with contextlib.suppress(OSError):  # not every platform can open a folder
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-@contextlib.contextmanager
-def atomic_target(path: PathLike) -> Iterator[Path]:
-    """Yield a temporary path next to ``path`` (same suffix) to write; on success it is
-    fsynced and renamed over ``path`` (then the folder is fsynced); on failure it is removed
-    and ``path`` is untouched."""
-    final = Path(path)
-    if not final.parent.is_dir():
-        raise InputError(f"{final}: cannot save, folder {final.parent} does not exist")
-    tmp = final.with_name(f".{final.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp{final.suffix}")
-    try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-        _fsync_dir(final.parent)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from grim._atomic import atomic_target
 from grim.errors import InputError, LoadError
 from grim.io._files import (
     PathLike,
     as_load_error,
-    atomic_target,
     check_exists,
     check_numeric,
     label_of,

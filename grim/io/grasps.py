@@ -17,6 +17,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
+from grim._atomic import atomic_target
 from grim.errors import InputError, LoadError
 from grim.gripper import (
     DEFAULT_GRIPPER,
@@ -31,7 +32,6 @@ from grim.gripper import (
 from grim.io._files import (
     PathLike,
     as_load_error,
-    atomic_target,
     check_numeric,
     label_of,
     load_npy,

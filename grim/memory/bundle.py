@@ -42,9 +42,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from grim._atomic import fsync_dir as _fsync_dir
+from grim._atomic import write_synced as _write_synced
 from grim.errors import BundleError, InputError, MemoryStoreError
 from grim.memory._codec import decode_entry, dumps_meta, encode_entry, loads_json, sha256_hex
-from grim.memory.store import ON_CONFLICT, MemoryStore, OnConflict, _fsync_dir, _write_synced
+from grim.memory.store import ON_CONFLICT, MemoryStore, OnConflict
 from grim.types import SOURCES, MemoryEntry, check_entry_id, utc_now
 
 BUNDLE_SCHEMA = "grim-memory-bundle"

@@ -79,6 +79,10 @@ from typing import Any, Literal
 
 import numpy as np
 
+from grim._atomic import TMP_PREFIX as _TMP_PREFIX
+from grim._atomic import atomic_write
+from grim._atomic import fsync_dir as _fsync_dir
+from grim._atomic import write_synced as _write_synced
 from grim.errors import InputError, MemoryStoreError
 from grim.memory._codec import (
     EntrySummary,
@@ -113,7 +117,6 @@ ON_CONFLICT: tuple[str, ...] = ("error", "new-id", "skip")
 
 _REV_JSON = re.compile(r"^rev-([1-9][0-9]*)\.json$")
 _REV_ANY = re.compile(r"^rev-([1-9][0-9]*)\.(json|npz)$")
-_TMP_PREFIX = ".tmp-"
 _COMMITTED = "COMMITTED"
 _ALLOWED_IN_NEW_ROOT = re.compile(r"^(\..*|README.*)$")
 
@@ -137,40 +140,6 @@ def _pause_point(point: str) -> None:
 
 
 # ---- atomic file helpers ---------------------------------------------------------------------
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
-def atomic_write(path: Path, data: bytes, *, durable: bool = True) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, replace,
-    fsync of the folder). ``durable=False`` skips the fsyncs: for caches that are validated
-    on read (the index), where losing the newest version to a power cut only costs a rebuild."""
-    tmp = path.parent / f"{_TMP_PREFIX}{os.getpid()}-{secrets.token_hex(4)}-{path.name}"
-    try:
-        if durable:
-            _write_synced(tmp, data)
-        else:
-            tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    if durable:
-        _fsync_dir(path.parent)
 
 
 def _slug(text: str) -> str:

@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -132,21 +130,12 @@ def prediction_to_json(pred: Any, grasp_format: str = "internal", top: int | Non
 
 
 def _write_json_atomic(path: Path, doc: dict) -> None:
-    path = Path(path)
-    folder = path.resolve().parent
+    from grim._atomic import atomic_write
+
+    folder = Path(path).resolve().parent
     if not folder.is_dir():
         raise InputError(f"--out {path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(doc, fh, indent=2, allow_nan=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode())
 
 
 @click.command("predict", cls=GrimCommand)
