@@ -36,6 +36,40 @@ Two measured facts shape the implementation:
     ``"scene_diameter"`` (bounding-box diagonal, 17x smaller squared distances than the RMS
     radius on the mug) and ``"none"`` (metres, the paper taken literally) are the alternatives.
 
+**Translation search** (``AlignConfig.translation_search``, off by default = the paper). About
+the two centroids a partial scene is misplaced: its centroid lies toward the seen side, up to
+1.5 scene RMS radii from where the memory's centroid belongs on the real crops of
+``benchmarks/bench_alignment.py``, and ICP (cut-off 0.25 radii) does not slide that far. With
+``translation_search = n`` the ``translation_rotations`` (20) cheapest rotations are also scored
+at the ``(2n + 1)^3`` offsets ``(i, j, k) * translation_step`` (0.5 radii) of the memory centroid
+along the scene's principal axes -- all ``20 * 27`` poses in ONE batched KD-tree query, the same
+joint cost -- and the top 10 are the 10 rotations whose cheapest offset is cheapest; ICP starts
+from rotation and offset (``AlignmentTrace.offsets``, ``offset_costs``, ``top_offsets``,
+``start_transforms``). ``costs`` still holds all 208 rotations about the centroids. Measured
+(same day, loaded 2-core machine, load average ~5):
+
+===============================================  ===============  ===============
+``bench_alignment.py --seeds 4``, success         off (paper)      ``n = 1``
+===============================================  ===============  ===============
+mug view -> fused                                 11/12            11/12
+mug view -> view                                  12/24            12/24
+crops, own features                               15/24            21/24
+crops, shared features                            16/24            22/24
+overall (as the benchmark counts it)              38/60            44/60
+===============================================  ===============  ===============
+
+(FPFH+RANSAC in the same "off" run: 7/12, 8/24, 24/24, 24/24, 39/60.) On the crops it changed
+14 outcomes, 13 to success, one own-features mug crop to a 179 deg flip. The mug transfer cases
+of ``bench_pipeline.py --accuracy`` do not move: fused -> view 0 20/20 (2.4 deg), fused -> view 2
+20/20, partial-partial 0/20 (2.5 cm / 26 deg vs 2.7 cm / 29 deg; geometry-only 7/20 vs 4/20).
+But it is NOT free: 2.6x the coarse poses; on ``bench_pipeline.py`` (2048 points) the geometric
+stages went from 100 / 90 ms (off, before and after) to 328 ms wall, 91 -> 207 ms CPU (coarse
+40-45 -> 260 ms), far over the 150 ms target, so it stays off by default. Tried and worse
+(same benchmark, crops own / shared): 10 rotations 18/18; steps of 0.35 radii 16/19, 0.7 18/22;
+40 rotations 21/22 at 3x the time; ``n = 2`` at 0.35 radii, 10 rotations 19/21; steps scaled by
+the scene's spread per axis (0.75-1.25 sd) 17-19 / 21-22 with mug view -> fused 10/12; dropping
+the offsets along thin axes 16/19; scoring the offsets on 64 points 14/19.
+
 Feature dissimilarity (``AlignConfig.dissimilarity``) between a memory point's PCA feature ``u``
 and a neighbour's ``v`` (both centred on the joint mean by the PCA): ``"cosine"`` is
 ``1 - cos(u, v)`` in ``[0, 2]``; ``"sqeuclidean"`` is ``|u - v|^2 / (2 * total PCA variance)``,
@@ -75,6 +109,7 @@ the previous transform so that every iteration is recorded (same result; slower,
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass, field
@@ -155,6 +190,19 @@ class AlignConfig:
             ``"cost"``: lowest joint cost alone; ``"fitness"``: highest inlier fraction, then
             lowest RMSE (open3d's convention).
         icp_gate: relative tolerance of the ``"gated"`` selection.
+        translation_search: steps per side of the coarse translation search (module docstring,
+            "Translation search", with the measured numbers: ``1`` lifts the real crops of
+            ``bench_alignment.py`` from 15/24 to 21/24 at 2-3x the coarse time, so the default
+            stays ``0``): ``0`` is the paper (every rotation about the two centroids
+            only); ``n >= 1`` also tries, for the ``translation_rotations`` cheapest rotations,
+            the ``(2n + 1)^3`` offsets ``(i, j, k) * translation_step`` (``i, j, k`` in
+            ``-n..n``) of the memory centroid from the scene centroid along the scene's
+            principal axes, and each rotation keeps its cheapest offset.
+        translation_step: spacing of those offsets, in scene RMS radii.
+        translation_rotations: how many of the cheapest (centroid-aligned) rotations get the
+            offsets (at least ``top_k`` are searched).
+        translation_points: at most this many of the coarse query points (seeded subsample)
+            score the offsets.
         seed: seed of the subsampling.
     """
 
@@ -180,6 +228,10 @@ class AlignConfig:
     icp_tolerance: float = 1e-3
     icp_select: IcpSelect = "gated"
     icp_gate: float = 0.1
+    translation_search: int = 0
+    translation_step: float = 0.5
+    translation_rotations: int = 20
+    translation_points: int = 128
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -195,19 +247,25 @@ class AlignConfig:
             "coarse_points",
             "target_points",
             "icp_points",
+            "translation_rotations",
+            "translation_points",
         ):
             val = getattr(self, name)
             need(isinstance(val, int) and val >= 1, f"{name} must be an integer >= 1, got {val!r}")
-        for name in ("icp_max_iterations", "icp_polish_iterations", "icp_polish_points"):
+        for name in (
+            "icp_max_iterations",
+            "icp_polish_iterations",
+            "icp_polish_points",
+            "translation_search",
+        ):
             val = getattr(self, name)
             need(isinstance(val, int) and val >= 0, f"{name} must be an integer >= 0, got {val!r}")
         for name in ("w_geo", "w_feat", "icp_tolerance", "icp_gate"):
             val = getattr(self, name)
             need(np.isfinite(val) and val >= 0, f"{name} must be finite and >= 0, got {val!r}")
-        need(
-            np.isfinite(self.icp_max_distance) and self.icp_max_distance > 0,
-            f"icp_max_distance must be > 0, got {self.icp_max_distance!r}",
-        )
+        for name in ("icp_max_distance", "translation_step"):
+            val = getattr(self, name)
+            need(np.isfinite(val) and val > 0, f"{name} must be finite and > 0, got {val!r}")
         for name, choices in (
             ("dissimilarity", DISSIMILARITIES),
             ("normalization", NORMALIZATIONS),
@@ -281,7 +339,8 @@ class AlignmentTrace:
         costs: ``(R,)`` ``w_geo * geo_costs + w_feat * feature_costs``.
         geo_costs: ``(R,)`` mean squared K-NN distance, in normalised units (``scale``).
         feature_costs: ``(R,)`` mean feature dissimilarity (zeros when features are off).
-        top_indices: ``(top_k,)`` distinct rotation ids of the lowest costs, cheapest first.
+        top_indices: ``(top_k,)`` distinct rotation ids of the lowest costs, cheapest first
+            (with the translation search: of the lowest costs at each rotation's best offset).
         centroid_memory: ``(3,)`` memory cloud centroid, metres (memory frame).
         centroid_scene: ``(3,)`` scene cloud centroid, metres (scene frame).
         scale: the normalisation length, metres (1.0 for ``"none"``).
@@ -292,6 +351,17 @@ class AlignmentTrace:
         pca_explained: ``(pca_dim,)`` variance share of each PCA axis (empty without features).
         config: the :class:`AlignConfig` used.
         timings_ms: wall time per stage (``"pca"``, ``"coarse"``, ``"icp"``).
+        offsets: ``(O, 3)`` the translation search's offsets of the memory centroid from the
+            scene centroid, metres, scene frame (``O = (2n + 1)^3``; one zero row when the
+            search is off). Row ``zero_offset`` is the zero offset.
+        searched_indices: ``(M,)`` distinct rotation ids that were tried at every offset (the
+            ``translation_rotations`` cheapest by ``costs``, cheapest first; empty when off).
+        offset_costs: ``(M, O)`` joint cost of rotation ``searched_indices[m]`` at offset ``o``
+            (column ``zero_offset`` equals ``costs[searched_indices]``).
+        top_offsets: ``(top_k, 3)`` the offset each top rotation starts ICP from, metres, scene
+            frame (zeros when the search is off).
+        top_costs: ``(top_k,)`` joint cost of each top rotation at its offset (= ``costs``
+            of ``top_indices`` when the search is off).
     """
 
     euler_grid: np.ndarray
@@ -312,9 +382,23 @@ class AlignmentTrace:
     pca_explained: np.ndarray
     config: AlignConfig
     timings_ms: dict[str, float] = field(default_factory=dict)
+    offsets: np.ndarray = field(default_factory=lambda: np.zeros((1, 3)))
+    searched_indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    offset_costs: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    top_offsets: np.ndarray | None = None
+    top_costs: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.top_offsets is None:
+            object.__setattr__(self, "top_offsets", np.zeros((len(self.top_indices), 3)))
+        if self.top_costs is None:
+            object.__setattr__(self, "top_costs", np.asarray(self.costs)[self.top_indices])
         for name in (
+            "offsets",
+            "searched_indices",
+            "offset_costs",
+            "top_offsets",
+            "top_costs",
             "euler_grid",
             "grid_to_distinct",
             "rotations",
@@ -351,9 +435,23 @@ class AlignmentTrace:
         return T
 
     @property
+    def zero_offset(self) -> int:
+        """The row of ``offsets`` (column of ``offset_costs``) that is the zero offset."""
+        return int(len(self.offsets) // 2)
+
+    def start_transforms(self) -> np.ndarray:
+        """``(top_k, 4, 4)`` ``T_scene_from_memory`` of the ICP starts: top rotation ``i`` about
+        the memory centroid, the centroid moved onto the scene centroid plus ``top_offsets[i]``
+        (= ``coarse_transforms(top_indices)`` when the translation search is off)."""
+        T = self.coarse_transforms(self.top_indices)
+        assert self.top_offsets is not None
+        T[:, :3, 3] += self.top_offsets
+        return T
+
+    @property
     def T_coarse_best(self) -> np.ndarray:
-        """``T_scene_from_memory`` of the cheapest coarse rotation."""
-        return self.coarse_transforms(self.top_indices[:1])[0]
+        """``T_scene_from_memory`` of the cheapest coarse pose (rotation and offset)."""
+        return self.start_transforms()[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -508,6 +606,19 @@ class _Problem:
             diff = nb - self.query_feat[None, :, None, :]
             dis = np.einsum("snkd,snkd->snk", diff, diff) / self.feat_norm
         return geo, dis.mean(axis=(1, 2))
+
+
+def _translation_offsets(b: np.ndarray, n: int, step: float) -> np.ndarray:
+    """``((2n + 1)^3, 3)`` offsets of the translation search (normalised units): ``(i, j, k) *
+    step`` (``i, j, k`` in ``-n..n``, the first slowest) along the principal axes of the centred
+    cloud ``b`` (its covariance eigenvectors, largest spread first, signs fixed so that each
+    axis's largest component is positive); row ``len // 2`` is the zero offset."""
+    _, vecs = np.linalg.eigh(np.cov(b.T))
+    axes = vecs[:, ::-1].T  # rows: principal axes, largest variance first
+    axes *= np.where(axes[np.arange(3), np.abs(axes).argmax(axis=1)] < 0, -1.0, 1.0)[:, None]
+    k = np.arange(-n, n + 1, dtype=np.float64) * step
+    ijk = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+    return ijk @ axes
 
 
 IcpHistory = tuple[np.ndarray, np.ndarray, np.ndarray, bool]
@@ -762,7 +873,44 @@ def _align(
     w_feat = cfg.w_feat if cfg.use_features else 0.0
     costs = cfg.w_geo * geo + w_feat * feat
     n_top = min(cfg.top_k, len(rots))
-    top = np.argsort(costs, kind="stable")[:n_top]
+    order = np.argsort(costs, kind="stable")
+    top = order[:n_top]
+    offsets = np.zeros((1, 3))  # normalised, scene frame
+    top_off = np.zeros((n_top, 3))
+    top_costs = costs[top]
+    searched = np.zeros(0, dtype=int)
+    offset_costs = np.zeros((0, 1))
+    if cfg.translation_search > 0:
+        # every searched rotation at every offset, all poses in ONE batched KD-tree query
+        offsets = _translation_offsets(
+            b, cfg.translation_search, cfg.translation_step * rms / scale
+        )
+        searched = order[: min(len(rots), max(cfg.translation_rotations, n_top))]
+        M, n_off = len(searched), len(offsets)
+        R_all = np.repeat(rots[searched], n_off, axis=0)
+        t_all_off = np.tile(offsets, (M, 1))
+        sub_prob = prob
+        if cfg.translation_points < len(prob.query):
+            # its own seeded subsample, so that the other draws stay those of the paper's mode
+            sub = _subsample(
+                len(prob.query), cfg.translation_points, np.random.default_rng([cfg.seed, 1])
+            )
+            sub_prob = dataclasses.replace(
+                prob,
+                query=prob.query[sub],
+                query_feat=None if prob.query_feat is None else prob.query_feat[sub],
+            )
+        g_o, f_o = sub_prob.costs(*q_pose(R_all, t_all_off))
+        offset_costs = (cfg.w_geo * g_o + w_feat * f_o).reshape(M, n_off)
+        if sub_prob is prob:
+            # the zero offset is the centroid pose already scored: the same number exactly
+            offset_costs[:, len(offsets) // 2] = costs[searched]
+        best_o = np.argmin(offset_costs, axis=1)
+        best_c = offset_costs[np.arange(M), best_o]
+        keep = np.argsort(best_c, kind="stable")[:n_top]
+        top = searched[keep]
+        top_off = offsets[best_o[keep]]
+        top_costs = best_c[keep]
     timings["coarse"] = (time.perf_counter() - t0) * 1e3
 
     def to_metres(T_norm_sm: np.ndarray) -> np.ndarray:
@@ -775,7 +923,7 @@ def _align(
     t0 = time.perf_counter()
     max_dist = cfg.icp_max_distance * rms / scale
     icp_runs: list[IcpRun] = []
-    T_start_norm = _to_h(rots[top], np.zeros((n_top, 3)))  # memory -> scene, normalised
+    T_start_norm = _to_h(rots[top], top_off)  # memory -> scene, normalised
     if cfg.icp:
         ii = _subsample(len(q_all), cfg.icp_points, rng)
         src_icp = q_all[ii]
@@ -841,8 +989,8 @@ def _align(
         rmse_m = float(icp_runs[chosen].rmse[-1])
     else:
         chosen = 0
-        T_best_q = q_pose(rots[top[:1]], np.zeros((1, 3)))
-        pts = np.einsum("sij,nj->sni", T_best_q[0], q_all)[0]
+        R_q, t_q = q_pose(rots[top[:1]], top_off[:1])
+        pts = q_all @ R_q[0].T + t_q[0]
         d, _ = cKDTree(t_all).query(
             pts, k=1, workers=_workers(len(pts)), distance_upper_bound=max_dist
         )
@@ -871,5 +1019,10 @@ def _align(
         pca_explained=explained,
         config=cfg,
         timings_ms=timings,
+        offsets=offsets * scale,
+        searched_indices=searched,
+        offset_costs=offset_costs,
+        top_offsets=top_off * scale,
+        top_costs=top_costs,
     )
     return AlignmentResult(T_scene_from_memory=T_final, fitness=fitness, rmse=rmse_m, trace=trace)

@@ -242,6 +242,109 @@ def test_the_same_seed_gives_the_same_alignment():
 # ---- bad input -------------------------------------------------------------------------------
 
 
+# ---- the translation search ------------------------------------------------------------------
+
+
+def test_without_the_translation_search_every_start_sits_on_the_centroids():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.2, 0.9]).as_matrix(), [0.1, 0, 0])
+    tr = align(memory, memory.transformed(T_true), AlignConfig(translation_search=0)).trace
+    assert np.array_equal(tr.offsets, np.zeros((1, 3))) and tr.zero_offset == 0
+    assert tr.searched_indices.shape == (0,) and tr.offset_costs.shape == (0, 1)
+    assert np.array_equal(tr.top_offsets, np.zeros((10, 3)))
+    assert np.array_equal(tr.top_costs, tr.costs[tr.top_indices])
+    assert np.allclose(tr.start_transforms(), tr.coarse_transforms(tr.top_indices))
+
+
+def test_the_translation_search_scores_each_cheap_rotation_at_every_offset():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.2, 0.9]).as_matrix(), [0.1, 0, 0])
+    scene = memory.transformed(T_true)
+    cfg = AlignConfig(translation_search=1, translation_step=0.5, translation_rotations=20)
+    tr = align(memory, scene, cfg).trace
+    # the 208 rotations about the centroids are scored as before (the studio steps through them)
+    plain = align(memory, scene, AlignConfig()).trace
+    assert np.array_equal(tr.costs, plain.costs) and tr.n_distinct == 208
+    # 27 offsets along the scene's principal axes, 0.5 scene RMS radii apart, zero in the middle
+    assert tr.offsets.shape == (27, 3) and np.array_equal(tr.offsets[tr.zero_offset], np.zeros(3))
+    p = scene.points - scene.points.mean(axis=0)
+    rms = np.sqrt((p**2).sum(axis=1).mean())
+    axes = np.linalg.eigh(np.cov(p.T))[1][:, ::-1]
+    coords = tr.offsets @ axes / (0.5 * rms)
+    assert np.allclose(coords, np.round(coords), atol=1e-6)
+    assert {tuple(c) for c in np.round(coords).astype(int)} == {
+        (i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+    }
+    # the 20 cheapest rotations were searched; the zero column is their centroid cost
+    assert np.array_equal(tr.searched_indices, np.argsort(tr.costs, kind="stable")[:20])
+    assert tr.offset_costs.shape == (20, 27)
+    assert np.allclose(tr.offset_costs[:, tr.zero_offset], tr.costs[tr.searched_indices])
+    # the top 10: distinct rotations, each at its cheapest offset, cheapest first
+    assert len(set(tr.top_indices.tolist())) == 10
+    row = {int(r): m for m, r in enumerate(tr.searched_indices)}
+    best = tr.offset_costs.min(axis=1)
+    for i, r in enumerate(tr.top_indices):
+        m = row[int(r)]
+        assert tr.top_costs[i] == pytest.approx(best[m])
+        o = int(np.argmin(tr.offset_costs[m]))
+        assert np.allclose(tr.top_offsets[i], tr.offsets[o])
+    assert np.all(np.diff(tr.top_costs) >= 0)
+    assert np.array_equal(np.sort(tr.top_costs), np.sort(best)[:10])
+    # ICP starts from those poses: the rotation about the memory centroid, moved by the offset
+    starts = tr.start_transforms()
+    for run in tr.icp_runs:
+        assert np.allclose(run.transforms[0], starts[run.start], atol=1e-9)
+    moved = np.einsum("nij,j->ni", starts[:, :3, :3], tr.centroid_memory) + starts[:, :3, 3]
+    assert np.allclose(moved, tr.centroid_scene + tr.top_offsets)
+    assert not tr.offset_costs.flags.writeable
+
+
+def test_the_translation_search_without_icp_returns_the_best_pose_with_its_offset():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.2, 0.2, 0.2]).as_matrix(), [0, 0, 0.1])
+    res = align(memory, memory.transformed(T_true), AlignConfig(icp=False, translation_search=1))
+    assert np.allclose(res.T_scene_from_memory, res.trace.T_coarse_best)
+    moved = res.T_scene_from_memory[:3, :3] @ res.trace.centroid_memory
+    assert np.allclose(
+        moved + res.T_scene_from_memory[:3, 3],
+        res.trace.centroid_scene + res.trace.top_offsets[0],
+    )
+
+
+def test_a_real_crop_far_off_the_full_clouds_centroid_is_found_only_with_the_translation_search(
+    shared_data,
+):
+    """The real TaskGrasp demo tongs; the scene keeps the 60 % of the points furthest along the
+    long axis, so its centroid is 0.95 of its RMS radii from the full cloud's. About the two
+    centroids the best start is a 178-deg flip that ICP cannot leave (6.6 cm off); the offsets
+    along the scene's long axis find the pose."""
+    from grim.io import load_cloud
+
+    full = load_cloud(shared_data / "taskgrasp" / "demo_objects" / "tongs" / "fused_pc.npy")
+    idx = np.random.default_rng(0).choice(len(full), min(4000, len(full)), replace=False)
+    full = full.subset(np.sort(idx))
+    c = full.points.mean(axis=0)
+    long_axis = np.linalg.eigh(np.cov((full.points - c).T))[1][:, -1]
+    s = (full.points - c) @ long_axis
+    crop = full.subset(s >= np.quantile(s, 0.4))
+    rms = np.sqrt(((crop.points - crop.points.mean(axis=0)) ** 2).sum(axis=1).mean())
+    assert np.linalg.norm(crop.points.mean(axis=0) - c) > 0.8 * rms
+    T_true = _pose(Rotation.from_euler("xyz", [0.5, -0.9, 2.2]).as_matrix(), [0.1, -0.05, 0.2])
+    scene = crop.transformed(T_true)
+
+    def errors(cfg: AlignConfig) -> tuple[float, float]:
+        T = align(full, scene, cfg).T_scene_from_memory
+        moved = T[:3, :3] @ c + T[:3, 3]
+        return _rot_err_deg(T[:3, :3], T_true[:3, :3]), float(
+            np.linalg.norm(moved - (T_true[:3, :3] @ c + T_true[:3, 3]))
+        )
+
+    rot0, trans0 = errors(AlignConfig(use_features=False))
+    rot1, trans1 = errors(AlignConfig(use_features=False, translation_search=1))
+    assert not (rot0 < 10.0 and trans0 < 0.01)  # about the centroids: lost
+    assert rot1 < 10.0 and trans1 < 0.01
+
+
 def test_fewer_points_than_k_is_refused():
     memory = _object()
     tiny = FeatureCloud(memory.points[:2], features=memory.features[:2], feature_model="synthetic")
@@ -298,6 +401,10 @@ def test_a_scene_of_one_repeated_point_is_refused():
         ({"w_feat": -1.0}, "w_feat"),
         ({"icp_max_distance": 0.0}, "icp_max_distance"),
         ({"direction": "both"}, "scene_to_memory, memory_to_scene"),
+        ({"translation_search": -1}, "translation_search"),
+        ({"translation_step": 0.0}, "translation_step"),
+        ({"translation_rotations": 0}, "translation_rotations"),
+        ({"translation_points": 0}, "translation_points"),
     ],
 )
 def test_bad_config_values_are_refused_with_the_choices(kwargs, match):
