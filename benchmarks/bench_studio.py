@@ -137,8 +137,8 @@ def screenshots(page: Any, session: Any, out: Path) -> list[Path]:
     def shot(name: str) -> None:
         session.client.get_render(64, 64, timeout=120)
         time.sleep(0.3)
-        path = out / f"studio-{name}.png"
-        page.screenshot(path=str(path))
+        path = out / f"studio-{name}.jpg"
+        page.screenshot(path=str(path), type="jpeg", quality=82)
         shots.append(path)
 
     def tab(name: str) -> None:
