@@ -192,10 +192,16 @@ class AlignmentPanel:
     # ---- stepping --------------------------------------------------------------------------
 
     def candidate_pose(self, rank: int) -> np.ndarray:
-        """``T_scene_from_memory`` of the coarse candidate at ``rank`` (0 = cheapest)."""
+        """``T_scene_from_memory`` of the coarse candidate at ``rank`` (0 = cheapest); a top
+        candidate is shown where its ICP run starts (with the translation search's offset,
+        when that option is on)."""
         trace = self._need_trace()
         if not 0 <= rank < trace.n_distinct:
             raise InputError(f"candidate rank {rank} is outside 0..{trace.n_distinct - 1}")
+        d = int(self.order[rank])
+        top = np.flatnonzero(trace.top_indices == d)
+        if top.size:
+            return trace.start_transforms()[int(top[0])]
         return trace.coarse_transforms(self.order[rank : rank + 1])[0]
 
     def show_coarse(self, rank: int) -> None:

@@ -48,8 +48,8 @@ class MemoryPanel:
             self.entry_info = gui.add_markdown("")
             self.show_button = gui.add_button("Show beside the scene", disabled=True)
             self.hide_button = gui.add_button("Hide", disabled=True)
-            self.edit_object = gui.add_text("Object name", "", visible=not session.read_only)
-            self.edit_task = gui.add_text("Task", "", visible=not session.read_only)
+            self.edit_object = gui.add_text("New object name", "", visible=not session.read_only)
+            self.edit_task = gui.add_text("New task", "", visible=not session.read_only)
             self.save_edit = gui.add_button(
                 "Save edit (new revision)", disabled=True, visible=not session.read_only
             )

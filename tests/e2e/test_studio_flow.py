@@ -93,6 +93,18 @@ def test_query_step_teach_save_export_import_and_refuse(
         ).first.wait_for()
         d.sync()
         d.shot("query-retrieval-table")
+        # Transfer from another hit, then back from the top one.
+        second = s.query.retrieval.hits[1]
+        d.select(
+            "Transfer from", next(o for o in s.query_panel.choice.options if o.startswith("#2 "))
+        )
+        d.click("Use this entry")
+        wait_until(lambda: s.query.entry.id == second.entry_id, timeout=120, what="the second hit")
+        d.select(
+            "Transfer from", next(o for o in s.query_panel.choice.options if o.startswith("#1 "))
+        )
+        d.click("Use this entry")
+        wait_until(lambda: s.query.entry.id == top.entry_id, timeout=120, what="the top hit again")
 
         # ---- step the coarse slider --------------------------------------------------------
         d.tab("Align")

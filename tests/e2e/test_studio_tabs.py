@@ -97,6 +97,29 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
         for d in drivers:
             d.wait_text(f"{n0 + 1} entries")
             d.wait_text("1 in the trash")
+        # Tab 1 restores it from the trash; tab 0 edits an entry's task: both tabs see both.
+        d1.page.get_by_text("Trash", exact=True).filter(visible=True).first.click()  # open the folder
+        d1.select("Deleted entry", saved[0])
+        d1.click("Restore")
+        wait_until(lambda: saved[0] in MemoryStore(memory_dir).ids(), what="the restore")
+        s0 = d0.session
+        d0.select("Entry", next(o for o in s0.memory_panel.entry.options if saved[1] in o))
+        d0.fill("New task", "lift the mug")
+        d0.click("Save edit (new revision)")
+        wait_until(
+            lambda: MemoryStore(memory_dir).get(saved[1]).task == "lift the mug", what="the edit"
+        )
+        assert MemoryStore(memory_dir).get(saved[1]).revision == 2
+        for d in drivers:
+            d.wait_text(f"{n0 + 2} entries")
+            wait_until(
+                lambda d=d: any(
+                    s.id == saved[1] and s.task == "lift the mug"
+                    for s in d.session.memory_panel.summaries
+                ),
+                what="the edited task in every tab",
+            )
+        d1.shot("memory-after-edit-and-restore")
     finally:
         for p in pages:
             p.close()
