@@ -98,7 +98,8 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
             d.wait_text(f"{n0 + 1} entries")
             d.wait_text("1 in the trash")
         # Tab 1 restores it from the trash; tab 0 edits an entry's task: both tabs see both.
-        d1.page.get_by_text("Trash", exact=True).filter(visible=True).first.click()  # open the folder
+        trash = d1.page.get_by_text("Trash", exact=True).filter(visible=True)
+        trash.first.click()  # open the folder
         d1.select("Deleted entry", saved[0])
         d1.click("Restore")
         wait_until(lambda: saved[0] in MemoryStore(memory_dir).ids(), what="the restore")
