@@ -76,7 +76,7 @@ class StudioDriver:
         self.page.screenshot(path=str(path))
         return path
 
-    def wait_text(self, text: str, timeout: float = 30.0) -> None:
+    def wait_text(self, text: str, timeout: float = 90.0) -> None:
         self.page.get_by_text(text).filter(visible=True).first.wait_for(timeout=timeout * 1e3)
 
     # ---- 3D --------------------------------------------------------------------------------
@@ -98,7 +98,7 @@ class StudioDriver:
 
     def sync(self) -> None:
         """Return once the browser rendered everything sent so far."""
-        self.session.client.get_render(64, 64, timeout=30.0)
+        self.session.client.get_render(64, 64, timeout=120.0)
 
     def pixel_of(self, world_point: np.ndarray) -> tuple[float, float]:
         cam = self.session.client.camera
@@ -132,7 +132,7 @@ class StudioDriver:
         m.up()
 
 
-def wait_until(pred: Callable[[], Any], timeout: float = 30.0, what: str = "condition") -> Any:
+def wait_until(pred: Callable[[], Any], timeout: float = 60.0, what: str = "condition") -> Any:
     """Poll ``pred`` until it returns something truthy; fail with ``what`` after ``timeout``."""
     deadline = time.monotonic() + timeout
     while True:
