@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FRAGMENTS = ("shipped_data", "gallery")
+FRAGMENTS = ("studio", "shipped_data", "gallery")
 
 
 def splice(readme: str, name: str, fragment: str) -> str:
@@ -24,6 +24,7 @@ def splice(readme: str, name: str, fragment: str) -> str:
     body = "\n".join(
         line for line in fragment.strip().splitlines() if not line.startswith("<!-- generated")
     )
+    body = body.replace("](images/", "](docs/images/")  # docs/*.md link relative to docs/
     return pattern.sub(lambda _m: f"{start}\n{body}\n{end}", readme)
 
 
