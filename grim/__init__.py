@@ -38,6 +38,7 @@ from grim.memory import (
 )
 from grim.pipeline import Grim, GrimConfig, Prediction, index_from_entries
 from grim.retrieve import RetrievalHit, RetrievalResult, retrieve
+from grim.segmentation import Segmentation, segment_objects
 from grim.transfer import RankedGrasps, rerank, transfer_grasp
 from grim.types import (
     SOURCES,
@@ -95,6 +96,8 @@ __all__ = [
     "retrieve",
     "RGBDView",
     "sample_candidates",
+    "segment_objects",
     "SamplerConfig",
+    "Segmentation",
     "transfer_grasp",
 ]
