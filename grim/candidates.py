@@ -976,8 +976,10 @@ def _fit_jaws(
     has = np.isfinite(hi)
     if far_extent is not None:
         lo = np.where(has & np.isfinite(far_extent), np.minimum(lo, hi - far_extent), lo)
-    shift = np.where(has, (hi + lo) / 2, 0.0)
-    width = np.where(has, hi - lo + 2 * clear, 0.0)
+    shift = np.zeros(n)
+    width = np.zeros(n)
+    shift[has] = (hi[has] + lo[has]) / 2
+    width[has] = hi[has] - lo[has] + 2 * clear
     ok = has & (width <= gripper.max_width + 1e-9)
     return shift, width, ok
 

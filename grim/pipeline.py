@@ -75,6 +75,17 @@ class GrimConfig:
         text_model: text encoder id (built lazily when none was passed; also the model id a
             precomputed ``task_embedding`` is taken to come from).
         n_virtual_views: rendered views when featurizing a scene without images.
+        include_transferred: when the pipeline samples the candidates itself (not when
+            candidates are passed in), also put the transferred grasp ``G_S`` among them,
+            fitted to the scene (:func:`grim.candidates.fit_grasps`: centred along its closing
+            axis on the points between its pads, opened to their extent plus clearance) and
+            scored by :func:`grim.candidates.evaluate_grasps` (same collision check and
+            ``S_geo`` as the sampled ones), if it is then collision-free, holds at least
+            ``min_points_between`` points and (with a viewpoint) stays in seen space. The
+            paper's method has no such step (it only re-ranks AnyGrasp's candidates); it
+            helps when the sampler finds nothing near ``G_S`` on the right part. Default off
+            -- see the measured gallery shares in the commit that added it and
+            ``benchmarks/bench_sampler.py``.
     """
 
     alpha: float = 0.5
@@ -88,6 +99,7 @@ class GrimConfig:
     backbone: str = DEFAULT_BACKBONE
     text_model: str = DEFAULT_TEXT_MODEL
     n_virtual_views: int = 6
+    include_transferred: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -108,6 +120,11 @@ class GrimConfig:
             val = getattr(self, name)
             if not isinstance(val, str) or not val.strip():
                 raise InputError(f"GrimConfig.{name}: must be a non-empty model id, got {val!r}")
+        if not isinstance(self.include_transferred, bool):
+            raise InputError(
+                f"GrimConfig.include_transferred: must be True or False, got "
+                f"{self.include_transferred!r}"
+            )
 
 
 ChosenFrom = Literal["candidate", "transferred"]
@@ -238,6 +255,52 @@ def index_from_entries(entries: Sequence[MemoryEntry]) -> MemoryIndex:
     )
 
 
+# ---- the transferred grasp as a candidate -----------------------------------------------------
+
+
+def _with_transferred(
+    scene: FeatureCloud,
+    sampled: GraspSet,
+    transferred: Grasp,
+    gripper: GripperModel,
+    viewpoint: np.ndarray | None,
+) -> tuple[GraspSet, str]:
+    """``sampled`` plus ``G_S`` fitted to the scene and scored like them, when it is a valid
+    grasp there (:attr:`GrimConfig.include_transferred`); and a note saying what happened."""
+    from grim.candidates import (
+        DEFAULT_SAMPLER_CONFIG,
+        GRASP_KINDS,
+        SAMPLER_FIELDS,
+        evaluate_grasps,
+        fit_grasps,
+    )
+
+    fitted = fit_grasps(scene, transferred.as_set(), gripper=gripper)
+    scored = evaluate_grasps(scene, fitted, gripper=gripper, viewpoint=viewpoint)
+    f = scored.fields
+    if f["fitted"][0] == 0:
+        return sampled, "the transferred grasp was not added: nothing to hold between its pads"
+    bad = []
+    if f["collision_free"][0] == 0:
+        bad.append("it collides with the scene")
+    if f["points_between"][0] < DEFAULT_SAMPLER_CONFIG.min_points_between:
+        bad.append("too few points between its pads")
+    if f.get("occluded", np.zeros(1))[0] == 1:
+        bad.append("it reaches into space the camera did not see")
+    if bad:
+        return sampled, "the transferred grasp was not added: " + "; ".join(bad)
+    row = {k: f[k] for k in SAMPLER_FIELDS if k in f}
+    row["kind"] = np.array([float(GRASP_KINDS.index("transferred"))])
+    fields = {k: np.concatenate([sampled.fields[k], row[k]]) for k in SAMPLER_FIELDS}
+    merged = GraspSet(
+        np.concatenate([sampled.rotations, scored.rotations]),
+        np.concatenate([sampled.translations, scored.translations]),
+        np.concatenate([sampled.widths, scored.widths]),
+        fields,
+    )
+    return merged, "the transferred grasp, fitted to the scene, was added to the candidates"
+
+
 # ---- the pipeline ----------------------------------------------------------------------------
 
 EntryGetter = Callable[[str], MemoryEntry]
@@ -335,6 +398,7 @@ class Grim:
         exclude_objects: Iterable[str] = (),
         exclude_tasks: Iterable[str] = (),
         entry_id: str | None = None,
+        viewpoint: np.ndarray | None = None,
     ) -> Prediction:
         """Predict a task-oriented grasp on ``scene_cloud`` for ``task`` (module docstring).
 
@@ -350,6 +414,10 @@ class Grim:
             exclude_tasks: task texts the retrieval must skip (held-out tasks).
             entry_id: use this memory entry instead of the retrieval's top hit (the studio's
                 "choose another entry"); it must be among the hits left by the filters.
+            viewpoint: ``(3,)`` the camera centre in the scene frame when the scene is one
+                RGB-D view (e.g. ``view.T_world_from_camera[:3, 3]`` for a cloud from
+                :func:`grim.io.rgbd_to_cloud`): the sampler then also makes one-face grasps
+                and keeps them in space the camera saw (:func:`grim.candidates.sample_candidates`).
 
         Raises:
             InputError: bad arguments. FeatureMismatchError: the scene's features or the task
@@ -368,6 +436,8 @@ class Grim:
         task = task.strip()
         if candidates is not None and not isinstance(candidates, GraspSet):
             raise InputError(f"candidates: expected a GraspSet, got {type(candidates).__name__}")
+        if viewpoint is not None:
+            viewpoint = as_array(viewpoint, "viewpoint", shape=(3,))
         index = self.index()
         if len(index) == 0:
             raise PipelineError(
@@ -460,8 +530,15 @@ class Grim:
             from grim.candidates import sample_candidates
 
             cands = sample_candidates(
-                scene, gripper=self.gripper, n_candidates=cfg.n_candidates, seed=cfg.seed
+                scene,
+                gripper=self.gripper,
+                n_candidates=cfg.n_candidates,
+                seed=cfg.seed,
+                viewpoint=viewpoint,
             )
+            if cfg.include_transferred:
+                cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
+                notes.append(note)
             timings["candidates"] = (time.perf_counter() - t0) * 1e3
         ranked = None
         if cands is not None:
@@ -480,6 +557,14 @@ class Grim:
             best = ranked.best
             assert best is not None
             chosen, chosen_from, chosen_index = best, "candidate", ranked.best_index
+            kind = None if cands is None else cands.fields.get("kind")
+            if kind is not None and chosen_index is not None:
+                from grim.candidates import GRASP_KINDS
+
+                if kind[chosen_index] == GRASP_KINDS.index("transferred"):
+                    notes.append(
+                        "the chosen candidate is the transferred grasp, fitted to the scene"
+                    )
         timings["total"] = (time.perf_counter() - t_all) * 1e3
         return Prediction(
             task=task,
