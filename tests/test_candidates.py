@@ -1,4 +1,5 @@
-"""grim.candidates: the antipodal sampler and external candidates."""
+"""grim.candidates: the sampler (contact pairs; one-face hypotheses with a viewpoint), the
+scorer and jaw fit for any grasp, and external candidates."""
 
 from __future__ import annotations
 
@@ -10,12 +11,17 @@ import numpy as np
 import pytest
 
 from grim.candidates import (
+    EVALUATION_FIELDS,
+    GRASP_KINDS,
+    HYPOTHESIS_KINDS,
     POSE_FORMATS,
     SAMPLER_FIELDS,
     SamplerConfig,
     candidates_from_graspnet_rows,
     candidates_from_poses,
     estimate_normals,
+    evaluate_grasps,
+    fit_grasps,
     sample_candidates,
     symmetric_rotation_angle,
 )
@@ -274,6 +280,166 @@ def test_bad_sampler_configs_are_refused(kwargs, match):
         SamplerConfig(**kwargs)
 
 
+# ---- one-face hypotheses, the viewpoint, the scorer and the jaw fit --------------------------
+
+CAMERA_ABOVE = np.array([0.3, -0.1, 1.0])
+
+
+@pytest.fixture(scope="module")
+def full_box() -> FeatureCloud:
+    """A 4 x 5 x 3 cm box (centre (0.3, -0.1, 0.5)), every face."""
+    return box_cloud((0.04, 0.05, 0.03), 6000, seed=7)
+
+
+@pytest.fixture(scope="module")
+def top_view(full_box: FeatureCloud) -> FeatureCloud:
+    """What a camera 0.5 m straight above the box sees: its top face only (the sides face
+    away from it, the bottom is hidden)."""
+    top = full_box.points[:, 2] > 0.5 + 0.015 - 1e-6
+    return FeatureCloud(points=full_box.points[top])
+
+
+@pytest.fixture(scope="module")
+def top_view_grasps(top_view: FeatureCloud) -> GraspSet:
+    return sample_candidates(top_view, n_candidates=100, seed=0, viewpoint=CAMERA_ABOVE)
+
+
+def test_without_a_viewpoint_one_seen_face_gives_no_contact_pair():
+    # the top face alone has no antipodal pair: the default (contact pairs) finds nothing
+    top = box_cloud((0.04, 0.05, 0.03), 6000, seed=7)
+    view = FeatureCloud(points=top.points[top.points[:, 2] > 0.515 - 1e-6])
+    assert len(sample_candidates(view, n_candidates=50, seed=0)) == 0
+
+
+def test_with_the_viewpoint_a_box_seen_from_above_is_grasped_across_its_top(
+    top_view, top_view_grasps, full_box
+):
+    got = top_view_grasps
+    assert len(got) >= 50
+    assert {GRASP_KINDS[int(k)] for k in got.fields["kind"]} <= {
+        "normal_approach",
+        "single_contact",
+    }
+    # the fingers go down the box's unseen sides and never into its unseen body: they follow
+    # the camera rays (up to 3 deg off vertical at the box's edges), so a fingertip may graze
+    # a side by ~1 mm (measured at most 1.4 mm), well inside the 2 mm clearance budget
+    pen = penetration(full_box.points.astype(np.float64), got, DEFAULT_GRIPPER)
+    assert pen.max() < 0.002 and np.median(pen) < 0.001
+    # approaching from the camera's side, closing across the top: the jaws are fitted to
+    # the seen width between them plus clearance (4 or 5 cm across the faces, more at a slant)
+    assert np.all(got.approach[:, 2] < -0.5)
+    assert np.all(np.abs(got.closing[:, 2]) < 0.5)
+    margin = SamplerConfig().width_margin
+    np.testing.assert_allclose(got.widths, got.fields["contact_distance"] + margin, atol=1e-4)
+    closes_x = np.abs(got.closing[:, 0]) > 0.95
+    closes_y = np.abs(got.closing[:, 1]) > 0.95
+    assert closes_x.any() and closes_y.any()
+    assert np.all(got.widths[closes_x] >= 0.04 + margin - 1e-3)
+    assert np.all(got.widths[closes_y] >= 0.05 + margin - 1e-3)
+
+
+def test_the_viewpoint_keeps_grippers_out_of_the_space_the_camera_did_not_see(top_view):
+    # forced one-face hypotheses without the viewpoint: some fingers end up inside the box
+    # (below its seen top); with it, none (previous test)
+    cfg = SamplerConfig(hypotheses=("normal_approach", "single_contact"))
+    blind = sample_candidates(top_view, n_candidates=100, seed=0, config=cfg)
+    full = box_cloud((0.04, 0.05, 0.03), 6000, seed=7).points.astype(np.float64)
+    assert np.mean(penetration(full, blind, DEFAULT_GRIPPER) > 0.001) > 0.1
+
+
+def test_default_hypotheses_add_the_one_face_kinds_only_with_a_viewpoint():
+    cfg = SamplerConfig()
+    assert cfg.active_hypotheses(has_viewpoint=False) == ("contact_pair",)
+    assert cfg.active_hypotheses(has_viewpoint=True) == HYPOTHESIS_KINDS
+    only = SamplerConfig(hypotheses=("normal_approach",))
+    assert only.active_hypotheses(has_viewpoint=False) == ("normal_approach",)
+
+
+def test_evaluate_grasps_gives_the_samplers_own_scores_back(box, box_grasps, top_view):
+    got = evaluate_grasps(box, box_grasps)
+    assert set(EVALUATION_FIELDS) <= set(got.fields)
+    np.testing.assert_array_equal(got.fields["collision_free"], np.ones(len(box_grasps)))
+    for name in ("s_geo", "antipodal", "support", "clearance", "points_between"):
+        np.testing.assert_allclose(got.fields[name], box_grasps.fields[name], atol=1e-12)
+    # the one-face kinds too (fitted jaws), from the same viewpoint
+    own = sample_candidates(top_view, n_candidates=60, seed=3, viewpoint=CAMERA_ABOVE)
+    again = evaluate_grasps(top_view, own, viewpoint=CAMERA_ABOVE)
+    np.testing.assert_allclose(again.fields["s_geo"], own.fields["s_geo"], atol=1e-12)
+    np.testing.assert_array_equal(again.fields["occluded"], np.zeros(len(own)))
+
+
+def test_evaluate_grasps_agrees_with_an_independent_collision_oracle(box, box_grasps):
+    # the sampler's grasps pushed around: some now cut into the box
+    rng = np.random.default_rng(4)
+    moved = GraspSet(
+        box_grasps.rotations,
+        box_grasps.translations + rng.normal(scale=0.006, size=box_grasps.translations.shape),
+        box_grasps.widths,
+    )
+    got = evaluate_grasps(box, moved)
+    free = got.fields["collision_free"] == 1
+    pen = penetration(box.points.astype(np.float64), moved, DEFAULT_GRIPPER)
+    assert 0.1 < free.mean() < 0.9
+    assert pen[free].max() < 0.001  # free: nothing of the (thinned) cloud inside a box
+    assert np.all(pen[~free] > 0)
+    assert np.all(got.fields["s_geo"][~free] == 0)
+    assert np.all(got.fields["s_geo"][free] > 0)
+
+
+def test_a_grasp_wider_than_the_gripper_is_not_collision_free(box, box_grasps):
+    one = box_grasps.take(np.array([0]))
+    wide = GraspSet(one.rotations, one.translations, np.array([0.2]))
+    assert evaluate_grasps(box, wide).fields["collision_free"][0] == 0
+
+
+def test_fit_grasps_centres_a_grasp_on_what_lies_between_its_pads(box):
+    # closing along x across the 4 cm face pair, approach from +z, put 1 cm off centre and
+    # opened to the full 8 cm
+    R = np.stack([[0, 0, -1.0], [1.0, 0, 0], [0, -1.0, 0]], axis=1)  # columns x, y, z
+    centre = np.array([0.3 + 0.01, -0.1, 0.5 + 0.04])
+    g = GraspSet(R[None], centre[None], np.array([0.08]))
+    fitted = fit_grasps(box, g)
+    assert fitted.fields["fitted"][0] == 1
+    np.testing.assert_allclose(fitted.translations[0], [0.3, -0.1, 0.54], atol=0.0015)
+    np.testing.assert_allclose(fitted.widths[0], 0.04 + SamplerConfig().width_margin, atol=0.0015)
+    np.testing.assert_array_equal(fitted.rotations, g.rotations)
+    # nothing between the pads: left as it was
+    away = GraspSet(R[None], (centre + [0.0, 0.0, 0.2])[None], np.array([0.08]))
+    same = fit_grasps(box, away)
+    assert same.fields["fitted"][0] == 0
+    np.testing.assert_array_equal(same.translations, away.translations)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"viewpoint": [0.0, 1.0]}, "viewpoint"),
+        ({"viewpoint": [0.3, -0.1, 0.5]}, "centroid|behind"),
+        ({"grasps": np.eye(4)}, "GraspSet"),
+        ({"config": "fast"}, "SamplerConfig"),
+    ],
+)
+def test_evaluate_grasps_refuses_bad_input(box, box_grasps, kwargs, match):
+    args = {"grasps": box_grasps, **kwargs}
+    with pytest.raises(InputError, match=match):
+        evaluate_grasps(box, **args)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"hypotheses": ("antipodal",)}, "contact_pair, normal_approach, single_contact"),
+        ({"hypotheses": "contact_pair"}, "hypotheses"),
+        ({"unseen_contact_weight": 1.5}, "unseen_contact_weight"),
+        ({"approach_depths": ()}, "approach_depths"),
+        ({"view_cell": 0.0}, "view_cell"),
+    ],
+)
+def test_bad_hypothesis_settings_are_refused(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        SamplerConfig(**kwargs)
+
+
 # ---- external candidates ----------------------------------------------------------------------
 
 
@@ -393,22 +559,55 @@ def test_real_partial_view_gives_candidates(mug_scan: Path):
     got = sample_candidates(view, n_candidates=200, seed=0)
     # a single view shows one side of the mug: antipodal pairs are rare, but they exist
     assert len(got) >= 1
+    assert set(got.fields["kind"]) == {0.0}  # no viewpoint: contact pairs only
     assert penetration(view.points.astype(np.float64), got, DEFAULT_GRIPPER).max() < 0.001
 
 
-def test_acronym_mug_top_candidates_match_successful_labels_far_above_random(shared_data):
+def _bench():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         import bench_sampler as bench
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
+    return bench
+
+
+def test_real_single_view_with_its_camera_gives_dense_candidates_clear_of_the_unseen_back(
+    mug_scan: Path,
+):
+    """The real 018_mug view 0 with its camera (recovered by registering the view's depth
+    image to its cloud): many candidates, and they stay clear of the mug's back, which only
+    the fused 3-view scan shows. Measured: 200 of 200 (10 contact pairs without the camera),
+    89% free of the fused scan at 3 mm (its registration to view 0 is good to ~2 mm)."""
+    bench = _bench()
+    camera, fitness = bench.recover_view_camera(mug_scan, 0)
+    assert fitness > 0.99
+    view = FeatureCloud(points=np.load(mug_scan / "0_pc.npy")[:, :3])
+    got = sample_candidates(view, n_candidates=200, seed=0, viewpoint=camera)
+    pairs_only = sample_candidates(view, n_candidates=200, seed=0)
+    assert len(got) >= 150 and len(got) >= 10 * max(len(pairs_only), 1)
+    kinds = {GRASP_KINDS[int(k)] for k in got.fields["kind"]}
+    assert "normal_approach" in kinds
+    T = np.load(mug_scan / "0_to_fused.npy")
+    fused = np.load(mug_scan / "fused_pc_clean.npy")[:, :3]
+    in_fused = GraspSet(
+        T[:3, :3] @ got.rotations, got.translations @ T[:3, :3].T + T[:3, 3], got.widths
+    )
+    pen = bench.penetration(fused, in_fused)
+    assert np.mean(pen <= 0.003) >= 0.8
+    # ... and against what the camera saw, every one is free
+    assert penetration(view.points.astype(np.float64), got, DEFAULT_GRIPPER).max() < 0.001
+
+
+def test_acronym_mug_top_candidates_match_successful_labels_far_above_random(shared_data):
+    bench = _bench()
     mesh, labels = bench.load_acronym(shared_data / "acronym")
     cloud = bench.surface_cloud(mesh, 4096, seed=0, mesh_normals=False)
     ours = sample_candidates(cloud, n_candidates=500, seed=0)
     rnd = bench.random_surface_grasps(cloud, 500, seed=0)
     mine = bench.evaluate(ours, labels, (50, 200))
     base = bench.evaluate(rnd, labels, (50, 200))
-    # measured: ours ~0.77 / ~0.73, random 0.00 / ~0.02 (benchmarks/bench_sampler.py)
+    # measured: ours 0.86 / 0.76 (3 seeds), random 0.00 / ~0.02 (benchmarks/bench_sampler.py)
     assert mine["p@50"] >= 0.5 and mine["p@200"] >= 0.5
     assert base["p@50"] <= 0.1 and base["p@200"] <= 0.1
     assert mine["coverage"] > 5 * base["coverage"]

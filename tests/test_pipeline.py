@@ -295,6 +295,94 @@ def test_a_bare_index_needs_an_entry_getter():
     assert pred.retrieved_id == "thing-pour"
 
 
+# ---- the transferred grasp among the candidates ----------------------------------------------
+
+
+def _graspable_memory() -> list[MemoryEntry]:
+    """One entry whose grasp is a real grasp on its cloud (the sampler's best there)."""
+    cloud = synthetic_object(seed=0)
+    from grim.candidates import sample_candidates
+
+    best = sample_candidates(cloud, n_candidates=20, seed=5).take(0)
+    return [
+        MemoryEntry(
+            id="thing-pour",
+            object_name="thing",
+            task="pour",
+            cloud=cloud,
+            grasp=Grasp(best.poses()[0], float(best.widths[0])),
+            task_embedding=POUR,
+            text_model="test-text",
+        )
+    ]
+
+
+def test_include_transferred_adds_the_fitted_transferred_grasp_to_sampled_candidates():
+    from grim.candidates import GRASP_KINDS, evaluate_grasps
+
+    memory = _graspable_memory()
+    scene = memory[0].cloud.transformed(T_SCENE)
+    cfg = dataclasses.replace(CFG, n_candidates=60)
+    plain = Grim(memory, config=cfg).predict(scene, "pour", task_embedding=POUR)
+    withg = Grim(memory, config=dataclasses.replace(cfg, include_transferred=True)).predict(
+        scene, "pour", task_embedding=POUR
+    )
+    transferred = GRASP_KINDS.index("transferred")
+    assert plain.candidates is not None and withg.candidates is not None
+    assert not np.any(plain.candidates.fields["kind"] == transferred)
+    # the same sampled candidates, plus G_S at the end
+    assert len(withg.candidates) == len(plain.candidates) + 1
+    np.testing.assert_array_equal(withg.candidates.translations[:-1], plain.candidates.translations)
+    last = withg.candidates.take(len(withg.candidates) - 1)
+    assert last.fields["kind"][0] == transferred
+    # G_S's orientation, centre moved only along its closing axis
+    g_s = withg.transferred.pose
+    np.testing.assert_allclose(last.rotations[0], g_s[:3, :3], atol=1e-12)
+    offset = last.translations[0] - g_s[:3, 3]
+    assert np.linalg.norm(np.cross(offset, g_s[:3, 1])) < 1e-9
+    # scored like any candidate, and it is the answer (it IS G_S, fitted)
+    again = evaluate_grasps(scene, last)
+    assert again.fields["collision_free"][0] == 1
+    np.testing.assert_allclose(again.fields["s_geo"], last.fields["s_geo"], atol=1e-12)
+    assert withg.chosen_index == len(withg.candidates) - 1
+    assert any("transferred grasp" in n for n in withg.notes)
+
+
+def test_include_transferred_leaves_given_candidates_alone_and_skips_a_colliding_grasp():
+    from grim.candidates import GRASP_KINDS
+
+    cfg = dataclasses.replace(CFG, include_transferred=True, n_candidates=40)
+    cands = _candidates_around(T_SCENE)
+    given = Grim(_memory(), config=cfg).predict(
+        _scene(), "pour", task_embedding=POUR, candidates=cands
+    )
+    assert given.candidates is cands
+    # G_MEMORY is no grasp on the synthetic object: its transfer collides and is not added
+    sampled = Grim(_memory(), config=cfg).predict(_scene(), "pour", task_embedding=POUR)
+    assert sampled.candidates is not None
+    assert not np.any(sampled.candidates.fields["kind"] == GRASP_KINDS.index("transferred"))
+    assert any("not added" in n for n in sampled.notes)
+
+
+def test_include_transferred_must_be_a_bool():
+    with pytest.raises(InputError, match="include_transferred"):
+        GrimConfig(include_transferred=1)  # type: ignore[arg-type]
+
+
+def test_a_viewpoint_reaches_the_sampler_and_a_bad_one_is_refused():
+    cfg = dataclasses.replace(CFG, n_candidates=30)
+    grim = Grim(_memory(), config=cfg)
+    camera = _scene().points.mean(axis=0) + [0.0, 0.0, 0.6]
+    pred = grim.predict(_scene(), "pour", task_embedding=POUR, viewpoint=camera)
+    assert pred.candidates is not None
+    from grim.candidates import sample_candidates
+
+    direct = sample_candidates(_scene(), n_candidates=30, seed=cfg.seed, viewpoint=camera)
+    np.testing.assert_array_equal(pred.candidates.translations, direct.translations)
+    with pytest.raises(InputError, match="viewpoint"):
+        grim.predict(_scene(), "pour", task_embedding=POUR, viewpoint=[0.0, 1.0])
+
+
 # ---- real data -------------------------------------------------------------------------------
 
 N_SEEDS = 20
