@@ -50,12 +50,25 @@ seen.
    distance + ``width_margin`` and widens (by at most ``width_margin / 2``) so the farthest
    point between the pads clears them by ``width_margin / 2``; a coarse subset is tested first
    for hits that hold whatever the widening.
+
+   **Seen space** (one-face kinds, when the ``viewpoint`` -- the camera centre of a single
+   RGB-D view -- is given): the cloud is z-buffered from the camera (cells of ``view_cell``);
+   a frame is dropped when a point sampled in a finger or the palm lies more than
+   ``occlusion_tolerance`` behind the nearest seen surface along its camera ray, i.e. in
+   space the camera did not see (the object's unseen back may be there). Normals are turned
+   to face the camera. Contact pairs are not tested so: both of their contacts are seen, and
+   on rendered single views of the ACRONYM mug, testing them too removed mostly grasps that
+   succeed in simulation (P@50 0.68 -> 0.14), while for the one-face kinds it is what keeps them clear of
+   the unseen object (real 018_mug view 0: 40% -> 85% free of the fused scan).
 5. **Score** (the same function for every kind and for :func:`evaluate_grasps`, so a grasp
    from anywhere gets a comparable ``s_geo``): the *contacts* are the points between the pads
-   within ``contact_band`` of the outermost one on each side; a side whose outermost point is
-   farther than ``contact_gap`` from its pad is *unseen*. ``antipodal`` = ``1 - worst contact
-   angle / cone`` (the angle between the contacts' mean ``|normal·closing|`` and the closing
-   axis), times ``unseen_contact_weight`` when one side is unseen (0 when both are).
+   within ``contact_radius`` of the closing line through the grasp centre, within
+   ``contact_band`` of the outermost such point on each side (for a contact pair: the two
+   contacts); a side whose outermost one is farther than ``contact_gap`` from its pad (or that
+   has none) is *unseen*. ``antipodal`` = ``1 - worst contact angle / cone`` (the angle between
+   the contacts' mean ``|normal·closing|`` and the closing axis), times
+   ``unseen_contact_weight`` when one side is unseen (0 when both are). (Contacts over the
+   whole pad instead of the closing line ranked worse: ACRONYM P@200 0.63 against 0.76.)
    ``s_geo = w_antipodal·antipodal + w_support·support + w_clearance·clearance +
    w_outside·outside``, each term in [0, 1] (see :class:`SamplerConfig`), so ``s_geo`` lies in
    [0, 1].
@@ -173,8 +186,9 @@ class SamplerConfig:
         fit_bin: bin of the closing-axis histogram that fits the jaws.
         contact_gap: a pad whose nearest point between the pads is farther than this has an
             unseen contact.
-        contact_band: the contacts of a side are the points between the pads within this of
-            the outermost one.
+        contact_radius: contacts are points between the pads within this of the closing
+            line through the grasp centre.
+        contact_band: the contacts of a side are those within this of the outermost one.
         unseen_contact_weight: ``antipodal`` of a grasp with one unseen contact is the seen
             contact's term times this (in [0, 1]).
         view_cell: with a known viewpoint, the camera's depth map of the cloud has cells this

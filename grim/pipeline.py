@@ -82,10 +82,12 @@ class GrimConfig:
             scored by :func:`grim.candidates.evaluate_grasps` (same collision check and
             ``S_geo`` as the sampled ones), if it is then collision-free, holds at least
             ``min_points_between`` points and (with a viewpoint) stays in seen space. The
-            paper's method has no such step (it only re-ranks AnyGrasp's candidates); it
-            helps when the sampler finds nothing near ``G_S`` on the right part. Default off
-            -- see the measured gallery shares in the commit that added it and
-            ``benchmarks/bench_sampler.py``.
+            paper's method has no such step (it only re-ranks AnyGrasp's candidates). Default
+            off, by measurement on the 16 example scene x task rows (chosen grasp on the right
+            part, ``examples/make_gallery.py``): 12/16 off, 13/16 on -- but on, ``G_S`` itself
+            is the answer in 12 of the 16 rows, which replaces the paper's refinement rather
+            than helping it; with the camera passed as ``viewpoint`` the sampler finds
+            candidates at ``G_S`` (hammer: 1 mm away, 337 on the handle) and both give 13/16.
     """
 
     alpha: float = 0.5
