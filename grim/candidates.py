@@ -231,7 +231,7 @@ class SamplerConfig:
     max_collision_points: int = 8192
     coarse_voxel: float = 0.008
     normal_radius: float = 0.012
-    normal_max_nn: int = 30
+    normal_max_nn: int = 80
     max_normal_angle_deg: float = 25.0
     min_contact_distance: float = 0.002
     width_margin: float = 0.004
@@ -1253,16 +1253,15 @@ def _s_geo(terms: dict[str, np.ndarray], cfg: SamplerConfig) -> np.ndarray:
 def _round(
     clouds: _Clouds,
     seeds: np.ndarray,
-    first_pass: bool,
+    kinds: tuple[str, ...],
     gripper: GripperModel,
     cfg: SamplerConfig,
     rng: np.random.Generator,
 ) -> list[tuple[np.ndarray, np.ndarray, _Inspection, int]]:
-    """The collision-free grasps of one round of seeds: ``(R, t, inspection, kind code)``
-    per hypothesis kind."""
+    """The collision-free grasps of one round of seeds for the hypothesis ``kinds``:
+    ``(R, t, inspection, kind code)`` per kind."""
     scene = clouds.scene
     pts, nrm = clouds.sample, clouds.normals
-    kinds = cfg.active_hypotheses(scene.view is not None)
     # neighbouring seeds together, so each chunk of frames looks at a small part of the cloud
     cell = np.floor(pts[seeds] / (2 * _reach(gripper, cfg))).astype(np.int64)
     seeds = seeds[np.lexsort((cell[:, 2], cell[:, 1], cell[:, 0]))]
@@ -1291,7 +1290,7 @@ def _round(
             alive, ins = _check_pairs(scene, R, t, w0, gripper, cfg)
             good = ins.free & (ins.between >= cfg.min_points_between)
             keep(R[alive[good]], t[alive[good]], _take(ins, good), "contact_pair")
-    one_face = first_pass and ("normal_approach" in kinds or "single_contact" in kinds)
+    one_face = "normal_approach" in kinds or "single_contact" in kinds
     if not one_face or len(seeds) == 0:
         return out
     p, n = pts[seeds], nrm[seeds]
@@ -1459,39 +1458,51 @@ def _sample(
         rank_of[by_voxel] = rank
         orders.append(np.lexsort((pos, rank_of)))
     seed_order = np.concatenate(orders)
-    target = int(math.ceil(cfg.oversample * n_candidates))
+    # Contact pairs first, exactly as without the one-face kinds (their two seen contacts make
+    # them the better-founded grasps: measured, letting the one-face kinds share the stopping
+    # rule cut the pairs explored and P@200 on rendered ACRONYM views from 0.56 to 0.51); then
+    # the one-face kinds, over the first sweep of seeds, at least one round, until enough.
+    kinds = cfg.active_hypotheses(scene.view is not None)
+    one_face = tuple(k for k in kinds if k != "contact_pair")
+    phases: list[tuple[tuple[str, ...], np.ndarray]] = []
+    if "contact_pair" in kinds:
+        phases.append((("contact_pair",), seed_order))
+    if one_face:
+        phases.append((one_face, seed_order[:n_sample]))
     found: list[tuple[np.ndarray, np.ndarray, _Inspection, int]] = []
     n_found = 0
     kept = np.zeros(0, dtype=np.int64)
     cat: dict[str, np.ndarray] = {}
     s_geo = np.zeros(0)
-    for start in range(0, len(seed_order), cfg.seeds_per_round):
-        seeds = seed_order[start : start + cfg.seeds_per_round]
-        got = _round(clouds, seeds, start < n_sample, gripper, cfg, rng)
-        found.extend(got)
-        n_found += sum(len(g[0]) for g in got)
-        last_round = start + cfg.seeds_per_round >= len(seed_order)
-        if n_found == 0 or (n_found < target and not last_round):
-            continue
-        R = np.concatenate([g[0] for g in found])
-        t = np.concatenate([g[1] for g in found])
-        ins = _concat_inspections([g[2] for g in found])
-        cat = {"R": R, "t": t, "w": ins.widths}
-        cat.update(_terms(R, t, ins, scene))
-        cat["kind"] = np.concatenate([np.full(len(g[0]), float(g[3])) for g in found])
-        s_geo = _s_geo(cat, cfg)
-        order = np.lexsort((np.arange(len(s_geo)), -s_geo))  # best first, ties by birth
-        kept = _nms(
-            cat["R"],
-            cat["t"],
-            order,
-            distance=cfg.nms_distance,
-            angle=math.radians(cfg.nms_angle_deg),
-            limit=n_candidates,
-        )
-        if len(kept) >= n_candidates:
-            break
-        target = max(2 * target, n_found + 1)
+    for phase_kinds, order in phases:
+        target = n_found + int(math.ceil(cfg.oversample * max(n_candidates - len(kept), 1)))
+        for start in range(0, len(order), cfg.seeds_per_round):
+            seeds = order[start : start + cfg.seeds_per_round]
+            got = _round(clouds, seeds, phase_kinds, gripper, cfg, rng)
+            found.extend(got)
+            n_found += sum(len(g[0]) for g in got)
+            last_round = start + cfg.seeds_per_round >= len(order)
+            if n_found == 0 or (n_found < target and not last_round):
+                continue
+            R = np.concatenate([g[0] for g in found])
+            t = np.concatenate([g[1] for g in found])
+            ins = _concat_inspections([g[2] for g in found])
+            cat = {"R": R, "t": t, "w": ins.widths}
+            cat.update(_terms(R, t, ins, scene))
+            cat["kind"] = np.concatenate([np.full(len(g[0]), float(g[3])) for g in found])
+            s_geo = _s_geo(cat, cfg)
+            rank = np.lexsort((np.arange(len(s_geo)), -s_geo))  # best first, ties by birth
+            kept = _nms(
+                cat["R"],
+                cat["t"],
+                rank,
+                distance=cfg.nms_distance,
+                angle=math.radians(cfg.nms_angle_deg),
+                limit=n_candidates,
+            )
+            if len(kept) >= n_candidates:
+                break
+            target = max(2 * target, n_found + 1)
     if len(kept) == 0:
         return _empty_candidates()
     # The returned scores are the scorer's (evaluate_grasps) on the final poses: fitted frames
