@@ -76,10 +76,20 @@ seen.
    better kept one is within ``nms_distance`` *and* ``nms_angle_deg`` (rotation angle, with the
    jaw's 180° symmetry about the approach axis).
 
-Seeds are processed in rounds until ``oversample · n_candidates`` grasps survive (then NMS;
-more rounds if NMS leaves too few), so easy objects stop early; the one-face kinds run on the
-first sweep of seeds only (``passes`` re-draws contact partners). Everything is seeded and
-deterministic: the same cloud, arguments and seed give the same grasps.
+Seeds (spread out: one per ``seed_spacing`` voxel first) are processed in rounds until
+``oversample · n_candidates`` grasps survive (then NMS; more rounds if NMS leaves too few), so
+easy objects stop early. Contact pairs go first, with that rule of their own (``passes``
+sweeps, re-drawing partners); the one-face kinds then add at least one round, over the first
+sweep only, until enough survive. Everything is seeded and deterministic: the same cloud,
+arguments and seed give the same grasps.
+
+Measured (``benchmarks/bench_sampler.py``): on the real 018_mug view 0 with its camera, 500
+candidates (85% free of the fused scan at 2 mm) where contact pairs alone give 4-10; on the
+example scenes' targets 500 each (contact pairs alone: 7-40 on the hammer, pitcher and drill),
+84-100% collision-free against the full YCB mesh where the one-face kinds fill the set, and
+as low as 42% (knife) / 60% (mug) where contact pairs fill it -- pairs keep the unseen-side
+collisions they always had; on complete and rendered single-view ACRONYM mugs the same
+precision as contact pairs alone.
 
 External candidates (graspnet rows, 4x4 arrays in any supported convention) become a
 :class:`GraspSet` through :func:`candidates_from_poses` / :func:`candidates_from_graspnet_rows`
@@ -1410,6 +1420,13 @@ def sample_candidates(
     * ``one_sided`` -- 1 where one pad's contact is not seen (inferred), else 0;
     * ``kind`` -- the hypothesis that made the grasp, ``GRASP_KINDS[int(kind)]``.
 
+    ``viewpoint`` ``(3,)``: the camera centre, in the cloud's frame, when ``cloud`` is one
+    RGB-D view (for a cloud from :func:`grim.io.rgbd_to_cloud` in the world frame,
+    ``view.T_world_from_camera[:3, 3]``). It turns on the one-face hypotheses (with the default
+    ``config.hypotheses``) and the seen-space test (module docstring, step 4). Do not pass one
+    for a cloud fused from several views: space behind the first view's surfaces was seen by
+    the others.
+
     Fewer than ``n_candidates`` (possibly zero) come back when the cloud does not offer more;
     an empty result keeps the fields (with length 0).
     """
@@ -1541,8 +1558,13 @@ def evaluate_grasps(
     ``clearance``, ``outside``, ``contact_distance``, ``one_sided``) and ``collision_free``
     (1: no cloud point in -- or within ``config.collision_margin`` of -- a finger or the palm,
     and the opening within the gripper's maximum). ``s_geo`` is 0 where ``collision_free`` is
-    0. On the sampler's own grasps (same cloud, gripper and config) it gives back their
-    ``s_geo``.
+    0. On the sampler's own grasps (same cloud, gripper, config and viewpoint) it gives back
+    their ``s_geo``.
+
+    With a ``viewpoint`` (the camera centre of a single-view ``cloud``, as for
+    :func:`sample_candidates`) a field ``occluded`` is added: 1 where a finger or the palm
+    reaches into space the camera did not see (module docstring, step 4); it does not change
+    ``collision_free`` or ``s_geo``.
     """
     cfg = _check_common(cloud, gripper, config)
     view = _check_viewpoint(viewpoint)

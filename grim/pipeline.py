@@ -84,10 +84,11 @@ class GrimConfig:
             ``min_points_between`` points and (with a viewpoint) stays in seen space. The
             paper's method has no such step (it only re-ranks AnyGrasp's candidates). Default
             off, by measurement on the 16 example scene x task rows (chosen grasp on the right
-            part, ``examples/make_gallery.py``): 12/16 off, 13/16 on -- but on, ``G_S`` itself
-            is the answer in 12 of the 16 rows, which replaces the paper's refinement rather
-            than helping it; with the camera passed as ``viewpoint`` the sampler finds
-            candidates at ``G_S`` (hammer: 1 mm away, 337 on the handle) and both give 13/16.
+            part, ``examples/make_gallery.py``): without a viewpoint 11/16 off, 12/16 on -- but
+            on, ``G_S`` itself is the answer in 12 of the 16 rows, which replaces the paper's
+            refinement rather than helping it; with the camera passed as ``viewpoint`` the
+            sampler finds candidates at ``G_S`` (hammer: 4 mm away, 329 of 500 on the handle)
+            and both give 12/16 -- every row whose ``G_S`` lands on a right part.
     """
 
     alpha: float = 0.5
