@@ -119,3 +119,27 @@ def backproject_pixels(
     y = (r - Km[1, 2]) * z / Km[1, 1]
     x = ((c - Km[0, 2]) * z - Km[0, 1] * y) / Km[0, 0]
     return np.stack([x, y, z], axis=1)
+
+
+# ---- batched homogeneous transforms (no checks; for code that built R and t itself) -----------
+# Added when grim/align.py became the grim.align package (its former _to_h / _inv_h).
+
+
+def to_homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(..., 4, 4)`` rigid transforms ``[R, t; 0, 1]`` from rotations ``(..., 3, 3)`` and
+    translations ``(..., 3)``. Unchecked: for the fast paths whose ``R`` is a rotation by
+    construction (use :func:`check_rigid_transform` on user input)."""
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_homogeneous(T: np.ndarray) -> np.ndarray:
+    """The inverses ``[Rᵀ, -Rᵀt]`` of a batch ``(..., 4, 4)`` of rigid transforms; unchecked,
+    the batched counterpart of :func:`invert_transform`."""
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    Rt = np.swapaxes(R, -1, -2)
+    return to_homogeneous(Rt, -np.einsum("...ij,...j->...i", Rt, t))
