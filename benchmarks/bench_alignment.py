@@ -64,7 +64,9 @@ each memory point, moved by the estimate, to the nearest memory point moved by t
 reported beside it, with success at ADD-S < 5 mm; the headline stays the issue's criterion.
 
 Usage: ``python benchmarks/bench_alignment.py [--seeds 4] [--quick] [--json]
-[--cache-dir DIR]``. ``--quick``: one seed, two pairs (mug view 1 -> view 2 and the mug_1 crop).
+[--cache-dir DIR] [--translation-search N]``. ``--quick``: one seed, two pairs (mug view 1 ->
+view 2 and the mug_1 crop). ``--translation-search N`` runs GRIM (both rows) with
+``AlignConfig(translation_search=N)``.
 The machine is shared: the load average is printed beside the numbers.
 """
 
@@ -301,6 +303,15 @@ def file_digest(path: Path) -> str:
     return hashlib.sha1(Path(path).read_bytes()).hexdigest()
 
 
+def align_digest() -> str:
+    """One digest of every source file of the ``grim/align/`` package (names and contents)."""
+    h = hashlib.sha1()
+    for path in sorted((ROOT / "grim" / "align").glob("*.py")):
+        h.update(path.name.encode())
+        h.update(file_digest(path).encode())
+    return h.hexdigest()
+
+
 # ---- pairs -----------------------------------------------------------------------------------
 
 
@@ -512,13 +523,21 @@ class MethodRun:
 
 
 def run_method(
-    method: str, memory: FeatureCloud, scene: FeatureCloud, voxel: float, seed: int
+    method: str,
+    memory: FeatureCloud,
+    scene: FeatureCloud,
+    voxel: float,
+    seed: int,
+    grim_config: AlignConfig | None = None,
 ) -> MethodRun:
-    """Run ``method`` (one of ``METHODS``) on one pair, then the common refinement."""
+    """Run ``method`` (one of ``METHODS``) on one pair, then the common refinement.
+    ``grim_config``: GRIM's options (default ``AlignConfig()``; ``use_features`` is set by the
+    method)."""
     stages: dict[str, float] = {}
     t0 = time.perf_counter()
     if method in ("grim", "grim geometry-only"):
-        res = align(memory, scene, AlignConfig(use_features=method == "grim"))
+        cfg = dataclasses.replace(grim_config or AlignConfig(), use_features=method == "grim")
+        res = align(memory, scene, cfg)
         T0 = res.T_scene_from_memory
         stages = {k: round(v, 2) for k, v in res.trace.timings_ms.items()}
     elif method in ("fpfh+ransac", "fgr"):
@@ -568,7 +587,13 @@ def _record(
     }
 
 
-def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) -> dict:
+def run(
+    seeds: int,
+    quick: bool,
+    cache_dir: Path,
+    log: Callable[[str], None],
+    translation_search: int = 0,
+) -> dict:
     import open3d as o3d
     import torch
 
@@ -576,6 +601,7 @@ def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) ->
     # open3d prints its warnings on stdout (e.g. "too few correspondences after mutual
     # filter, fall back ..."), which would break --json
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    grim_config = AlignConfig(translation_search=translation_search)
     cache = FeatureCache(cache_dir)
     t_start = time.perf_counter()
     pairs = build_pairs(cache, quick)
@@ -599,12 +625,12 @@ def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) ->
                 for method in METHODS:
                     if method in FEATURE_METHODS:
                         for group, scene in ((G_CROP_OWN, own), (G_CROP_SHARED, shared)):
-                            out = run_method(method, full, scene, voxel, seed)
+                            out = run_method(method, full, scene, voxel, seed, grim_config)
                             records.append(
                                 _record(group, pair.name, seed, method, full, T_true, out)
                             )
                     else:
-                        out = run_method(method, full, geo_scene, voxel, seed)
+                        out = run_method(method, full, geo_scene, voxel, seed, grim_config)
                         for group in (G_CROP_OWN, G_CROP_SHARED):
                             records.append(
                                 _record(
@@ -624,7 +650,7 @@ def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) ->
                 T_true = M @ pair.T_scene_from_memory
                 scene = pair.scene.transformed(M)
                 for method in METHODS:
-                    out = run_method(method, pair.memory, scene, voxel, seed)
+                    out = run_method(method, pair.memory, scene, voxel, seed, grim_config)
                     records.append(
                         _record(pair.group, pair.name, seed, method, pair.memory, T_true, out)
                     )
@@ -659,12 +685,13 @@ def run(seeds: int, quick: bool, cache_dir: Path, log: Callable[[str], None]) ->
             "success_adds": f"ADD-S < {ADDS_THRESHOLD_M * 1000:g} mm",
             "off_grid_deg": OFF_GRID_DEG,
             "crop": {"keep": CROP_KEEP, "dropout": CROP_DROPOUT},
+            "grim_translation_search": translation_search,
         },
     }
 
 
 def _code_state() -> dict:
-    """The commit and the digest of grim/align.py the numbers came from."""
+    """The commit and the digest of the ``grim/align/`` package the numbers came from."""
     import subprocess
 
     def git(*a: str) -> str:
@@ -677,8 +704,8 @@ def _code_state() -> dict:
 
     return {
         "commit": git("rev-parse", "--short", "HEAD"),
-        "align_py_sha1": file_digest(ROOT / "grim" / "align.py")[:12],
-        "align_py_modified": bool(git("status", "--porcelain", "--", "grim/align.py")),
+        "align_sha1": align_digest()[:12],
+        "align_modified": bool(git("status", "--porcelain", "--", "grim/align")),
     }
 
 
@@ -757,8 +784,13 @@ def markdown(result: dict) -> str:
         + f"; wall {result['wall_s']} s; load average {result['load_average']}; "
         f"feature sets cached {result['feature_cache']['hits']}, computed "
         f"{result['feature_cache']['computed']} ({result['feature_cache']['compute_s']} s); "
-        f"commit {result['code']['commit']}, grim/align.py {result['code']['align_py_sha1']}"
-        + (" (uncommitted changes)" if result["code"]["align_py_modified"] else "")
+        f"commit {result['code']['commit']}, grim/align/ {result['code']['align_sha1']}"
+        + (" (uncommitted changes)" if result["code"]["align_modified"] else "")
+        + (
+            f"; GRIM with translation_search={ts}"
+            if (ts := result["settings"].get("grim_translation_search", 0))
+            else ""
+        )
         + "."
     )
     return "\n".join(out)
@@ -770,9 +802,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one seed, two pairs")
     ap.add_argument("--json", action="store_true", help="print one JSON document")
     ap.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE, help="feature cache folder")
+    ap.add_argument(
+        "--translation-search",
+        type=int,
+        default=0,
+        help="GRIM's AlignConfig.translation_search (0: the paper, the default)",
+    )
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.translation_search < 0:
+        ap.error(f"--translation-search must be >= 0, got {args.translation_search}")
     if not (SHARED / MUG).is_dir():
         print(f"real data folder {SHARED} is absent (set GRIM_SHARED_DATA)", file=sys.stderr)
         return 2
@@ -780,7 +820,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    result = run(args.seeds, args.quick, args.cache_dir, log)
+    result = run(args.seeds, args.quick, args.cache_dir, log, args.translation_search)
     if args.json:
         print(json.dumps(result, indent=1))
     else:

@@ -402,8 +402,8 @@ def translation_starts(
     offsets = translation_offsets(clouds.scene_points, config.translation_search, step)
     searched = scores.order[: min(len(scores.rotations), max(config.translation_rotations, n_top))]
     n_searched, n_offsets = len(searched), len(offsets)
-    R_all = np.repeat(scores.rotations[searched], n_offsets, axis=0)
-    t_all = np.tile(offsets, (n_searched, 1))
+    R_poses = np.repeat(scores.rotations[searched], n_offsets, axis=0)
+    t_poses = np.tile(offsets, (n_searched, 1))
     scorer = problem
     if config.translation_points < len(problem.query_points):
         # its own seeded subsample, so that the other draws stay those of the paper's mode
@@ -411,7 +411,7 @@ def translation_starts(
         scorer = problem.subset(
             subsample(len(problem.query_points), config.translation_points, rng)
         )
-    geo, feat = scorer.costs(*roles.query_pose(R_all, t_all))
+    geo, feat = scorer.costs(*roles.query_pose(R_poses, t_poses))
     offset_costs = joint_cost(geo, feat, config).reshape(n_searched, n_offsets)
     if scorer is problem:
         # the zero offset is the centroid pose already scored: the same number exactly

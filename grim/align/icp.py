@@ -79,6 +79,26 @@ class IcpTarget:
     tolerance: float
     backend: str
 
+    def match(
+        self, source: np.ndarray, R: np.ndarray, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The nearest target point of each source point ``(n, 3)`` under each pose ``(S, 3, 3),
+        (S, 3)``, in ONE KD-tree query: indices ``(S, n)``, inlier mask ``(S, n)`` (within the
+        cut-off) and the inliers' RMS distance ``(S,)``."""
+        n_poses, n = len(R), len(source)
+        points = np.matmul(source, np.swapaxes(R, 1, 2)) + t[:, None, :]
+        dist, idx = self.tree.query(
+            points.reshape(-1, 3),
+            k=1,
+            workers=kdtree_workers(points.size // 3),
+            distance_upper_bound=self.max_distance,
+        )
+        dist = dist.reshape(n_poses, n)
+        inliers = np.isfinite(dist)
+        count = inliers.sum(axis=1)
+        rmse = np.sqrt(np.where(inliers, dist * dist, 0.0).sum(axis=1) / np.maximum(count, 1))
+        return idx.reshape(n_poses, n), inliers, rmse
+
     def run(self, source: np.ndarray, starts: np.ndarray, max_iterations: int) -> list[IcpHistory]:
         """ICP of ``source`` ``(n, 3)`` from every start ``(S, 4, 4)``; one history per start."""
         if self.backend == "numpy":
@@ -105,17 +125,8 @@ def icp_numpy(
     active = np.arange(n_starts)  # runs whose latest pose is not measured yet
     while active.size:
         R, t = current[active, :3, :3], current[active, :3, 3]
-        points = np.matmul(source, np.swapaxes(R, 1, 2)) + t[:, None, :]
-        dist, idx = target.tree.query(
-            points.reshape(-1, 3),
-            k=1,
-            workers=kdtree_workers(points.size // 3),
-            distance_upper_bound=target.max_distance,
-        )
-        dist = dist.reshape(len(active), n)
-        inliers = np.isfinite(dist)
+        idx, inliers, rmse = target.match(source, R, t)
         count = inliers.sum(axis=1)
-        rmse = np.sqrt(np.where(inliers, dist * dist, 0.0).sum(axis=1) / np.maximum(count, 1))
         for j, s in enumerate(active):
             hist_f[s].append(float(count[j] / n))
             hist_r[s].append(float(rmse[j]))
@@ -123,7 +134,7 @@ def icp_numpy(
         if not go.any():
             break
         moved = active[go]
-        matched = np.where(inliers[go], idx.reshape(len(active), n)[go], 0)
+        matched = np.where(inliers[go], idx[go], 0)
         R_new, t_new = kabsch_batch(
             np.broadcast_to(source, (len(moved), n, 3)),
             target.points[matched],
