@@ -56,6 +56,9 @@ _CHOICES = (
 class AlignConfig:
     """Options of :func:`grim.align.align` (defaults = the paper's values where it gives them).
 
+    The measurements behind the defaults: ``docs/benchmarks/alignment.md``, "Design
+    measurements behind grim.align".
+
     Attributes:
         pca_dim: dimensions of the joint feature PCA (paper: 4).
         grid_steps: Euler angle steps per axis; angles are ``k * 360 / grid_steps`` deg (paper: 8).
@@ -109,7 +112,7 @@ class AlignConfig:
             ``(i, j, k) * translation_step`` (``i, j, k`` in ``-n..n``) of the memory centroid
             from the scene centroid along the scene's principal axes; each rotation keeps its
             cheapest offset. It helps on strongly cropped scenes at 2-3x the coarse time, so
-            it is off by default (numbers in the doc page above).
+            it is off by default.
         translation_step: spacing of those offsets, in scene RMS radii.
         translation_rotations: how many of the cheapest (centroid-aligned) rotations get the
             offsets (at least ``top_k`` are searched).

@@ -61,6 +61,8 @@ def align(
 def _align_steps(
     memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, config: AlignConfig | None
 ) -> AlignmentResult:
+    """Validate -> normalise -> joint PCA -> coarse search -> ICP from the top k (select,
+    polish) -> the trace."""
     cfg = check_inputs(memory_cloud, scene_cloud, config)
     timings: dict[str, float] = {}
     rng = np.random.default_rng(cfg.seed)
