@@ -119,3 +119,26 @@ def backproject_pixels(
     y = (r - Km[1, 2]) * z / Km[1, 1]
     x = ((c - Km[0, 2]) * z - Km[0, 1] * y) / Km[0, 0]
     return np.stack([x, y, z], axis=1)
+
+
+# ---- surface normals (moved here from grim.candidates) ----------------------------------------
+
+
+def estimate_normals(points: np.ndarray, *, radius: float = 0.012, max_nn: int = 30) -> np.ndarray:
+    """``(N, 3)`` unit normals estimated with open3d (hybrid radius / k-NN plane fit), oriented
+    away from the centroid (a convention for convex-ish objects; the sampler does not rely on
+    the sign). A point without a fitted plane gets ``+z``."""
+    import open3d as o3d  # slow to import: only when normals are estimated
+
+    pts = as_array(points, "points", shape=(None, 3), min_rows=1)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    normals = np.asarray(pcd.normals, dtype=np.float64).copy()
+    if normals.shape != pts.shape:  # open3d gives none for a degenerate cloud
+        normals = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+    norm = np.linalg.norm(normals, axis=1)
+    normals[norm < 1e-9] = [0.0, 0.0, 1.0]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    flip = np.einsum("ij,ij->i", normals, pts - pts.mean(axis=0)) < 0
+    normals[flip] *= -1.0
+    return normals
