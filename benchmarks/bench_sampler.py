@@ -33,14 +33,23 @@ is collision-free against a reference cloud when no reference point lies deeper 
 finger or the palm.
 
 Usage: ``python benchmarks/bench_sampler.py [--points 4096] [--candidates 500] [--seeds 3]
-[--mesh-normals] [--sections acronym,views,real,scenes] [--json]``.
+[--mesh-normals] [--sections acronym,views,real,scenes] [--json] [--write-doc PATH]``.
+``--write-doc docs/benchmarks/sampler.md`` also writes each chosen section's tables, as
+Markdown with the command and commit that measured them, between that section's markers in
+the page (``<!-- bench_sampler:acronym begin -->`` ... ``end -->``), leaving the rest of the
+page as it is. The quickest run that still makes a table: ``--sections acronym --seeds 1
+--points 1024 --candidates 50``.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import re
+import shlex
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -507,6 +516,141 @@ def print_scenes(res: dict) -> None:
             )
 
 
+# ---- Markdown for docs/benchmarks/sampler.md ------------------------------------------------
+
+
+def _md_table(head: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def markdown_acronym(res: dict, candidates: int) -> str:
+    intro = (
+        f"ACRONYM mug, complete {res['points']}-point cloud ({res['normals']} normals), "
+        f"{candidates} candidates, mean of {res['seeds']} seeds; "
+        f"{res['labels']['successful']}/{res['labels']['total']} labels successful; "
+        "match = 1 cm & 15°."
+    )
+    head = ["method", "n", "P@50", "P@200", "lab. P@50", "lab. P@200", "coverage", "CPU s"]
+    rows = [
+        [
+            name,
+            f"{s['n']:.0f}",
+            f"{s['p@50']:.3f}",
+            f"{s['p@200']:.3f}",
+            f"{s['labelled_p@50']:.3f}",
+            f"{s['labelled_p@200']:.3f}",
+            f"{s['coverage']:.3f}",
+            f"{s['cpu_s']:.2f}" if "cpu_s" in s else "",
+        ]
+        for name, s in res["methods"].items()
+    ]
+    return intro + "\n\n" + _md_table(head, rows)
+
+
+def markdown_views(res: dict) -> str:
+    intro = (
+        f"ACRONYM mug, {res['views']} rendered single views (~{res['points_mean']:.0f} points), "
+        "camera known; free = collision-free against the whole mesh (2 mm)."
+    )
+    head = ["method", "n", "P@50", "P@200", "lab. P@50", "coverage", "free", "CPU s"]
+    rows = [
+        [
+            name,
+            f"{s['n']:.0f}",
+            f"{s['p@50']:.3f}",
+            f"{s['p@200']:.3f}",
+            f"{s['labelled_p@50']:.3f}",
+            f"{s['coverage']:.3f}",
+            f"{s['free_vs_full_mesh']:.2f}",
+            f"{s['cpu_s']:.2f}",
+        ]
+        for name, s in res["methods"].items()
+    ]
+    return intro + "\n\n" + _md_table(head, rows)
+
+
+def markdown_real(res: dict) -> str:
+    intro = (
+        f"Real 018_mug view 0 ({res['view0_points']} points; camera recovered, ICP fitness "
+        f"{res['camera_registration_fitness']:.3f}); free = collision-free against the fused "
+        "cloud (registration error ~2 mm)."
+    )
+    head = ["method", "n", "free@1mm", "free@2mm", "free@3mm", "CPU s", "kinds"]
+    rows = [
+        [
+            name,
+            str(s["n"]),
+            f"{s['free_vs_fused_1mm']:.2f}",
+            f"{s['free_vs_fused_2mm']:.2f}",
+            f"{s['free_vs_fused_3mm']:.2f}",
+            f"{s['cpu_s']:.2f}",
+            ", ".join(f"{k} {v}" for k, v in s["kinds"].items()),
+        ]
+        for name, s in res["view0"].items()
+    ]
+    f = res["fused"]
+    tail = f"Fused cloud ({f['points']} points), default: {f['n']} candidates, {f['cpu_s']:.2f} s."
+    return intro + "\n\n" + _md_table(head, rows) + "\n\n" + tail
+
+
+def markdown_scenes(res: dict) -> str:
+    intro = (
+        "Example scenes (target object, one RGB-D view): candidates, on a right part per task, "
+        "free = collision-free against the full YCB mesh (2 mm)."
+    )
+    head = ["scene", "method", "n", "free", "CPU s", "on a right part", "parts"]
+    rows = [
+        [
+            name,
+            method,
+            str(s["n"]),
+            f"{s['free_vs_full_mesh']:.2f}",
+            f"{s['cpu_s']:.2f}",
+            ", ".join(f"{t} {c}" for t, c in s["on_right_part"].items()),
+            ", ".join(f"{p} {c}" for p, c in s["parts"].items()),
+        ]
+        for name, rec in res.items()
+        for method, s in rec["methods"].items()
+    ]
+    return intro + "\n\n" + _md_table(head, rows)
+
+
+def _provenance(argv: list[str]) -> str:
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    shown = [
+        a for i, a in enumerate(argv) if a != "--write-doc" and argv[i - 1 : i] != ["--write-doc"]
+    ]
+    shown = [a for a in shown if not a.startswith("--write-doc=")]
+    command = shlex.join(["python", "benchmarks/bench_sampler.py", *shown])
+    day = datetime.date.today().isoformat()
+    return f"Measured by `{command}` at commit `{commit}` on {day}."
+
+
+def write_doc(path: Path, sections: dict[str, str], argv: list[str]) -> None:
+    """Replace each section's block between its markers in ``path`` (the page must have
+    them: the text around them is hand-written and stays)."""
+    page = path.read_text(encoding="utf-8")
+    note = _provenance(argv)
+    for name, body in sections.items():
+        begin, end = f"<!-- bench_sampler:{name} begin -->", f"<!-- bench_sampler:{name} end -->"
+        pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), flags=re.DOTALL)
+        if not pattern.search(page):
+            raise SystemExit(f"{path}: no markers for section {name!r} ({begin} ... {end})")
+        block = f"{begin}\n{note}\n\n{body}\n{end}"
+        page = pattern.sub(lambda _m, block=block: block, page, count=1)
+    path.write_text(page, encoding="utf-8")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points", type=int, default=4096)
@@ -515,6 +659,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mesh-normals", action="store_true")
     ap.add_argument("--sections", default=",".join(SECTIONS))
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--write-doc",
+        type=Path,
+        metavar="PATH",
+        help="also write the chosen sections' tables into PATH (docs/benchmarks/sampler.md)",
+    )
     args = ap.parse_args(argv)
     chosen = [s.strip() for s in args.sections.split(",") if s.strip()]
     bad = [s for s in chosen if s not in SECTIONS]
@@ -533,6 +683,15 @@ def main(argv: list[str] | None = None) -> int:
     result = {"candidates": args.candidates}
     for name in chosen:
         result[name] = runners[name](args)
+    if args.write_doc is not None:
+        markdown = {
+            "acronym": lambda r: markdown_acronym(r, args.candidates),
+            "views": markdown_views,
+            "real": markdown_real,
+            "scenes": markdown_scenes,
+        }
+        given = sys.argv[1:] if argv is None else argv
+        write_doc(args.write_doc, {n: markdown[n](result[n]) for n in chosen}, given)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0

@@ -58,7 +58,7 @@ class NearPoints:
         n_pts = len(pts)
         proj = axes.astype(f32) @ pts.T  # (3K, N), rows x, y, z of each frame
         Z = np.abs(proj[2::3] - off[:, 2, None])
-        # flat indices: np.flatnonzero + a gather is ~6x faster than a 2-D np.nonzero
+        # flat indices: np.flatnonzero + a gather beats a 2-D np.nonzero (docs/benchmarks/sampler.md)
         flat = np.flatnonzero(Z <= f32(z_reach))
         k, idx = np.divmod(flat, n_pts)
         flat_x = 3 * n_pts * k + idx  # row 3k of proj

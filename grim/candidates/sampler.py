@@ -77,7 +77,7 @@ def sample_candidates(
     if n_candidates == 0 or len(cloud) < 3:
         return _empty_candidates()
     # The products here are thin ((K, 3) @ (3, N)): a threaded BLAS spends more time waking
-    # threads than computing, so one thread.
+    # threads than computing, so one thread (docs/benchmarks/sampler.md).
     with threadpool_limits(limits=1, user_api="blas"):
         rng = np.random.default_rng(seed)
         clouds = prepare_clouds(cloud, cfg, gripper, view, rng)
