@@ -36,7 +36,7 @@ class Inspection:
         """The inspection of the frames ``index`` (indices or a mask)."""
         return Inspection(*(getattr(self, f.name)[index] for f in fields(self)))
 
-    def grasps(self, cfg: SamplerConfig) -> np.ndarray:
+    def is_grasp(self, cfg: SamplerConfig) -> np.ndarray:
         """``(K,)`` True where the frame is a grasp: free, with at least
         ``min_points_between`` points between the pads."""
         return np.asarray(self.free & (self.between >= cfg.min_points_between))

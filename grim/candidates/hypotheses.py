@@ -66,18 +66,21 @@ def grasps_of_round(
         return found
     fit, owner = normal_approach_fits(clouds, seeds, gripper, cfg, rng)
     if "normal_approach" in kinds:
-        found += _batch(fit.R[fit.kept], fit.centres[fit.kept], fit.ins, "normal_approach")
+        found += _fitted_batch(fit, "normal_approach")
     if "single_contact" in kinds:
         single = single_contact_grasps(clouds, seeds, fit, owner, gripper, cfg, rng)
         if single is not None:
-            found += _batch(
-                single.R[single.kept], single.centres[single.kept], single.ins, "single_contact"
-            )
+            found += _fitted_batch(single, "single_contact")
     return found
 
 
 def _batch(R: np.ndarray, t: np.ndarray, ins: Inspection, kind: str) -> list[HypothesisBatch]:
+    """``[the batch]``, or ``[]`` when it holds no grasp."""
     return [HypothesisBatch(R, t, ins, HYPOTHESIS_KINDS.index(kind))] if len(R) else []
+
+
+def _fitted_batch(fit: FittedFrames, kind: str) -> list[HypothesisBatch]:
+    return _batch(fit.R[fit.kept], fit.centres[fit.kept], fit.ins, kind)
 
 
 def _neighbours_together(
@@ -119,7 +122,7 @@ def contact_pair_grasps(
     R, t, owner = frames_with_depths(R4, centres, cfg.depths)
     w0 = np.minimum(cdist + cfg.width_margin, gripper.max_width)[owner]
     alive, ins = check_pairs(scene, R, t, w0, gripper, cfg)
-    good = ins.grasps(cfg)
+    good = ins.is_grasp(cfg)
     return R[alive[good]], t[alive[good]], ins.take(good)
 
 
@@ -387,7 +390,7 @@ def check_fitted(
             continue
         sub = near.select(go).shifted(shift[go])
         ins = inspect(sub, Rc[go], width[go], scene.normals, gripper, cfg, widen=False)
-        good = ins.grasps(cfg)
+        good = ins.is_grasp(cfg)
         kept.append(rows[go[good]])
         parts.append(ins.take(good))
     idx = np.concatenate(kept) if kept else np.zeros(0, dtype=np.int64)

@@ -195,7 +195,7 @@ def _rescored(
     ins = inspect_chunked(scene, R, t, w, gripper, cfg, widen=False)
     terms = score_terms(R, t, ins, scene)
     scores = s_geo(terms, cfg)
-    ok = np.flatnonzero(ins.grasps(cfg))
+    ok = np.flatnonzero(ins.is_grasp(cfg))
     order = ok[best_first(scores[ok])]
     fields = {"s_geo": scores[order]}
     fields.update({k: terms[k][order] for k in SCORE_FIELDS if k != "s_geo"})
