@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from core_fixtures import pose, synthetic_object
+from fixtures.core import pose, synthetic_object
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation

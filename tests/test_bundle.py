@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from memory_fixtures import make_entry, same_entry, tree_hash
+from fixtures.memory import make_entry, same_entry, tree_hash
 
 from grim.errors import BundleError
 from grim.memory import MemoryStore, export_bundle, import_bundle, read_bundle

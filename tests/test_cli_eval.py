@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _taskgrasp_tree import OBJECTS, build_tree, eval_world
 from click.testing import CliRunner
+from fixtures.taskgrasp_tree import OBJECTS, build_tree, eval_world
 
 from grim.eval.metrics import METRIC_NAMES
 from grim.eval.taskgrasp import TaskGraspDataset

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from features_fixtures import efficientnet
-from memory_fixtures import make_entry
+from fixtures.features import efficientnet
+from fixtures.memory import make_entry
 
 from grim.memory import MemoryStore
 from grim_studio.cli import main

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner, Result
-from memory_fixtures import make_entry, same_entry, tree_hash
+from fixtures.memory import make_entry, same_entry, tree_hash
 
 from grim.gripper import graspnet_rows_join, internal_to_acronym
 from grim.memory import MemoryStore

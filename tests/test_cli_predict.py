@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from core_fixtures import grasp_error, pose, synthetic_object
-from features_fixtures import minilm
+from fixtures.core import grasp_error, pose, synthetic_object
+from fixtures.features import minilm
 from scipy.spatial.transform import Rotation
 
 from grim.gripper import internal_to_acronym

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _taskgrasp_tree import OBJECTS, build_tree
+from fixtures.taskgrasp_tree import OBJECTS, build_tree
 
 from grim.errors import InputError, PipelineError
 from grim.eval import runner

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _taskgrasp_tree import eval_world
+from fixtures.taskgrasp_tree import eval_world
 
 from grim.errors import InputError, LoadError, MemoryStoreError
 from grim.eval.scorers import GrimScorer, memory_fingerprint, method_config

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _taskgrasp_tree import N_GRASPS, OBJECTS, REJECTED, build_tree
+from fixtures.taskgrasp_tree import N_GRASPS, OBJECTS, REJECTED, build_tree
 
 from grim.errors import InputError, LoadError
 from grim.eval import taskgrasp as tg

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from features_fixtures import efficientnet, tiny_dinov2_dir
+from fixtures.features import efficientnet, tiny_dinov2_dir
 
 from grim.errors import InputError, ModelUnavailableError
 from grim.features.backbones import (

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from features_fixtures import efficientnet, minilm
-from memory_fixtures import make_entry
+from fixtures.features import efficientnet, minilm
+from fixtures.memory import make_entry
 
 from grim.errors import FeatureMismatchError, InputError
 from grim.features.integration import (

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from features_fixtures import efficientnet, mug_views_own_frame
+from fixtures.features import efficientnet, mug_views_own_frame
 from scipy.spatial import cKDTree
 
 from grim.errors import InputError, PipelineError

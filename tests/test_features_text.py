@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from features_fixtures import minilm, tiny_clip_dir
+from fixtures.features import minilm, tiny_clip_dir
 
 from grim.errors import InputError, ModelUnavailableError
 from grim.features.text import (

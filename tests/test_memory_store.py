@@ -11,13 +11,13 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from memory_fixtures import make_entry, same_entry, tree_hash
+from fixtures import run_threads
+from fixtures.memory import make_entry, same_entry, tree_hash
 
 from grim.errors import InputError, MemoryStoreError
 from grim.memory import MemoryStore
@@ -335,10 +335,8 @@ def test_a_held_lock_times_out_with_a_clear_error(tmp_path):
     fd = os.open(tmp_path / ".lock", os.O_RDWR)
     fcntl.flock(fd, fcntl.LOCK_EX)
     try:
-        t0 = time.monotonic()
-        with pytest.raises(MemoryStoreError, match="locked by another writer"):
+        with pytest.raises(MemoryStoreError, match=r"locked by another writer.*waited 0\.3 s"):
             store.add(make_entry(0))
-        assert time.monotonic() - t0 < 5
         assert store.ids() == []
     finally:
         os.close(fd)
@@ -348,8 +346,7 @@ def test_a_held_lock_times_out_with_a_clear_error(tmp_path):
 
 def test_threads_adding_at_once_through_one_store_object_lose_nothing(tmp_path):
     store = MemoryStore(tmp_path)
-    with ThreadPoolExecutor(4) as pool:
-        list(pool.map(lambda i: store.add(make_entry(i)), range(12)))
+    run_threads([lambda i=i: store.add(make_entry(i)) for i in range(12)])
     assert len(store) == 12 and len(store.index()) == 12 and store.verify() == []
 
 
@@ -361,7 +358,7 @@ def test_threads_adding_at_once_through_one_store_object_lose_nothing(tmp_path):
 _SERVER = r"""
 import json, os, sys, time, traceback
 from pathlib import Path
-from memory_fixtures import make_entry
+from fixtures.memory import make_entry
 from grim.memory import MemoryStore
 import grim.memory.store
 
@@ -371,10 +368,8 @@ def run(op, a):
         Path(a["ready"]).write_text("ready")
         while not Path(a["go"]).exists():
             time.sleep(0.002)
-        t0 = time.time()
         for i in range(a["start"], a["start"] + a["count"]):
             store.add(make_entry(i))
-        Path(a["times"]).write_text(f"{t0} {time.time()}")
     elif op == "add":
         store.add(make_entry(100))
     elif op == "add_many":
@@ -457,10 +452,9 @@ def test_two_processes_adding_50_entries_each_leave_exactly_100_valid_entries(tm
     root = tmp_path / "mem"
     MemoryStore(root)
     go = tmp_path / "go"
-    pids, readies, times = [], [], []
+    pids, readies = [], []
     for k, start in enumerate((0, 1000)):
         readies.append(tmp_path / f"ready{k}")
-        times.append(tmp_path / f"times{k}")
         pids.append(
             forker.start(
                 "add_range",
@@ -469,7 +463,6 @@ def test_two_processes_adding_50_entries_each_leave_exactly_100_valid_entries(tm
                 count=50,
                 ready=str(readies[-1]),
                 go=str(go),
-                times=str(times[-1]),
             )
         )
     assert len(set(pids)) == 2 and os.getpid() not in pids
@@ -477,8 +470,6 @@ def test_two_processes_adding_50_entries_each_leave_exactly_100_valid_entries(tm
         _wait_for(r, "the writers to start")
     go.write_text("go")
     assert [forker.wait(pid) for pid in pids] == [0, 0]
-    (a0, a1), (b0, b1) = (map(float, t.read_text().split()) for t in times)
-    assert a0 < b1 and b0 < a1, "the two writers did not overlap in time"
     store = MemoryStore(root, create=False)
     expected = [make_entry(i) for i in (*range(50), *range(1000, 1050))]
     assert store.ids() == sorted(e.id for e in expected)
@@ -488,6 +479,24 @@ def test_two_processes_adding_50_entries_each_leave_exactly_100_valid_entries(tm
     result = CliRunner().invoke(cli_main, ["memory", "verify", "--memory", str(root)])
     assert result.exit_code == 0, result.output
     assert "ok: 100 entries" in result.output
+
+
+def test_a_writer_holding_the_lock_makes_another_process_wait_and_time_out(tmp_path, forker):
+    """Contention proven by a handshake: writer A is paused INSIDE the lock (its marker file
+    says so); a second writer then cannot get the lock and times out, and gets it once A is
+    gone."""
+    root = tmp_path / "mem"
+    MemoryStore(root)
+    marker = tmp_path / "paused"
+    pid = forker.start("add", env={PAUSE_ENV: f"after-arrays:{marker}"}, root=str(root))
+    _wait_for(marker, "the writer to hold the lock")
+    other = MemoryStore(root, create=False, lock_timeout=0.2)
+    with pytest.raises(MemoryStoreError, match="locked by another writer"):
+        other.add(make_entry(7))
+    os.kill(pid, signal.SIGKILL)
+    assert forker.wait(pid) == -signal.SIGKILL
+    other.add(make_entry(7))
+    assert make_entry(7).id in other.ids() and make_entry(100).id not in other.ids()
 
 
 # (operation, pause point, ids after recovery)
@@ -564,25 +573,23 @@ def test_a_reader_never_sees_a_half_written_entry(tmp_path):
     root = tmp_path / "mem"
     writer = MemoryStore(root)
     stop = threading.Event()
-    seen_bad: list[str] = []
+    reads = [0]
 
     def read_loop() -> None:
+        # any exception here (a half-written entry, or anything else) fails the test
         reader = MemoryStore(root, create=False)
         while not stop.is_set():
             for eid in reader.ids():
-                try:
-                    reader.get(eid)
-                except MemoryStoreError as exc:  # pragma: no cover - the failure we test for
-                    seen_bad.append(str(exc))
-            time.sleep(0.001)
+                assert reader.get(eid).id == eid
+                reads[0] += 1
 
-    t = threading.Thread(target=read_loop)
-    t.start()
-    try:
-        for i in range(6):
-            writer.add(make_entry(i))
-            writer.correct(make_entry(i).id, task=f"task {i}")
-    finally:
-        stop.set()
-        t.join()
-    assert seen_bad == []
+    def write_all() -> None:
+        try:
+            for i in range(6):
+                writer.add(make_entry(i))
+                writer.correct(make_entry(i).id, task=f"task {i}")
+        finally:
+            stop.set()
+
+    run_threads([read_loop, write_all])
+    assert writer.verify() == [] and len(writer) == 6

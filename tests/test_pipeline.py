@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from core_fixtures import grasp_error, mug_data, off_grid_pose, pose, synthetic_object
+from fixtures.core import grasp_error, mug_data, off_grid_pose, pose, synthetic_object
 from scipy.spatial.transform import Rotation
 
 from grim.align import AlignConfig
@@ -441,7 +441,7 @@ def test_on_the_real_mug_a_full_query_with_real_models_picks_a_sampled_candidate
     """Real models end to end: MiniLM embeds the task text, the scene arrives without
     features and is featurized with EfficientNet-Lite0 (rendered views), candidates are
     sampled on it, re-ranked against the transferred grasp, and the best one is chosen."""
-    from features_fixtures import efficientnet, minilm
+    from fixtures.features import efficientnet, minilm
 
     from grim.features import featurize_cloud
 
