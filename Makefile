@@ -28,11 +28,13 @@ typecheck: setup-dev
 pytest: setup-dev
 	$(BIN)/python -m pytest
 
+# pytest's last line is "skipped: N" (tests/conftest.py); with GRIM_REQUIRE_ALL=1 (.ci/run)
+# any skip is a failure instead.
 test: setup-dev
 	$(BIN)/ruff check grim grim_studio tests benchmarks examples tools
 	$(BIN)/ruff format --check grim grim_studio tests benchmarks examples tools
 	$(BIN)/mypy grim grim_studio
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -rs
 
 bench: setup-dev
 	set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b; done

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -186,13 +189,25 @@ def test_dinov2_resizes_inputs_to_a_multiple_of_its_patch(dino_dir):
     assert bb.extract_batch([_image(50, 50), _image(50, 50, 1)]).shape == (2, 32, 4, 4)
 
 
-def test_dinov2_without_weights_never_downloads(monkeypatch):
-    """No folder and nothing in the HF cache: a clear error (local_files_only), no network."""
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    if "dinov2" in available_backbones():
-        pytest.skip("facebook/dinov2-small is in this machine's Hugging Face cache")
-    with pytest.raises(ModelUnavailableError, match="Pass a local folder"):
-        get_backbone("dinov2")
+def test_dinov2_without_weights_never_downloads(tmp_path):
+    """No folder and nothing in the HF cache: a clear error (local_files_only), no network.
+    Run in a fresh interpreter whose Hugging Face cache is an empty folder, so the answer does
+    not depend on what this machine has cached."""
+    code = (
+        "from grim.errors import ModelUnavailableError\n"
+        "from grim.features.backbones import available_backbones, get_backbone\n"
+        "assert 'dinov2' not in available_backbones()\n"
+        "try:\n"
+        "    get_backbone('dinov2')\n"
+        "except ModelUnavailableError as exc:\n"
+        "    assert 'Pass a local folder' in str(exc), exc\n"
+        "else:\n"
+        "    raise SystemExit('no error')\n"
+    )
+    env = {**os.environ, "HF_HOME": str(tmp_path), "HF_HUB_CACHE": str(tmp_path / "hub")}
+    env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_dinov2_folder_without_a_model_is_a_clear_error(tmp_path):
@@ -221,8 +236,7 @@ def test_registry_names_and_weights_given_twice():
         get_backbone("  ")
 
 
-def test_a_cuda_device_that_is_absent_is_refused():
-    if torch.cuda.is_available():
-        pytest.skip("this machine has CUDA")
+def test_a_cuda_device_that_is_absent_is_refused(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # also on a CUDA machine
     with pytest.raises(ModelUnavailableError, match="CUDA is not available"):
         get_backbone("efficientnet-lite0", device="cuda")
