@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from fixtures.core import pose, synthetic_object
+from fixtures.core import grasp_error, off_grid_pose, pose, synthetic_object
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -227,6 +227,144 @@ def test_normalisation_gives_the_geometry_term_a_say():
     assert tn.scale == pytest.approx(rms)
     td = align(memory, scene, AlignConfig(normalization="scene_diameter", icp=False)).trace
     assert td.scale == pytest.approx(np.linalg.norm(pts.max(0) - pts.min(0)))
+
+
+# ---- the coarse cost, computed independently ------------------------------------------------
+
+
+def _hand_coarse_costs(
+    memory: FeatureCloud, scene: FeatureCloud, R: np.ndarray, cfg: AlignConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's coarse cost of every rotation ``R`` (n, 3, 3), brute force, written from the
+    module docstring and nothing else: both clouds centred and divided by the scene's RMS
+    radius; a joint, equally weighted PCA of the features to ``pca_dim`` dims; for each query
+    point its K nearest points of the other cloud; geometry = mean squared distance over all
+    K, features = mean dissimilarity over all K (``1 - cos`` or ``|u - v|^2 / (2 * total PCA
+    variance)``). Needs clouds small enough that nothing is subsampled."""
+    pm, ps = memory.points.astype(np.float64), scene.points.astype(np.float64)
+    assert len(pm) <= cfg.target_points and len(ps) <= cfg.coarse_points
+    rms = np.sqrt(((ps - ps.mean(0)) ** 2).sum(1).mean())
+    a, b = (pm - pm.mean(0)) / rms, (ps - ps.mean(0)) / rms
+    fm, fs = memory.features.astype(np.float64), scene.features.astype(np.float64)
+    mean = (fm.mean(0) + fs.mean(0)) / 2
+    cov = 0.5 * (fm - mean).T @ (fm - mean) / len(fm) + 0.5 * (fs - mean).T @ (fs - mean) / len(fs)
+    evals, evecs = np.linalg.eigh(cov)
+    V = evecs[:, np.argsort(evals)[::-1][: cfg.pca_dim]]
+    um, us = (fm - mean) @ V, (fs - mean) @ V
+    total_var = np.sort(evals)[::-1][: cfg.pca_dim].sum()
+    geo, feat = np.empty(len(R)), np.empty(len(R))
+    for r, Rr in enumerate(R):
+        moved = a @ Rr.T  # memory rotated about its centroid onto the scene centroid
+        if cfg.direction == "scene_to_memory":
+            q, t, uq, ut = b, moved, us, um
+        else:
+            q, t, uq, ut = moved, b, um, us
+        d2 = ((q[:, None, :] - t[None, :, :]) ** 2).sum(-1)
+        nn = np.argsort(d2, axis=1)[:, : cfg.k_neighbors]  # (nq, K)
+        geo[r] = np.take_along_axis(d2, nn, axis=1).mean()
+        nb = ut[nn]  # (nq, K, pca_dim)
+        if cfg.dissimilarity == "cosine":
+            cos = np.einsum("nd,nkd->nk", uq, nb) / (
+                np.linalg.norm(uq, axis=1)[:, None] * np.linalg.norm(nb, axis=2)
+            )
+            feat[r] = (1.0 - cos).mean()
+        else:
+            feat[r] = (((nb - uq[:, None, :]) ** 2).sum(-1) / (2.0 * total_var)).mean()
+    return geo, feat
+
+
+def _random_cloud(n: int, seed: int) -> FeatureCloud:
+    """Points and 8-d features drawn independently: no feature is a function of position."""
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(n, 3)) * [0.05, 0.03, 0.02]
+    return FeatureCloud(pts, features=rng.normal(size=(n, 8)), feature_model="random")
+
+
+@pytest.mark.parametrize("direction", ["scene_to_memory", "memory_to_scene"])
+@pytest.mark.parametrize("dissimilarity", ["cosine", "sqeuclidean"])
+def test_the_coarse_cost_of_every_rotation_matches_a_brute_force_computation(
+    direction, dissimilarity
+):
+    memory, scene = (
+        _random_cloud(100, 1),
+        _random_cloud(100, 2).transformed(_pose(np.eye(3), [0.3, -0.2, 0.1])),
+    )
+    cfg = AlignConfig(direction=direction, dissimilarity=dissimilarity, icp=False)
+    tr = align(memory, scene, cfg).trace
+    assert tr.n_query_coarse == 100 and tr.n_target_coarse == 100  # nothing subsampled
+    geo, feat = _hand_coarse_costs(memory, scene, tr.rotations, cfg)
+    np.testing.assert_allclose(tr.geo_costs, geo, rtol=1e-9)
+    np.testing.assert_allclose(tr.feature_costs, feat, rtol=1e-4)  # float32 PCA projection
+    np.testing.assert_allclose(tr.costs, 10.0 * geo + 100.0 * feat, rtol=1e-4)
+    # and the cost really has both terms: neither is negligible against the other here
+    assert np.ptp(10.0 * geo) > 0.05 * np.ptp(100.0 * feat) > 0
+
+
+# ---- features that disagree with geometry -----------------------------------------------------
+
+_HALF = np.array([0.05, 0.03, 0.015])
+_D2 = {  # the rotations that map a box onto itself
+    "identity": np.diag([1.0, 1.0, 1.0]),
+    "x180": np.diag([1.0, -1.0, -1.0]),
+    "y180": np.diag([-1.0, 1.0, -1.0]),
+    "z180": np.diag([-1.0, -1.0, 1.0]),
+}
+_LABELS = np.random.default_rng(5).normal(size=(4, 8))
+
+
+def _box_surface(n: int, seed: int) -> np.ndarray:
+    """``n`` points uniform on the surface of a 10 x 6 x 3 cm box centred at the origin."""
+    rng = np.random.default_rng(seed)
+    areas = np.array([_HALF[1] * _HALF[2], _HALF[0] * _HALF[2], _HALF[0] * _HALF[1]])
+    axis = rng.choice(3, size=n, p=areas / areas.sum())
+    pts = rng.uniform(-1.0, 1.0, size=(n, 3))
+    pts[np.arange(n), axis] = rng.choice([-1.0, 1.0], size=n)
+    return pts * _HALF
+
+
+def _quadrant_features(pts: np.ndarray, seed: int) -> np.ndarray:
+    """One 8-d feature per quadrant of (sign x, sign y), plus a little noise: every symmetry
+    of the box except the identity moves every point into another quadrant."""
+    q = (pts[:, 0] > 0).astype(int) * 2 + (pts[:, 1] > 0).astype(int)
+    return _LABELS[q] + np.random.default_rng(seed).normal(scale=0.05, size=(len(pts), 8))
+
+
+def _symmetric_box_memory(labelling: np.ndarray) -> FeatureCloud:
+    """A box whose POINT SET is exactly symmetric under the four rotations of ``_D2`` (each
+    point comes with its three images), so geometry cannot tell those poses apart at all;
+    features: those of the box's quadrants after the symmetry ``labelling``."""
+    half = _box_surface(300, seed=3)
+    pts = np.concatenate([half @ g.T for g in _D2.values()])
+    return FeatureCloud(pts, features=_quadrant_features(pts @ labelling.T, 4), feature_model="q")
+
+
+def test_features_pick_the_pose_among_geometrically_identical_ones_geometry_alone_cannot():
+    """The box looks the same in four poses; only the features say which one is right. For
+    each of the four labellings of the memory, GRIM finds ITS pose (true pose composed with
+    the labelling's symmetry); the geometry-only ablation gives one pose whatever the
+    labelling, so it is right for at most one of them."""
+    scene_local = _box_surface(1200, seed=7)  # another sampling of the same box
+    T_true = off_grid_pose(11, max_shift=0.2)
+    scene = FeatureCloud(
+        scene_local, features=_quadrant_features(scene_local, 8), feature_model="q"
+    ).transformed(T_true)
+    grim_right, geo_right = 0, 0
+    for name, g in _D2.items():
+        memory = _symmetric_box_memory(g)
+        want = T_true @ _pose(g, [0, 0, 0])
+        for cfg, use in ((AlignConfig(), "grim"), (AlignConfig(use_features=False), "geo")):
+            T = align(memory, scene, cfg).T_scene_from_memory
+            dt, ang = grasp_error(T, want)
+            ok = dt < 0.003 and ang < 2.0
+            if use == "grim":
+                assert ok, f"{name}: GRIM is {dt * 100:.1f} cm / {ang:.1f} deg off"
+                grim_right += 1
+            else:
+                # geometry alone still fits the box: it lands on one of the four poses
+                fits = min(grasp_error(T, T_true @ _pose(h, [0, 0, 0]))[1] for h in _D2.values())
+                assert fits < 2.0, f"{name}: geometry-only does not even fit the box"
+                geo_right += ok
+    assert grim_right == 4 and geo_right <= 1
 
 
 def test_the_same_seed_gives_the_same_alignment():

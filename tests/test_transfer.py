@@ -180,6 +180,22 @@ def test_ties_are_broken_by_the_candidates_own_pose():
     np.testing.assert_array_equal(r_ab.candidates.poses(), r_ba.candidates.poses())
 
 
+def test_equal_final_scores_are_ordered_by_the_task_score_first():
+    """A aligns with the transferred approach (s_task 1), B is perpendicular but has the
+    higher s_geo: equal s_final (0.5 each, exactly). The higher s_task must win, in either
+    input order, although B's own pose would sort first."""
+    target = Grasp(np.eye(4))
+    a = pose([0, 0, 0], [1.0, 0, 0])  # 1 m away: s_position is exactly 0 for both
+    b = a.copy()
+    b[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # exactly 90 deg about z
+    for poses, geo in ((np.stack([a, b]), [0.0, 1.0]), (np.stack([b, a]), [1.0, 0.0])):
+        cands = GraspSet.from_poses(poses).with_fields(s_geo=np.array(geo))
+        r = rerank(target, cands, w_task=0.5, w_geo=0.5)
+        assert r.s_final[0] == r.s_final[1] == 0.5
+        np.testing.assert_array_equal(r.s_task, [1.0, 0.0])
+        np.testing.assert_array_equal(r.candidates.poses()[0], a)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
