@@ -4,11 +4,11 @@ run on the real scans (one mug view pair, one RealSense crop) from an empty feat
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures import load_script
 from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,12 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import bench_alignment
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return bench_alignment
+    return load_script("benchmarks/bench_alignment.py")
 
 
 def _pose(R: np.ndarray, t) -> np.ndarray:

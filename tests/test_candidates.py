@@ -4,7 +4,6 @@ scorer and jaw fit for any grasp, and external candidates."""
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -564,12 +563,9 @@ def test_real_partial_view_gives_candidates(mug_scan: Path):
 
 
 def _bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import bench_sampler as bench
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return bench
+    from fixtures import load_script
+
+    return load_script("benchmarks/bench_sampler.py")
 
 
 def test_real_single_view_with_its_camera_gives_dense_candidates_clear_of_the_unseen_back(

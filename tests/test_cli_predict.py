@@ -239,7 +239,6 @@ def test_an_unknown_grasp_format_is_a_usage_error(world):
 def test_predict_is_wired_into_the_main_cli():
     from grim_studio.cli import main
 
-    if "predict" not in main.commands:
-        pytest.skip("the lead has not registered `predict` in grim_studio.cli yet")
+    assert "predict" in main.commands
     res = CliRunner().invoke(main, ["predict", "--help"])
     assert res.exit_code == 0 and "--grasp-format" in res.output

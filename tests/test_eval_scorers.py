@@ -13,6 +13,7 @@ from fixtures.taskgrasp_tree import eval_world
 from grim.errors import InputError, LoadError, MemoryStoreError
 from grim.eval.scorers import GrimScorer, memory_fingerprint, method_config
 from grim.eval.taskgrasp import HeldOut, load_misc
+from grim.gripper import APPROACH_AXIS
 from grim.io import load_taskgrasp_scan
 from grim.memory import MemoryStore
 
@@ -27,10 +28,7 @@ def test_method_configs_are_the_paper_protocol_and_its_ablations() -> None:
         method_config("random")
 
 
-@pytest.mark.parametrize("method", ["grim", "no-semantic", "no-refine"])
-def test_real_mug_scan_gets_25_finite_scores_from_another_class(
-    shared_data: Path, mug_scan: Path, method: str
-) -> None:
+def _score(shared_data: Path, mug_scan: Path, method: str):
     world = eval_world(shared_data)
     scan = load_taskgrasp_scan(mug_scan)  # the real 52k-point cloud and its 25 real grasps
     assert len(scan.grasps) == 25
@@ -41,9 +39,43 @@ def test_real_mug_scan_gets_25_finite_scores_from_another_class(
     )
     res = scorer.score_pair(scan, "pour", held)
     assert res.scores.shape == (25,) and np.all(np.isfinite(res.scores))
-    assert np.ptp(res.scores) > 0  # the grasps are told apart
     assert res.info["retrieved_object"] != "coffee mug"  # the mug class is held out
     assert res.info["excluded_entries"] == 3
+    return scan, res
+
+
+def test_real_mug_scan_scores_are_the_papers_scores_of_one_transferred_grasp(
+    shared_data: Path, mug_scan: Path
+) -> None:
+    """Scores that merely look plausible (random ones) fail here: without refinement a score
+    is ``S_position = exp(-|p_i - t|^2 / 2 sigma^2)`` for ONE grasp centre ``t``, and with it
+    ``0.95 * (S_orientation + S_position)`` with ``S_orientation = a_i . v`` for ONE unit
+    approach ``v`` (the same transferred grasp: both methods retrieve and align alike). Both
+    are solved for by least squares over the 25 real grasps and must fit exactly."""
+    scan, plain = _score(shared_data, mug_scan, "no-refine")
+    _, full = _score(shared_data, mug_scan, "grim")
+    assert full.info["retrieved_id"] == plain.info["retrieved_id"]
+    p = scan.grasps.translations
+    s_pos = plain.scores
+    assert np.all((s_pos > 1e-300) & (s_pos <= 1.0)) and np.ptp(s_pos) > 0.01
+    # -2 sigma^2 ln s = |p|^2 - 2 p.t + |t|^2: linear in (t, |t|^2)
+    A = np.column_stack([-2.0 * p, np.ones(len(p))])
+    rhs = -2.0 * 0.02**2 * np.log(s_pos) - (p**2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(A, rhs, rcond=None)
+    t = sol[:3]
+    np.testing.assert_allclose(sol[3], t @ t, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(np.exp(-((p - t) ** 2).sum(1) / (2 * 0.02**2)), s_pos, rtol=1e-6)
+    s_orient = full.scores / 0.95 - s_pos
+    approach = scan.grasps.rotations[:, :, APPROACH_AXIS]
+    v, *_ = np.linalg.lstsq(approach, s_orient, rcond=None)
+    np.testing.assert_allclose(approach @ v, s_orient, atol=1e-6)
+    assert np.linalg.norm(v) == pytest.approx(1.0, abs=1e-6)
+    assert np.ptp(s_orient) > 0.1  # the grasps are told apart by their approach too
+
+
+def test_the_geometry_only_ablation_scores_the_real_mug_scan(shared_data: Path, mug_scan: Path):
+    _, res = _score(shared_data, mug_scan, "no-semantic")
+    assert np.all(np.abs(res.scores) <= 0.95 * 2.0) and np.ptp(res.scores) > 0
 
 
 def test_fingerprint_follows_the_memory(shared_data: Path, tmp_path: Path) -> None:

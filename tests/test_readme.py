@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import re
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
+from fixtures import load_script
 
-from update_readme import FRAGMENTS, splice  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+update_readme = load_script("tools/update_readme.py")
+FRAGMENTS, splice = update_readme.FRAGMENTS, update_readme.splice
 
 
 def test_generated_fragments_in_the_readme_are_the_current_ones():
