@@ -385,12 +385,22 @@ def run(op, a):
             Path(a["progress"] + ".tmp").write_text(str(i + 1))
             os.replace(a["progress"] + ".tmp", a["progress"])
 
+def exit_code(status):
+    return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+
+done = {}
 for line in sys.stdin:
     cmd = json.loads(line)
+    if "poll" in cmd:  # has the child ended? (without waiting)
+        pid, status = os.waitpid(cmd["poll"], os.WNOHANG)
+        if pid:
+            done[pid] = exit_code(status)
+        print(json.dumps({"code": done.get(cmd["poll"])}), flush=True)
+        continue
     if "wait" in cmd:
-        _, status = os.waitpid(cmd["wait"], 0)
-        code = -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
-        print(json.dumps({"pid": cmd["wait"], "code": code}), flush=True)
+        if cmd["wait"] not in done:
+            done[cmd["wait"]] = exit_code(os.waitpid(cmd["wait"], 0)[1])
+        print(json.dumps({"pid": cmd["wait"], "code": done[cmd["wait"]]}), flush=True)
         continue
     pid = os.fork()
     if pid == 0:
@@ -428,6 +438,11 @@ class _Forker:
     def wait(self, pid: int) -> int:
         return int(self._ask({"wait": pid})["code"])
 
+    def poll(self, pid: int) -> int | None:
+        """The child's exit code if it has ended, else ``None``."""
+        code = self._ask({"poll": pid})["code"]
+        return None if code is None else int(code)
+
     def close(self) -> None:
         assert self.proc.stdin is not None
         self.proc.stdin.close()
@@ -441,9 +456,16 @@ def forker():
     f.close()
 
 
-def _wait_for(path: Path, what: str, timeout: float = 120) -> None:
+def _wait_for(
+    path: Path, what: str, forker: _Forker, pids: list[int], timeout: float = 120
+) -> None:
+    """Wait until ``path`` exists; a child of ``pids`` that ends first (crashed: its traceback
+    is on stderr) fails the test at once, not after the timeout."""
     deadline = time.monotonic() + timeout
     while not path.exists():
+        for pid in pids:
+            code = forker.poll(pid)
+            assert code is None, f"writer {pid} exited with {code} before {what}"
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(0.002)
 
@@ -467,7 +489,7 @@ def test_two_processes_adding_50_entries_each_leave_exactly_100_valid_entries(tm
         )
     assert len(set(pids)) == 2 and os.getpid() not in pids
     for r in readies:
-        _wait_for(r, "the writers to start")
+        _wait_for(r, "the writers to start", forker, pids)
     go.write_text("go")
     assert [forker.wait(pid) for pid in pids] == [0, 0]
     store = MemoryStore(root, create=False)
@@ -489,7 +511,7 @@ def test_a_writer_holding_the_lock_makes_another_process_wait_and_time_out(tmp_p
     MemoryStore(root)
     marker = tmp_path / "paused"
     pid = forker.start("add", env={PAUSE_ENV: f"after-arrays:{marker}"}, root=str(root))
-    _wait_for(marker, "the writer to hold the lock")
+    _wait_for(marker, "the writer to hold the lock", forker, [pid])
     other = MemoryStore(root, create=False, lock_timeout=0.2)
     with pytest.raises(MemoryStoreError, match="locked by another writer"):
         other.add(make_entry(7))
@@ -523,7 +545,7 @@ def test_a_writer_killed_mid_write_leaves_a_store_that_verifies(tmp_path, forker
     base = [store.add(make_entry(i)) for i in range(3)]
     marker = tmp_path / "paused"
     pid = forker.start(op, env={PAUSE_ENV: f"{point}:{marker}"}, root=str(root))
-    _wait_for(marker, f"the writer to reach {point}")
+    _wait_for(marker, f"the writer to reach {point}", forker, [pid])
     assert int(marker.read_text()) == pid
     os.kill(pid, signal.SIGKILL)
     assert forker.wait(pid) == -signal.SIGKILL
@@ -555,6 +577,7 @@ def test_a_writer_killed_at_a_random_moment_keeps_every_completed_entry(tmp_path
     pid = forker.start("loop", root=str(root), progress=str(progress))
     deadline = time.monotonic() + 120
     while not (progress.exists() and int(progress.read_text() or 0) >= 8):
+        assert forker.poll(pid) is None, "the writer ended before it was killed"
         assert time.monotonic() < deadline
         time.sleep(0.002)
     time.sleep(0.013)  # land somewhere inside a later add
