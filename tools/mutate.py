@@ -211,7 +211,7 @@ def run_pytest(copy: Path, tests: tuple[str, ...]) -> tuple[int, str]:
 
 
 def first_failure(output: str) -> str:
-    m = re.search(r"^(?:FAILED|ERROR) (\S+)", output, re.M)
+    m = re.search(r"^(?:FAILED|ERROR) (.+?)(?: - .*)?$", output, re.M)
     return m.group(1) if m else "(a failure pytest did not name)"
 
 
