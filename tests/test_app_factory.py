@@ -7,7 +7,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from memory_fixtures import make_entry
+from fixtures.memory import make_entry
 
 from grim.errors import InputError, MemoryStoreError
 from grim.memory import MemoryStore

@@ -55,37 +55,36 @@ _SYMMETRIC = (
 )
 
 # ---- ALIGN MUTATIONS ---------------------------------------------------------------------------
-# Written against grim/align.py as of the issue-16 work. grim/align is being split into a
-# package with new variable names (e.g. t_feat -> target_features): after that merge, update
-# these snippets to the new code (the tool fails loudly on a snippet it cannot find).
+# Snippets of grim/align/coarse.py (the joint cost and the batched K-NN scoring). A refactor
+# that renames them makes the tool fail loudly on the snippet it cannot find: update them then.
 ALIGN_MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
-        "align: feature term x0 (coarse cost and run selection)",
-        "w_feat = cfg.w_feat if cfg.use_features else 0.0",
-        "w_feat = 0.0 * cfg.w_feat",
+        "align: feature weight x0 in the joint cost (coarse and translation search)",
+        "w_feat = config.w_feat if config.use_features else 0.0",
+        "w_feat = 0.0 * config.w_feat",
         (_SYMMETRIC,),  # behavioural: the pose only features can find
     ),
     Mutation(
         "align: coarse cost without its feature term",
-        "costs = cfg.w_geo * geo + w_feat * feat",
-        "costs = cfg.w_geo * geo + 0.0 * w_feat * feat",
+        "return config.w_geo * geo + w_feat * feat",
+        "return config.w_geo * geo + 0.0 * w_feat * feat",
         (f"{_COST}[cosine-scene_to_memory]",),
     ),
     Mutation(
         "align: geometry cost from 1 of the K=3 neighbours",
-        "geo = (d * d).mean(axis=(1, 2))",
-        "geo = (d[:, :, :1] * d[:, :, :1]).mean(axis=(1, 2))",
+        "geo = (dist * dist).mean(axis=(1, 2))",
+        "geo = (dist[:, :, :1] * dist[:, :, :1]).mean(axis=(1, 2))",
         (f"{_COST}[cosine-scene_to_memory]",),
     ),
     Mutation(
         "align: features from the nearest neighbour only",
-        "nb = self.tree_feat[idx.reshape(s, nq, self.k)]",
-        "nb = self.tree_feat[idx.reshape(s, nq, self.k)[:, :, :1]]",
+        "neighbours = self.target_features[idx.reshape(n_poses, n_query, self.k)]",
+        "neighbours = self.target_features[idx.reshape(n_poses, n_query, self.k)[:, :, :1]]",
         (f"{_COST}[cosine-scene_to_memory]",),
     ),
     Mutation(
         "align: sqeuclidean without its normalisation",
-        'dis = np.einsum("snkd,snkd->snk", diff, diff) / self.feat_norm',
+        'dis = np.einsum("snkd,snkd->snk", diff, diff) / self.feature_norm',
         'dis = np.einsum("snkd,snkd->snk", diff, diff)',
         (f"{_COST}[sqeuclidean-scene_to_memory]",),
     ),
