@@ -8,6 +8,7 @@ them and returns a :class:`Prediction`. Heavy models (torch) load only when a ba
 encoder is first used.
 """
 
+from grim._version import __version__ as __version__
 from grim.align import AlignConfig, AlignmentResult, AlignmentTrace, IcpRun, align
 from grim.candidates import (
     SamplerConfig,
@@ -49,8 +50,6 @@ from grim.types import (
     MemoryIndex,
     RGBDView,
 )
-
-__version__ = "0.1.0"
 
 __all__ = [
     "DEFAULT_GRIPPER",

@@ -1,3 +1,5 @@
 """GRIM Studio: the Viser web app and the ``grim-studio`` command line around :mod:`grim`."""
 
-__version__ = "0.1.0"
+from grim import __version__
+
+__all__ = ["__version__"]

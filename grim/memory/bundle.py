@@ -44,6 +44,7 @@ from typing import Any
 
 from grim._atomic import fsync_dir as _fsync_dir
 from grim._atomic import write_synced as _write_synced
+from grim._version import __version__
 from grim.errors import BundleError, InputError, MemoryStoreError
 from grim.memory._codec import decode_entry, dumps_meta, encode_entry, loads_json, sha256_hex
 from grim.memory.store import ON_CONFLICT, MemoryStore, OnConflict
@@ -227,12 +228,6 @@ class Bundle:
 # ---- export ------------------------------------------------------------------------------------
 
 
-def _grim_version() -> str:
-    from grim import __version__
-
-    return __version__
-
-
 def export_bundle(
     store: MemoryStore,
     out_path: Path | str,
@@ -294,7 +289,7 @@ def export_bundle(
     manifest = BundleManifest(
         version=BUNDLE_VERSION,
         created=utc_now(),
-        grim_version=_grim_version(),
+        grim_version=__version__,
         entries=tuple(infos),
         files=files,
         counts={
