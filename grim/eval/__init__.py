@@ -5,6 +5,8 @@
   baseline. Pure functions, no I/O.
 * :mod:`grim.eval.taskgrasp` -- the official dataset layout: label files, shipped splits,
   ``misc.pkl``, held-out settings.
+* :mod:`grim.eval.records` -- the method names, :class:`~grim.eval.records.PairScore` and the
+  scorer protocol, shared by the runner and the scorers.
 * :mod:`grim.eval.runner` -- scores every test pair of a split/fold with a scorer, in worker
   processes, cached per object so that an interrupted run resumes.
 * :mod:`grim.eval.scorers` -- GRIM and its ablations as scorers (the GRIM pipeline).

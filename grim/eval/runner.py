@@ -29,7 +29,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Literal, Protocol, get_args
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +42,10 @@ from grim.eval.metrics import (
     evaluate_pairs,
     random_baseline,
 )
+from grim.eval.records import METHODS as METHODS
+from grim.eval.records import Method as Method
+from grim.eval.records import PairScore as PairScore
+from grim.eval.records import PairScorer as PairScorer
 from grim.eval.taskgrasp import (
     FOLDS,
     HeldOut,
@@ -50,41 +54,10 @@ from grim.eval.taskgrasp import (
     group_by_object,
 )
 
-Method = Literal["grim", "random", "no-semantic", "no-refine"]
-METHODS: tuple[str, ...] = get_args(Method)
 CACHE_SCHEMA = 1
 
 
 # ---- scorers ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class PairScore:
-    """A scorer's answer for one pair.
-
-    Attributes:
-        scores: ``(K,)`` float64 finite scores of the scan's grasps, in grasp-id order.
-        info: JSON-able extras kept in the cache and report (retrieved entry, timings ...).
-    """
-
-    scores: np.ndarray
-    info: Mapping[str, Any] = field(default_factory=dict)
-
-
-class PairScorer(Protocol):
-    """Scores the annotated grasps of one scan for one task under a held-out setting."""
-
-    needs_scan: bool
-    """False when the scorer ignores the cloud and grasps (then scans are not loaded)."""
-
-    def fingerprint(self) -> dict[str, Any]:
-        """JSON-able identity of the scorer (method, configuration, memory); a cached result
-        is reused only when it was made by a scorer with the same fingerprint."""
-        ...
-
-    def score_pair(self, scan: Any, task: str, held_out: HeldOut) -> PairScore | np.ndarray:
-        """Scores ``(K,)`` for ``scan``'s grasps (grasp-id order), for ``task``."""
-        ...
 
 
 @dataclass(frozen=True)

@@ -35,11 +35,10 @@ import numpy as np
 
 from grim._atomic import atomic_write
 from grim.errors import InputError, LoadError
-from grim.eval.runner import PairScore
+from grim.eval.records import PIPELINE_METHODS, PairScore
 from grim.eval.taskgrasp import HeldOut
 from grim.types import FeatureCloud
 
-PIPELINE_METHODS: tuple[str, ...] = ("grim", "no-semantic", "no-refine")
 FEATURE_CACHE_VERSION = 1
 
 
@@ -92,7 +91,7 @@ def _points_key(points: np.ndarray) -> str:
 
 
 class GrimScorer:
-    """GRIM (or an ablation) as a :class:`grim.eval.runner.PairScorer`.
+    """GRIM (or an ablation) as a :class:`grim.eval.records.PairScorer`.
 
     Args:
         memory_dir: the memory store folder.

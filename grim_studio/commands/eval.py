@@ -19,6 +19,8 @@ from typing import Any
 import click
 
 from grim.errors import InputError, LoadError
+from grim.eval.records import METHODS
+from grim.eval.taskgrasp import SPLIT_MODES
 from grim_studio.commands._common import DEFAULT_MEMORY, echo_json, progress_enabled
 
 
@@ -151,7 +153,7 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
 )
 @click.option(
     "--split",
-    type=click.Choice(["o", "t", "i"]),
+    type=click.Choice(SPLIT_MODES),
     default="o",
     show_default=True,
     help="o: held-out object classes, t: held-out tasks, i: held-out instances (all memory).",
@@ -164,7 +166,7 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
 )
 @click.option(
     "--method",
-    type=click.Choice(["grim", "random", "no-semantic", "no-refine"]),
+    type=click.Choice(METHODS),
     default="grim",
     show_default=True,
     help="grim; random (uniform scores); no-semantic (geometry-only alignment); no-refine.",
