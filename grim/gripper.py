@@ -42,12 +42,18 @@ Outside formats and the exact maps
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 import trimesh
 
 from grim._validate import as_array
 from grim.errors import InputError
+
+GraspFormat = Literal["internal", "taskgrasp", "graspnet", "acronym"]
+"""The grasp conventions GRIM converts between (module docstring): ours, TaskGrasp's 4x4,
+graspnet's 17-float rows and ACRONYM/GraspGen's 4x4."""
+GRASP_FORMATS: tuple[str, ...] = get_args(GraspFormat)
 
 APPROACH_AXIS = 0
 """Column of a grasp rotation that is the approach direction (``x``)."""

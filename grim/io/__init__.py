@@ -5,14 +5,9 @@ pickle (``allow_pickle=False`` always); every failure is a :class:`grim.errors.L
 message names the file and the problem. Writers are atomic (temp file, fsync, rename).
 """
 
+from grim.gripper import GRASP_FORMATS, GraspFormat
 from grim.io.clouds import CLOUD_SUFFIXES, load_cloud, load_cloud_bytes, save_cloud
-from grim.io.grasps import (
-    GRASP_FORMATS,
-    GraspFormat,
-    grasps_to_format,
-    load_grasps,
-    save_grasps,
-)
+from grim.io.grasps import grasps_to_format, load_grasps, save_grasps
 from grim.io.rgbd import load_intrinsics, load_rgbd, rgbd_to_cloud
 from grim.io.taskgrasp import (
     TaskGraspScan,

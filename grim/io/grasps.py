@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, get_args
 
 import numpy as np
 
@@ -21,7 +20,9 @@ from grim._atomic import atomic_target
 from grim.errors import InputError, LoadError
 from grim.gripper import (
     DEFAULT_GRIPPER,
+    GRASP_FORMATS,
     GRASPNET_ROW_LEN,
+    GraspFormat,
     acronym_to_internal,
     graspnet_rows_join,
     graspnet_rows_split,
@@ -39,9 +40,6 @@ from grim.io._files import (
 )
 from grim.types import GraspSet
 
-GraspFormat = Literal["internal", "taskgrasp", "graspnet", "acronym"]
-"""The grasp conventions a file may use (see :mod:`grim.gripper`)."""
-GRASP_FORMATS: tuple[str, ...] = get_args(GraspFormat)
 GRASP_SUFFIXES: tuple[str, ...] = (".npy", ".npz")
 GRASPNET_FIELDS: tuple[str, ...] = ("score", "height", "depth", "object_id")
 """Graspnet row columns kept as :class:`GraspSet` fields."""
