@@ -37,6 +37,8 @@ from grim._atomic import atomic_write
 from grim.errors import InputError, LoadError
 from grim.eval.records import PIPELINE_METHODS, PairScore
 from grim.eval.taskgrasp import HeldOut
+from grim.features.backbones import DEFAULT_BACKBONE
+from grim.features.text import DEFAULT_TEXT_ENCODER
 from grim.types import FeatureCloud
 
 FEATURE_CACHE_VERSION = 1
@@ -133,8 +135,8 @@ class GrimScorer:
         index = self.store.index()
         if len(index) == 0:
             raise LoadError(f"{self.memory_dir}: the memory is empty; nothing to retrieve from")
-        self.backbone_id = backbone or index.feature_model or "efficientnet-lite0"
-        self.text_model_id = text_model or index.text_model or "minilm"
+        self.backbone_id = backbone or index.feature_model or DEFAULT_BACKBONE
+        self.text_model_id = text_model or index.text_model or DEFAULT_TEXT_ENCODER
         if max_points is not None and (not isinstance(max_points, int) or max_points < 1):
             raise InputError(f"max_points: must be a positive integer or None, got {max_points!r}")
         self.max_points = max_points

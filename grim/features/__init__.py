@@ -13,6 +13,7 @@ Models load lazily (torch and transformers are imported when a model is built).
 
 from grim.features.backbones import (
     DEFAULT_BACKBONE,
+    DINOV2_DEFAULT_HUB_ID,
     ImageBackbone,
     available_backbones,
     backbone_names,
@@ -38,6 +39,7 @@ from grim.features.lifting import (
 from grim.features.pca import PCABasis, joint_pca, pca_colors
 from grim.features.scan_views import ScanView, load_scan_views
 from grim.features.text import (
+    CLIP_DEFAULT_HUB_ID,
     DEFAULT_TEXT_ENCODER,
     TextEncoder,
     available_text_encoders,
@@ -46,8 +48,10 @@ from grim.features.text import (
 )
 
 __all__ = [
+    "CLIP_DEFAULT_HUB_ID",
     "DEFAULT_BACKBONE",
     "DEFAULT_TEXT_ENCODER",
+    "DINOV2_DEFAULT_HUB_ID",
     "ImageBackbone",
     "LiftResult",
     "PCABasis",

@@ -44,6 +44,7 @@ from grim.errors import InputError, ModelUnavailableError
 from grim.features._hf import check_device, hf_cached, hf_error, resolve_hf_source
 
 __all__ = [
+    "DEFAULT_BACKBONE",
     "DINOV2_DEFAULT_HUB_ID",
     "DinoV2Backbone",
     "EfficientNetLite0Backbone",

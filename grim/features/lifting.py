@@ -35,7 +35,7 @@ import numpy as np
 from grim._validate import as_array, readonly
 from grim.errors import InputError, PipelineError
 from grim.features.backbones import ImageBackbone
-from grim.geometry import invert_transform, project_points
+from grim.geometry import invert_transform, project_points, transform_points
 from grim.io.rgbd import rgbd_to_cloud
 from grim.types import FeatureCloud, RGBDView
 
@@ -704,7 +704,7 @@ def recover_camera_pose(
     for fit_c, T_c in coarse[:2]:
         if fit_c < 0.3:
             break
-        moved = world @ T_c[:3, :3].T + T_c[:3, 3]
+        moved = transform_points(T_c, world)
         lo, hi = moved.min(axis=0) - 0.02, moved.max(axis=0) + 0.02
         near = np.all((cam_np >= lo) & (cam_np <= hi), axis=1)
         if near.sum() < 10:

@@ -27,6 +27,7 @@ from grim.errors import InputError, ModelUnavailableError
 from grim.features._hf import check_device, hf_cached, hf_error, resolve_hf_source
 
 __all__ = [
+    "CLIP_DEFAULT_HUB_ID",
     "DEFAULT_TEXT_ENCODER",
     "ClipTextEncoder",
     "MiniLMTextEncoder",

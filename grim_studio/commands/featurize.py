@@ -22,11 +22,15 @@ import click
 import numpy as np
 
 from grim.errors import InputError, PipelineError
+from grim.features import DEFAULT_BACKBONE, backbone_names
 from grim_studio.commands._common import GrimCommand, echo_json, memory_option, progress_enabled
 
-_BACKBONE_HELP = (
-    "Image backbone: efficientnet-lite0 (offline default), efficientnet-lite0-head, "
-    "dinov2:FOLDER_OR_HUB_ID."
+backbone_option = click.option(
+    "--backbone",
+    default=DEFAULT_BACKBONE,
+    show_default=True,
+    help=f"Image backbone: one of {', '.join(backbone_names())} ({DEFAULT_BACKBONE} is the "
+    "offline default; dinov2:FOLDER_OR_HUB_ID names its weights).",
 )
 
 
@@ -58,7 +62,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     help="Scan folder in the TaskGrasp layout ({i}_color.png, {i}_depth.npy, "
     "{i}_camerainfo.npy, {i}_pc.npy, {i}_to_fused.npy): lift from its real views.",
 )
-@click.option("--backbone", default="efficientnet-lite0", show_default=True, help=_BACKBONE_HELP)
+@backbone_option
 @click.option(
     "--views",
     "n_views",
@@ -151,7 +155,7 @@ def featurize(
 
 
 @click.command("refeaturize", cls=GrimCommand)
-@click.option("--backbone", default="efficientnet-lite0", show_default=True, help=_BACKBONE_HELP)
+@backbone_option
 @memory_option
 @click.option("--force", is_flag=True, help="Also redo entries already featurized by the backbone.")
 @click.option(

@@ -32,6 +32,7 @@ import click
 import numpy as np
 
 from grim.errors import InputError
+from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.io import GRASP_FORMATS
 from grim.types import Grasp, GraspSet
 from grim_studio.commands._common import GrimCommand, memory_option
@@ -176,8 +177,16 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
     default=None,
     help="Write the JSON here (atomically) instead of printing it.",
 )
-@click.option("--backbone", default=None, help="Image backbone id [default: efficientnet-lite0].")
-@click.option("--text-model", default=None, help="Text encoder id [default: minilm].")
+@click.option(
+    "--backbone",
+    default=None,
+    help=f"Image backbone id [default: the memory's, else {DEFAULT_BACKBONE}].",
+)
+@click.option(
+    "--text-model",
+    default=None,
+    help=f"Text encoder id [default: the memory's, else {DEFAULT_TEXT_ENCODER}].",
+)
 @click.option(
     "--alpha",
     type=click.FloatRange(0.0, 1.0),
