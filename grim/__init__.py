@@ -35,9 +35,10 @@ from grim.memory import (
     MemoryStore,
     export_bundle,
     import_bundle,
+    index_from_entries,
     read_bundle,
 )
-from grim.pipeline import Grim, GrimConfig, Prediction, index_from_entries
+from grim.pipeline import Grim, GrimConfig, Prediction
 from grim.retrieve import RetrievalHit, RetrievalResult, retrieve
 from grim.segmentation import Segmentation, segment_objects
 from grim.transfer import RankedGrasps, rerank, transfer_grasp

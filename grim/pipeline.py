@@ -41,7 +41,10 @@ import numpy as np
 from grim._validate import as_array
 from grim.align import AlignConfig, AlignmentResult, align
 from grim.errors import FeatureMismatchError, InputError, PipelineError
+from grim.features.backbones import DEFAULT_BACKBONE
+from grim.features.text import DEFAULT_TEXT_ENCODER
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
+from grim.memory.index import index_from_entries
 from grim.retrieve import RetrievalResult, retrieve
 from grim.transfer import RankedGrasps, rerank, transfer_grasp
 from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry, MemoryIndex
@@ -52,9 +55,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from grim.memory import MemoryStore
 
 __all__ = ["GrimConfig", "Grim", "Prediction", "index_from_entries"]
-
-DEFAULT_BACKBONE = "efficientnet-lite0"
-DEFAULT_TEXT_MODEL = "minilm"
 
 
 @dataclass(frozen=True)
@@ -77,18 +77,12 @@ class GrimConfig:
         n_virtual_views: rendered views when featurizing a scene without images.
         include_transferred: when the pipeline samples the candidates itself (not when
             candidates are passed in), also put the transferred grasp ``G_S`` among them,
-            fitted to the scene (:func:`grim.candidates.fit_grasps`: centred along its closing
-            axis on the points between its pads, opened to their extent plus clearance) and
-            scored by :func:`grim.candidates.evaluate_grasps` (same collision check and
-            ``S_geo`` as the sampled ones), if it is then collision-free, holds at least
-            ``min_points_between`` points and (with a viewpoint) stays in seen space. The
-            paper's method has no such step (it only re-ranks AnyGrasp's candidates). Default
-            off, by measurement on the 16 example scene x task rows (chosen grasp on the right
-            part, ``examples/make_gallery.py``): without a viewpoint 11/16 off, 12/16 on -- but
-            on, ``G_S`` itself is the answer in 12 of the 16 rows, which replaces the paper's
-            refinement rather than helping it; with the camera passed as ``viewpoint`` the
-            sampler finds candidates at ``G_S`` (hammer: 4 mm away, 329 of 500 on the handle)
-            and both give 12/16 -- every row whose ``G_S`` lands on a right part.
+            fitted to the scene (:func:`grim.candidates.fit_grasps`) and scored like the
+            sampled ones (:func:`grim.candidates.evaluate_grasps`), if it is then
+            collision-free, holds at least ``min_points_between`` points and (with a
+            viewpoint) stays in seen space. Off by default: the paper has no such step, and on
+            the example scenes it mostly replaces the refinement instead of helping it
+            (``docs/benchmarks/gallery.md``).
     """
 
     alpha: float = 0.5
@@ -100,7 +94,7 @@ class GrimConfig:
     refine: bool = True
     seed: int = 0
     backbone: str = DEFAULT_BACKBONE
-    text_model: str = DEFAULT_TEXT_MODEL
+    text_model: str = DEFAULT_TEXT_ENCODER
     n_virtual_views: int = 6
     include_transferred: bool = False
 
@@ -196,66 +190,6 @@ class Prediction:
         vals = self.ranked.s_final if self.config.refine else self.ranked.s_position
         out[self.ranked.order] = vals
         return out
-
-
-# ---- an index over in-memory entries ---------------------------------------------------------
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v / n if n > 0 else v
-
-
-def _pick(keys: list[tuple[str, int] | None]) -> tuple[str, int] | None:
-    counts: dict[tuple[str, int], int] = {}
-    for k in keys:
-        if k is not None:
-            counts[k] = counts.get(k, 0) + 1
-    if not counts:
-        return None
-    return sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))[0][0]
-
-
-def index_from_entries(entries: Sequence[MemoryEntry]) -> MemoryIndex:
-    """A :class:`~grim.types.MemoryIndex` over entries held in memory (no store).
-
-    The same rule as the store's: the most common ``(feature_model, dim)`` (and text model)
-    wins; entries with other or no features/embedding get zero rows (visual / task cosine 0).
-    """
-    ents = list(entries)
-    for i, e in enumerate(ents):
-        if not isinstance(e, MemoryEntry):
-            raise InputError(f"entries[{i}]: expected a MemoryEntry, got {type(e).__name__}")
-    ids = [e.id for e in ents]
-    if len(set(ids)) != len(ids):
-        dup = sorted({i for i in ids if ids.count(i) > 1})
-        raise InputError(f"entries: duplicate ids {dup}")
-    vis_keys = [
-        None if e.cloud.features is None else (str(e.feature_model), e.cloud.feature_dim)
-        for e in ents
-    ]
-    txt_keys = [
-        None if e.task_embedding is None else (str(e.text_model), int(e.task_embedding.shape[0]))
-        for e in ents
-    ]
-    vk, tk = _pick(vis_keys), _pick(txt_keys)
-    vis = np.zeros((len(ents), 0 if vk is None else vk[1]), dtype=np.float32)
-    txt = np.zeros((len(ents), 0 if tk is None else tk[1]), dtype=np.float32)
-    for i, e in enumerate(ents):
-        if vk is not None and vis_keys[i] == vk:
-            vis[i] = _unit(e.cloud.mean_feature())
-        if tk is not None and txt_keys[i] == tk and e.task_embedding is not None:
-            txt[i] = _unit(e.task_embedding.astype(np.float64))
-    return MemoryIndex(
-        ids=tuple(ids),
-        object_names=tuple(e.object_name for e in ents),
-        tasks=tuple(e.task for e in ents),
-        sources=tuple(e.source for e in ents),
-        visual=vis,
-        feature_model=None if vk is None else vk[0],
-        task_embeddings=txt,
-        text_model=None if tk is None else tk[0],
-    )
 
 
 # ---- the transferred grasp as a candidate -----------------------------------------------------

@@ -1,6 +1,6 @@
 """The memory: entries on disk with revisions, a trash and a cached retrieval index
-(:class:`MemoryStore`), and bundles to share a selection of entries (:func:`export_bundle`,
-:func:`import_bundle`)."""
+(:class:`MemoryStore`), bundles to share a selection of entries (:func:`export_bundle`,
+:func:`import_bundle`), and the index rule both the store and :func:`index_from_entries` use."""
 
 from grim.memory._codec import EntrySummary
 from grim.memory.bundle import (
@@ -12,6 +12,7 @@ from grim.memory.bundle import (
     import_bundle,
     read_bundle,
 )
+from grim.memory.index import index_from_entries
 from grim.memory.store import ON_CONFLICT, MemoryStore
 
 __all__ = [
@@ -24,5 +25,6 @@ __all__ = [
     "MemoryStore",
     "export_bundle",
     "import_bundle",
+    "index_from_entries",
     "read_bundle",
 ]

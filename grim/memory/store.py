@@ -71,9 +71,7 @@ import secrets
 import shutil
 import threading
 import time
-from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -94,6 +92,14 @@ from grim.memory._codec import (
     normalized,
     sha256_hex,
     summary_from_meta,
+)
+from grim.memory.index import (
+    ROW_ABSENT,
+    ROW_MISMATCH,
+    ROW_OK,
+    IndexRow,
+    assemble_index,
+    index_from_arrays,
 )
 from grim.types import (
     SOURCES,
@@ -150,69 +156,12 @@ def _slug(text: str) -> str:
 # ---- index rows --------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _Row:
-    """What the index needs to know about one live entry."""
-
-    id: str
-    object_name: str
-    task: str
-    source: str
-    revision: int
-    feature_model: str | None
-    visual: np.ndarray | None  # (D,) L2-normalised mean feature
-    text_model: str | None
-    text: np.ndarray | None  # (E,) L2-normalised task embedding
-
-
-_OK, _ABSENT, _MISMATCH = 0, 1, 2
-
-
-def _pick_model(keys: Sequence[tuple[str, int] | None]) -> tuple[str, int] | None:
-    counts = Counter(k for k in keys if k is not None)
-    if not counts:
-        return None
-    return min(counts, key=lambda k: (-counts[k], k))
-
-
 def _assemble(
-    rows: Sequence[_Row], generation: int
+    rows: Sequence[IndexRow], generation: int
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Index arrays (for index.npz) of ``rows``, and the chosen models."""
-    rows = sorted(rows, key=lambda r: r.id)
-    m = len(rows)
-    out: dict[str, np.ndarray] = {"generation": np.array(generation, dtype=np.int64)}
-    info: dict[str, Any] = {}
-    for kind, model_attr, vec_attr in (
-        ("visual", "feature_model", "visual"),
-        ("text", "text_model", "text"),
-    ):
-        keys: list[tuple[str, int] | None] = []
-        for r in rows:
-            vec = getattr(r, vec_attr)
-            keys.append(None if vec is None else (getattr(r, model_attr), int(vec.shape[0])))
-        chosen = _pick_model(keys)
-        dim = 0 if chosen is None else chosen[1]
-        mat = np.zeros((m, dim), dtype=np.float32)
-        status = np.full(m, _ABSENT, dtype=np.int8)
-        for i, (r, k) in enumerate(zip(rows, keys, strict=True)):
-            if k is not None and k == chosen:
-                mat[i] = getattr(r, vec_attr)
-                status[i] = _OK
-            elif k is not None:
-                status[i] = _MISMATCH
-        out[kind] = mat
-        out[f"{kind}_status"] = status
-        out[f"{kind}_row_models"] = np.array([k[0] if k else "" for k in keys], dtype=str).reshape(
-            m
-        )
-        out[f"{kind}_row_dims"] = np.array([k[1] if k else 0 for k in keys], dtype=np.int64)
-        out[f"{kind}_model"] = np.array("" if chosen is None else chosen[0])
-        info[f"{kind}_model"] = None if chosen is None else chosen[0]
-    for name in ("id", "object_name", "task", "source"):
-        out[name + "s"] = np.array([getattr(r, name) for r in rows], dtype=str).reshape(m)
-    out["revisions"] = np.array([r.revision for r in rows], dtype=np.int64).reshape(m)
-    return out, info
+    """:func:`~grim.memory.index.assemble_index` with the rows sorted by id (``index.npz``
+    keeps them so, which :func:`_patch_arrays` relies on)."""
+    return assemble_index(sorted(rows, key=lambda r: r.id), generation)
 
 
 def _gaps(raw: dict[str, np.ndarray], kind: str) -> dict[str, str]:
@@ -220,9 +169,9 @@ def _gaps(raw: dict[str, np.ndarray], kind: str) -> dict[str, str]:
     model, dim = str(raw[f"{kind}_model"]) or None, raw[kind].shape[1]
     what = "features" if kind == "visual" else "embedding"
     out = {}
-    for i in np.flatnonzero(raw[f"{kind}_status"] != _OK):
+    for i in np.flatnonzero(raw[f"{kind}_status"] != ROW_OK):
         eid = str(raw["ids"][i])
-        if raw[f"{kind}_status"][i] == _ABSENT:
+        if raw[f"{kind}_status"][i] == ROW_ABSENT:
             out[eid] = "no features" if kind == "visual" else "no task embedding"
         else:
             out[eid] = (
@@ -247,34 +196,19 @@ def _index_summary(raw: dict[str, np.ndarray]) -> dict[str, Any]:
     }
 
 
-def _index_from_arrays(raw: dict[str, np.ndarray]) -> MemoryIndex:
-    fm = str(raw["visual_model"]) or None
-    tm = str(raw["text_model"]) or None
-    return MemoryIndex(
-        ids=tuple(str(s) for s in raw["ids"]),
-        object_names=tuple(str(s) for s in raw["object_names"]),
-        tasks=tuple(str(s) for s in raw["tasks"]),
-        sources=tuple(str(s) for s in raw["sources"]),
-        visual=raw["visual"],
-        feature_model=fm,
-        task_embeddings=raw["text"],
-        text_model=tm,
-    )
-
-
-def _rows_from_arrays(raw: dict[str, np.ndarray]) -> list[_Row] | None:
+def _rows_from_arrays(raw: dict[str, np.ndarray]) -> list[IndexRow] | None:
     """Rows back from a stored index, or ``None`` when some row was excluded for a model
     mismatch (its vector is not stored, so only a full rebuild can re-decide the majority)."""
-    if np.any(raw["visual_status"] == _MISMATCH) or np.any(raw["text_status"] == _MISMATCH):
+    if np.any(raw["visual_status"] == ROW_MISMATCH) or np.any(raw["text_status"] == ROW_MISMATCH):
         return None
     fm = str(raw["visual_model"]) or None
     tm = str(raw["text_model"]) or None
     rows = []
     for i, eid in enumerate(raw["ids"]):
-        vis_ok = raw["visual_status"][i] == _OK
-        txt_ok = raw["text_status"][i] == _OK
+        vis_ok = raw["visual_status"][i] == ROW_OK
+        txt_ok = raw["text_status"][i] == ROW_OK
         rows.append(
-            _Row(
+            IndexRow(
                 id=str(eid),
                 object_name=str(raw["object_names"][i]),
                 task=str(raw["tasks"][i]),
@@ -290,13 +224,13 @@ def _rows_from_arrays(raw: dict[str, np.ndarray]) -> list[_Row] | None:
 
 
 def _patch_arrays(
-    raw: dict[str, np.ndarray], gone: set[str], new_rows: Sequence[_Row], generation: int
+    raw: dict[str, np.ndarray], gone: set[str], new_rows: Sequence[IndexRow], generation: int
 ) -> dict[str, np.ndarray] | None:
     """Vectorised index update: drop rows ``gone``, add ``new_rows``, keep rows sorted by id.
 
     Only for the common case where every featurized row, old and new, shares the index's
     models; returns ``None`` otherwise (the caller then re-decides the majority from rows)."""
-    if np.any(raw["visual_status"] == _MISMATCH) or np.any(raw["text_status"] == _MISMATCH):
+    if np.any(raw["visual_status"] == ROW_MISMATCH) or np.any(raw["text_status"] == ROW_MISMATCH):
         return None
     keep = ~np.isin(raw["ids"], np.array(sorted(gone), dtype=str))
     add: dict[str, list[Any]] = {k: [] for k in raw if k != "generation"}
@@ -309,12 +243,12 @@ def _patch_arrays(
             vec = getattr(r, vec_attr)
             if vec is None:
                 add[kind].append(np.zeros(dim, dtype=np.float32))
-                add[f"{kind}_status"].append(_ABSENT)
+                add[f"{kind}_status"].append(ROW_ABSENT)
                 add[f"{kind}_row_models"].append("")
                 add[f"{kind}_row_dims"].append(0)
             elif model and getattr(r, model_attr) == model and len(vec) == dim:
                 add[kind].append(vec.astype(np.float32))
-                add[f"{kind}_status"].append(_OK)
+                add[f"{kind}_status"].append(ROW_OK)
                 add[f"{kind}_row_models"].append(model)
                 add[f"{kind}_row_dims"].append(dim)
             else:
@@ -322,8 +256,8 @@ def _patch_arrays(
         add[f"{kind}_model"] = []
         if (
             model
-            and not np.any(raw[f"{kind}_status"][keep] == _OK)
-            and not any(s == _OK for s in add[f"{kind}_status"])
+            and not np.any(raw[f"{kind}_status"][keep] == ROW_OK)
+            and not any(s == ROW_OK for s in add[f"{kind}_status"])
         ):
             return None  # the last row of the index's model is gone
     for r in new_rows:
@@ -392,6 +326,10 @@ class MemoryStore:
         self, root: Path | str, *, create: bool = True, lock_timeout: float = 30.0
     ) -> None:
         self.root = Path(root)
+        self._store_json = self.root / "store.json"
+        self._entries = self.root / "entries"
+        self._trash = self.root / "trash"
+        self._staging = self.root / "staging"
         self.lock_timeout = float(lock_timeout)
         self._rlock = threading.RLock()
         self._lock_fd: int | None = None
@@ -401,24 +339,6 @@ class MemoryStore:
 
     def __repr__(self) -> str:
         return f"MemoryStore({str(self.root)!r})"
-
-    # -- paths ---------------------------------------------------------------------------------
-
-    @property
-    def _store_json(self) -> Path:
-        return self.root / "store.json"
-
-    @property
-    def _entries(self) -> Path:
-        return self.root / "entries"
-
-    @property
-    def _trash(self) -> Path:
-        return self.root / "trash"
-
-    @property
-    def _staging(self) -> Path:
-        return self.root / "staging"
 
     # -- opening and store.json ------------------------------------------------------------------
 
@@ -934,7 +854,7 @@ class MemoryStore:
 
     # -- the index -----------------------------------------------------------------------------
 
-    def _row(self, entry_id: str) -> _Row:
+    def _row(self, entry_id: str) -> IndexRow:
         """The index row of a live entry, reading only its metadata and two small arrays."""
         d = self._entries / entry_id
         head = self._head(d)
@@ -949,7 +869,7 @@ class MemoryStore:
         for name, arr in (("global_visual", vis), ("task_embedding", emb)):
             if arr is not None and (arr.ndim != 1 or arr.dtype.kind != "f" or not arr.size):
                 raise MemoryStoreError(f"{where}: {name} must be a non-empty float vector")
-        return _Row(
+        return IndexRow(
             id=entry_id,
             object_name=meta["object_name"],
             task=meta["task"],
@@ -961,7 +881,7 @@ class MemoryStore:
             text=None if emb is None else normalized(emb),
         )
 
-    def _rows(self) -> list[_Row]:
+    def _rows(self) -> list[IndexRow]:
         rows = []
         for eid in self.ids():
             try:
@@ -985,13 +905,13 @@ class MemoryStore:
         if int(raw["generation"]) != generation:
             return None
         try:
-            _index_from_arrays(raw)
+            index_from_arrays(raw)
         except Exception as exc:
             log.warning("%s: inconsistent index.npz (%s); rebuilding", self.root, exc)
             return None
         return raw
 
-    def _write_index(self, rows: Sequence[_Row], generation: int) -> dict[str, np.ndarray]:
+    def _write_index(self, rows: Sequence[IndexRow], generation: int) -> dict[str, np.ndarray]:
         raw, _ = _assemble(rows, generation)
         self._save_index(raw)
         return raw
@@ -1024,7 +944,7 @@ class MemoryStore:
                 return
             patched = _assemble([*(r for r in rows if r.id not in gone), *new_rows], new_gen)[0]
         self._save_index(patched)
-        self._index_cache = (new_gen, _index_from_arrays(patched), patched)
+        self._index_cache = (new_gen, index_from_arrays(patched), patched)
 
     def index(self) -> MemoryIndex:
         """Global descriptors of all live entries (cached on disk, rebuilt only when stale)."""
@@ -1045,7 +965,7 @@ class MemoryStore:
                         raise
                     gen = self.generation()
                     raw, _ = _assemble(self._rows(), gen)
-            idx = _index_from_arrays(raw)
+            idx = index_from_arrays(raw)
             self._index_cache = (gen, idx, raw)
             return idx
 
