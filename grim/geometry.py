@@ -14,7 +14,33 @@ import numpy as np
 
 from grim._validate import as_array
 from grim.errors import InputError
-from grim.gripper import check_rotations
+
+
+def check_rotations(rotations: np.ndarray, name: str = "rotations", tol: float = 1e-4) -> None:
+    """Raise :class:`InputError` unless every ``(3,3)`` matrix is a proper rotation."""
+    if len(rotations) == 0:
+        return
+    eye = np.eye(3)
+    err = np.abs(np.einsum("nji,njk->nik", rotations, rotations) - eye).max(axis=(1, 2))
+    det = np.linalg.det(rotations)
+    bad = np.flatnonzero((err > tol) | (det < 0))
+    if bad.size:
+        raise InputError(
+            f"{name}: {bad.size} matrices are not proper rotations (first bad index {bad[0]}, "
+            f"orthogonality error {err[bad[0]]:.2e}, det {det[bad[0]]:.3f})"
+        )
+
+
+def check_last_rows(poses: np.ndarray, name: str = "pose") -> None:
+    """Raise :class:`InputError` naming the first of ``(N, 4, 4)`` ``poses`` whose last row is
+    not ``[0, 0, 0, 1]`` (rotations are checked by :func:`check_rotations`)."""
+    ok = np.all(np.isclose(poses[:, 3, :], [0.0, 0.0, 0.0, 1.0]), axis=1)
+    if not np.all(ok):
+        bad = int(np.flatnonzero(~ok)[0])
+        raise InputError(
+            f"{name} {bad} is not a rigid transform (last row {poses[bad, 3].tolist()}, "
+            "expected [0, 0, 0, 1])"
+        )
 
 
 def _transform(T: np.ndarray, name: str) -> np.ndarray:
@@ -30,6 +56,17 @@ def check_rigid_transform(T: np.ndarray, name: str = "T") -> np.ndarray:
     arr = _transform(T, name)
     check_rotations(arr[None, :3, :3], name)
     return arr
+
+
+def to_homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(..., 4, 4)`` rigid transforms ``[R, t; 0, 1]`` from rotations ``(..., 3, 3)`` and
+    translations ``(..., 3)``. Unchecked: for the fast paths whose ``R`` is a rotation by
+    construction (use :func:`check_rigid_transform` on user input)."""
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def transform_points(T_to_from_from: np.ndarray, points: np.ndarray) -> np.ndarray:

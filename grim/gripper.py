@@ -17,13 +17,9 @@ expressed in the object/scene frame) and ``translations[i]`` (the grasp centre).
 Outside formats and the exact maps
 ----------------------------------
 * **TaskGrasp** 4x4 (``grasps/<id>/grasp.npy``): approach ``+x``, fingers at ``±y``, origin
-  between the fingers -- the same frame as ours, so the map is the identity (exact).
-  Measured on the 25 annotated 018_mug grasps (``tests/test_gripper.py``): TaskGrasp's origin
-  sits at the object's near surface (the nearest mug point between the fingers lies at
-  x = -3..+10 mm); with the identity map all 25 have mug points inside
-  :meth:`GripperModel.closing_region` and 23/25 touch nothing with fingers or palm, and sliding
-  the grasps along ``x`` by -10..+20 mm only lowers that share. (TaskGrasp's own drawing puts
-  its finger roots at x = -0.03 and tips at x = +0.03.)
+  between the fingers -- the same frame as ours, so the map is the identity (exact; checked on
+  TaskGrasp's annotated grasps by ``tests/test_gripper.py``, numbers in
+  ``docs/benchmarks/gripper.md``).
 * **graspnet** ``GraspGroup`` rows, 17 floats ``[score, width, height, depth, R (9, row-major),
   t (3), object_id]``: rotation columns are approach ``x`` / closing ``y`` / ``z``; ``t`` is the
   grasp centre. Identity on the pose; ``score/height/depth/object_id`` ride along as named fields
@@ -31,12 +27,8 @@ Outside formats and the exact maps
 * **ACRONYM / GraspGen** 4x4: approach ``+z``, closing ``+x``, origin at the gripper *base*
   (the Franka hand flange side). ``R_ours = R_acronym @ P`` with ``P = [e_z | e_x | e_y]`` and
   ``t_ours = t_acronym + ACRONYM_BASE_TO_CENTRE · z_acronym`` (0.1034 m, the Franka hand's
-  flange-to-TCP distance, the centre between the finger pads). Measured on ACRONYM's mug
-  (``tests/test_gripper.py``): every simulated success, converted, has mug surface inside
-  :meth:`GripperModel.closing_region` and 99.8 % have none inside the fingers; with no offset
-  none holds the mug, and closing along ACRONYM's ``y`` instead of ``x`` puts fingers into the
-  mug in two thirds of them. All 2000 transforms are collision-free with ACRONYM's Franka
-  collision mesh, whose finger tips end at z = 0.112.
+  flange-to-TCP distance, the centre between the finger pads; checked on ACRONYM's simulated
+  grasps by ``tests/test_gripper.py``, numbers in ``docs/benchmarks/gripper.md``).
 """
 
 from __future__ import annotations
@@ -49,6 +41,7 @@ import trimesh
 
 from grim._validate import as_array
 from grim.errors import InputError
+from grim.geometry import check_rotations as check_rotations
 
 GraspFormat = Literal["internal", "taskgrasp", "graspnet", "acronym"]
 """The grasp conventions GRIM converts between (module docstring): ours, TaskGrasp's 4x4,
@@ -77,31 +70,6 @@ def _as_poses(poses: np.ndarray, name: str) -> np.ndarray:
     if arr.ndim != 3 or arr.shape[1:] != (4, 4):
         raise InputError(f"{name}: expected 4x4 pose(s), shape (4,4) or (N,4,4); got {arr.shape}")
     return arr
-
-
-def check_rotations(rotations: np.ndarray, name: str = "rotations", tol: float = 1e-4) -> None:
-    """Raise :class:`InputError` unless every ``(3,3)`` matrix is a proper rotation."""
-    if len(rotations) == 0:
-        return
-    eye = np.eye(3)
-    err = np.abs(np.einsum("nji,njk->nik", rotations, rotations) - eye).max(axis=(1, 2))
-    det = np.linalg.det(rotations)
-    bad = np.flatnonzero((err > tol) | (det < 0))
-    if bad.size:
-        raise InputError(
-            f"{name}: {bad.size} matrices are not proper rotations (first bad index {bad[0]}, "
-            f"orthogonality error {err[bad[0]]:.2e}, det {det[bad[0]]:.3f})"
-        )
-
-
-def poses_from_rt(rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
-    """Stack ``(N,3,3)`` rotations and ``(N,3)`` translations into ``(N,4,4)`` poses."""
-    n = len(rotations)
-    out = np.zeros((n, 4, 4))
-    out[:, :3, :3] = rotations
-    out[:, :3, 3] = translations
-    out[:, 3, 3] = 1.0
-    return out
 
 
 # ---- TaskGrasp -------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ import numpy as np
 
 from grim._validate import as_array
 from grim.errors import InputError
+from grim.geometry import to_homogeneous
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
 from grim.types import Grasp
 
@@ -99,8 +100,7 @@ def _frame_from_centroids(
         )
     x = approach / reach
     z = np.cross(x, y)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, centre
+    pose = to_homogeneous(np.stack([x, y, z], axis=1), centre)
     return Grasp(pose, float(np.clip(gap, 0.0, gripper.max_width)))
 
 

@@ -24,8 +24,9 @@ import numpy as np
 
 from grim._validate import as_array, readonly
 from grim.errors import InputError
+from grim.geometry import check_rigid_transform
 from grim.gripper import APPROACH_AXIS
-from grim.types import Grasp, GraspSet, _check_transform
+from grim.types import Grasp, GraspSet
 
 SCORE_FIELDS: tuple[str, ...] = ("s_orientation", "s_position", "s_task", "s_final")
 """Fields :func:`rerank` adds to the ranked candidates (``s_geo`` is kept when present)."""
@@ -39,7 +40,7 @@ def transfer_grasp(grasp: Grasp, T_scene_from_memory: np.ndarray) -> Grasp:
     """
     if not isinstance(grasp, Grasp):
         raise InputError(f"grasp: expected a Grasp, got {type(grasp).__name__}")
-    T = _check_transform(T_scene_from_memory, "T_scene_from_memory")
+    T = check_rigid_transform(T_scene_from_memory, "T_scene_from_memory")
     return Grasp(T @ grasp.pose, grasp.width)
 
 

@@ -21,19 +21,20 @@ import numpy as np
 
 from grim._validate import as_array, readonly
 from grim.errors import InputError
-from grim.gripper import APPROACH_AXIS, CLOSING_AXIS, check_rotations, poses_from_rt
+from grim.geometry import check_rigid_transform, check_rotations, to_homogeneous, transform_points
+from grim.gripper import APPROACH_AXIS, CLOSING_AXIS
 
 Source = Literal["generated_video", "web_image", "human_demo", "expert_demo", "import"]
 """Where a memory entry came from."""
 SOURCES: tuple[str, ...] = get_args(Source)
 
 
-def _check_transform(T: np.ndarray, name: str) -> np.ndarray:
+def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
+    """:func:`~grim.geometry.check_rigid_transform`, the rotation checked first (so a 4x4 that
+    is no rotation at all reports that, not its last row)."""
     arr = as_array(T, name, shape=(4, 4))
     check_rotations(arr[None, :3, :3], name)
-    if not np.allclose(arr[3], [0, 0, 0, 1]):
-        raise InputError(f"{name}: last row must be [0, 0, 0, 1], got {arr[3].tolist()}")
-    return arr
+    return check_rigid_transform(arr, name)
 
 
 # ---- feature cloud ---------------------------------------------------------------------------
@@ -134,9 +135,9 @@ class FeatureCloud:
 
     def transformed(self, T_new_from_old: np.ndarray) -> FeatureCloud:
         """The cloud with points (and normals) mapped by a rigid 4x4 transform."""
-        T = _check_transform(T_new_from_old, "T_new_from_old")
-        R, t = T[:3, :3], T[:3, 3]
-        pts = self.points.astype(np.float64) @ R.T + t
+        T = _check_pose(T_new_from_old, "T_new_from_old")
+        R = T[:3, :3]
+        pts = transform_points(T, self.points)
         nrm = None if self.normals is None else self.normals.astype(np.float64) @ R.T
         return dataclasses.replace(self, points=pts, normals=nrm)
 
@@ -216,7 +217,7 @@ class GraspSet:
 
     def poses(self) -> np.ndarray:
         """``(N, 4, 4)`` poses ``T_frame_from_gripper``."""
-        return poses_from_rt(self.rotations, self.translations)
+        return to_homogeneous(self.rotations, self.translations)
 
     @property
     def approach(self) -> np.ndarray:
@@ -240,10 +241,13 @@ class GraspSet:
 
     def transformed(self, T_new_from_old: np.ndarray) -> GraspSet:
         """All grasps mapped by a rigid transform (``G_new = T · G_old``)."""
-        T = _check_transform(T_new_from_old, "T_new_from_old")
-        R, t = T[:3, :3], T[:3, 3]
+        T = _check_pose(T_new_from_old, "T_new_from_old")
+        R = T[:3, :3]
         return GraspSet(
-            R @ self.rotations, self.translations @ R.T + t, self.widths, dict(self.fields)
+            R @ self.rotations,
+            transform_points(T, self.translations),
+            self.widths,
+            dict(self.fields),
         )
 
     def with_fields(self, **fields: np.ndarray) -> GraspSet:
@@ -266,7 +270,7 @@ class Grasp:
     width: float = 0.08
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "pose", readonly(_check_transform(self.pose, "grasp pose")))
+        object.__setattr__(self, "pose", readonly(_check_pose(self.pose, "grasp pose")))
         w = float(self.width)
         if not np.isfinite(w) or w < 0:
             raise InputError(f"grasp width must be a finite non-negative number, got {self.width}")
@@ -276,7 +280,7 @@ class Grasp:
         return GraspSet.from_poses(self.pose, self.width)
 
     def transformed(self, T_new_from_old: np.ndarray) -> Grasp:
-        T = _check_transform(T_new_from_old, "T_new_from_old")
+        T = _check_pose(T_new_from_old, "T_new_from_old")
         return Grasp(T @ self.pose, self.width)
 
 
@@ -401,7 +405,7 @@ class RGBDView:
         object.__setattr__(self, "depth", readonly(dep))
         object.__setattr__(self, "K", readonly(K))
         if self.T_world_from_camera is not None:
-            T = _check_transform(self.T_world_from_camera, "T_world_from_camera")
+            T = _check_pose(self.T_world_from_camera, "T_world_from_camera")
             object.__setattr__(self, "T_world_from_camera", readonly(T))
 
     @property

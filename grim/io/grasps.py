@@ -18,6 +18,7 @@ import numpy as np
 
 from grim._atomic import atomic_target
 from grim.errors import InputError, LoadError
+from grim.geometry import check_last_rows
 from grim.gripper import (
     DEFAULT_GRIPPER,
     GRASP_FORMATS,
@@ -64,12 +65,7 @@ def _check_suffix(path: Path, label: str) -> str:
 
 def _poses_to_set(poses: np.ndarray, fmt: str, widths: np.ndarray | None) -> GraspSet:
     arr = poses[None] if poses.shape == (4, 4) else poses
-    if not np.allclose(arr[:, 3, :], [0.0, 0.0, 0.0, 1.0]):
-        bad = int(np.flatnonzero(~np.all(np.isclose(arr[:, 3, :], [0, 0, 0, 1]), axis=1))[0])
-        raise InputError(
-            f"pose {bad} is not a rigid transform (last row {arr[bad, 3].tolist()}, "
-            "expected [0, 0, 0, 1])"
-        )
+    check_last_rows(arr, "pose")
     if fmt == "acronym":
         internal = acronym_to_internal(arr)
     elif fmt == "taskgrasp":
