@@ -9,6 +9,7 @@ from grim.gripper import GRASP_FORMATS, GraspFormat
 from grim.io.clouds import CLOUD_SUFFIXES, load_cloud, load_cloud_bytes, save_cloud
 from grim.io.grasps import grasps_to_format, load_grasps, save_grasps
 from grim.io.rgbd import load_intrinsics, load_rgbd, rgbd_to_cloud
+from grim.io.scenes import SceneFrame, load_scene_folder
 from grim.io.taskgrasp import (
     TaskGraspScan,
     TaskGraspView,
@@ -20,6 +21,7 @@ __all__ = [
     "CLOUD_SUFFIXES",
     "GRASP_FORMATS",
     "GraspFormat",
+    "SceneFrame",
     "TaskGraspScan",
     "TaskGraspView",
     "grasps_to_format",
@@ -28,6 +30,7 @@ __all__ = [
     "load_grasps",
     "load_intrinsics",
     "load_rgbd",
+    "load_scene_folder",
     "load_taskgrasp_scan",
     "load_taskgrasp_views",
     "rgbd_to_cloud",
