@@ -29,13 +29,15 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from quickstart import ROOT, SCENES, ExampleScene, load_example_scene
+from quickstart import ROOT, SCENES
 
 from grim.candidates import estimate_normals
+from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.features.backbones import get_backbone
 from grim.features.lifting import featurize_cloud
 from grim.features.text import get_text_encoder
 from grim.gripper import DEFAULT_GRIPPER
+from grim.io import SceneFrame, load_scene_folder
 from grim.memory import MemoryStore
 from grim.parts import part_of_point
 from grim.pipeline import Grim, Prediction
@@ -46,7 +48,7 @@ MARGIN = 0.008
 """Opening beyond the handle's width on each side (metres)."""
 
 
-def part_in_object(scene: ExampleScene, points_world: np.ndarray) -> np.ndarray:
+def part_in_object(scene: SceneFrame, points_world: np.ndarray) -> np.ndarray:
     """Part labels of world-frame points of the scene's target (its pose is in scene.json)."""
     obj = scene.target_object
     T_object_from_world = np.linalg.inv(np.asarray(obj["T_world_from_object"]))
@@ -54,7 +56,7 @@ def part_in_object(scene: ExampleScene, points_world: np.ndarray) -> np.ndarray:
     return part_of_point(obj["key"], pts)
 
 
-def demonstrate(scene: ExampleScene, cloud: FeatureCloud, part: str) -> Grasp:
+def demonstrate(scene: SceneFrame, cloud: FeatureCloud, part: str) -> Grasp:
     """A grasp on ``part`` of the scene object, built as the studio's demonstration panel does:
     a surface point, the inward normal as approach, closing across the part, a fitting width."""
     pts = cloud.points.astype(np.float64)
@@ -89,7 +91,7 @@ def demonstrate(scene: ExampleScene, cloud: FeatureCloud, part: str) -> Grasp:
     return Grasp(pose, width)
 
 
-def report(label: str, scene: ExampleScene, pred: Prediction) -> None:
+def report(label: str, scene: SceneFrame, pred: Prediction) -> None:
     transferred = part_in_object(scene, pred.transferred.pose[None, :3, 3])[0]
     chosen = part_in_object(scene, pred.chosen.pose[None, :3, 3])[0]
     print(
@@ -111,9 +113,9 @@ def main() -> None:
         shutil.copytree(ROOT / "memory_store", args.memory, ignore=shutil.ignore_patterns(".lock"))
     try:
         store = MemoryStore(args.memory, create=True)
-        scene = load_example_scene(SCENES / "spatula_and_bottle")
-        backbone = get_backbone("efficientnet-lite0")
-        text_encoder = get_text_encoder("minilm")
+        scene = load_scene_folder(SCENES / "spatula_and_bottle")
+        backbone = get_backbone(DEFAULT_BACKBONE)
+        text_encoder = get_text_encoder(DEFAULT_TEXT_ENCODER)
         cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
         grim = Grim(store, backbone=backbone, text_encoder=text_encoder)
 

@@ -46,6 +46,7 @@ from ycb_catalog import MEMORY, YCB_CREDIT, EntrySpec
 
 from grim.candidates import estimate_normals
 from grim.errors import GrimError
+from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.features.backbones import get_backbone
 from grim.features.lifting import lift_features
 from grim.features.text import get_text_encoder
@@ -59,8 +60,8 @@ N_POINTS = 1200
 VOXEL = 0.002
 """Voxel size (metres) of the thinning before the subsampling."""
 CREATED = "2025-01-01T00:00:00+00:00"
-BACKBONE = "efficientnet-lite0"
-TEXT_MODEL = "minilm"
+BACKBONE = DEFAULT_BACKBONE
+TEXT_MODEL = DEFAULT_TEXT_ENCODER
 WIDTH_MARGIN = 0.006
 """Opening beyond the part's thickness on each side (metres)."""
 SAFETY = 0.003

@@ -26,14 +26,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import scene_renderer as sr
-from quickstart import ROOT, SCENES, ExampleScene, load_example_scene
+from quickstart import ROOT, SCENES
 from ycb_catalog import SCENES as SCENE_SPECS
 from ycb_catalog import YCB_CREDIT
 
+from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.features.backbones import get_backbone
 from grim.features.lifting import featurize_cloud
 from grim.features.text import get_text_encoder
 from grim.gripper import DEFAULT_GRIPPER
+from grim.io import SceneFrame, load_scene_folder
 from grim.memory import MemoryStore
 from grim.parts import part_of_point
 from grim.pipeline import Grim, Prediction
@@ -75,7 +77,7 @@ def _composite(image: np.ndarray, depth: np.ndarray, layers: list, alpha: list[f
         image[front] = np.clip(mix, 0, 255).astype(np.uint8)
 
 
-def scene_panel(scene: ExampleScene, pred: Prediction) -> np.ndarray:
+def scene_panel(scene: SceneFrame, pred: Prediction) -> np.ndarray:
     """The camera image with the chosen grasp (green) and ``G_S`` (orange)."""
     view = scene.view
     image = view.color.copy()
@@ -149,7 +151,7 @@ def caption(width: int, lines: list[str], ok: bool) -> np.ndarray:
 # ---- the gallery ------------------------------------------------------------------------------
 
 
-def object_part(scene: ExampleScene, grasp: Grasp) -> str:
+def object_part(scene: SceneFrame, grasp: Grasp) -> str:
     """The part of the scene's target object under the grasp centre."""
     obj = scene.target_object
     T_object_from_world = np.linalg.inv(np.asarray(obj["T_world_from_object"]))
@@ -160,12 +162,12 @@ def object_part(scene: ExampleScene, grasp: Grasp) -> str:
 def run(out: Path, memory: Path, log=print) -> list[dict]:
     """Run every scene x task, write the pictures; returns one record per row."""
     store = MemoryStore(memory, create=False)
-    backbone = get_backbone("efficientnet-lite0")
-    grim = Grim(store, backbone=backbone, text_encoder=get_text_encoder("minilm"))
+    backbone = get_backbone(DEFAULT_BACKBONE)
+    grim = Grim(store, backbone=backbone, text_encoder=get_text_encoder(DEFAULT_TEXT_ENCODER))
     (out / "gallery").mkdir(parents=True, exist_ok=True)
     rows = []
     for spec in SCENE_SPECS:
-        scene = load_example_scene(SCENES / spec.name)
+        scene = load_scene_folder(SCENES / spec.name)
         cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
         target = scene.target_object
         for task in scene.meta["tasks"]:

@@ -2,8 +2,8 @@
 
     python examples/quickstart.py [--scene examples/scenes/mug_and_bowl] [--task drink]
 
-Steps (one library call each): read the RGB-D frame (:func:`grim.io.load_rgbd`), cut the target
-object out of it with the scene's instance mask (:func:`grim.io.rgbd_to_cloud`), lift image
+Steps (one library call each): read the scene folder -- the RGB-D frame, and the target object
+cut out of it with the scene's instance mask (:func:`grim.io.load_scene_folder`) --, lift image
 features onto it from the same frame (:func:`grim.features.featurize_cloud`), and ask GRIM
 (:class:`grim.pipeline.Grim`) for a grasp. The grasp is printed in the scene's world frame
 (``z`` up, the table at ``z = 0``) in GRIM's gripper convention (:mod:`grim.gripper`: origin
@@ -13,68 +13,20 @@ between the finger pads, ``+x`` approach, ``+y`` closing).
 from __future__ import annotations
 
 import argparse
-import json
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
+from grim.features import DEFAULT_BACKBONE
 from grim.features.backbones import get_backbone
 from grim.features.lifting import featurize_cloud
-from grim.io import load_rgbd, rgbd_to_cloud
+from grim.io import load_scene_folder
 from grim.memory import MemoryStore
 from grim.pipeline import Grim
-from grim.types import FeatureCloud, RGBDView
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "examples" / "scenes"
 
 
-@dataclass(frozen=True)
-class ExampleScene:
-    """An example scene folder, read.
-
-    Attributes:
-        folder: where it was read from.
-        meta: the parsed ``scene.json``.
-        view: the RGB-D frame (``T_world_from_camera`` set).
-        mask: ``(H, W)`` uint8 instance mask (0 = background, ``k`` = object ``k``).
-        target: the target object's cloud (world frame, coloured, no features yet).
-    """
-
-    folder: Path
-    meta: dict
-    view: RGBDView
-    mask: np.ndarray
-    target: FeatureCloud
-
-    @property
-    def target_object(self) -> dict:
-        """The target's record in ``scene.json`` (key, name, pose ...)."""
-        return self.meta["objects"][self.meta["target"]]
-
-    @property
-    def tasks(self) -> list[str]:
-        return [t["task"] for t in self.meta["tasks"]]
-
-
-def load_example_scene(folder: Path) -> ExampleScene:
-    """Read an example scene written by ``examples/render_scenes.py``."""
-    import cv2
-
-    meta = json.loads((folder / "scene.json").read_text(encoding="utf-8"))
-    files = meta["files"]
-    view = load_rgbd(
-        folder / files["color"],
-        folder / files["depth"],
-        folder / files["intrinsics"],
-        depth_scale=meta["depth_scale"],
-        pose=folder / files["camera_pose"],
-    )
-    mask = cv2.imread(str(folder / files["mask"]), cv2.IMREAD_UNCHANGED)
-    target_id = meta["objects"][meta["target"]]["mask_id"]
-    target, _ = rgbd_to_cloud(view, mask=mask == target_id)
-    return ExampleScene(folder, meta, view, mask, target)
+load_example_scene = load_scene_folder  # the name benchmarks/bench_sampler.py imports from here
 
 
 def main() -> None:
@@ -84,10 +36,10 @@ def main() -> None:
     parser.add_argument("--memory", type=Path, default=ROOT / "memory_store")
     args = parser.parse_args()
 
-    scene = load_example_scene(args.scene)
+    scene = load_scene_folder(args.scene)
     task = args.task or scene.tasks[0]
     store = MemoryStore(args.memory, create=False)
-    backbone = get_backbone("efficientnet-lite0")  # the backbone the shipped memory was built with
+    backbone = get_backbone(DEFAULT_BACKBONE)  # the backbone the shipped memory was built with
     # features from the real frame the object was seen in (no virtual renders needed)
     cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
 
@@ -97,7 +49,7 @@ def main() -> None:
     grasp = pred.chosen
     R, t = grasp.pose[:3, :3], grasp.pose[:3, 3]
     hit = pred.retrieval.best
-    print(f"scene   {scene.meta['name']}: {scene.meta['description']}")
+    print(f"scene   {scene.name}: {scene.description}")
     print(
         f"object  {scene.target_object['name']} ({len(scene.target)} points from the depth frame)"
     )

@@ -23,12 +23,14 @@ import json
 from pathlib import Path
 
 import numpy as np
-from quickstart import ROOT, SCENES, load_example_scene
+from quickstart import ROOT, SCENES
 from scipy.spatial.transform import Rotation
 
+from grim.features import DEFAULT_BACKBONE
 from grim.features.backbones import get_backbone
 from grim.features.lifting import featurize_cloud
 from grim.gripper import internal_to_acronym
+from grim.io import load_scene_folder
 from grim.memory import MemoryStore
 from grim.pipeline import Grim
 
@@ -74,9 +76,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="write the JSON here too")
     args = parser.parse_args()
 
-    scene = load_example_scene(args.scene)
+    scene = load_scene_folder(args.scene)
     task = args.task or scene.tasks[0]
-    backbone = get_backbone("efficientnet-lite0")
+    backbone = get_backbone(DEFAULT_BACKBONE)
     cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
     pred = Grim(MemoryStore(args.memory, create=False), backbone=backbone).predict(cloud, task)
 
