@@ -1,8 +1,10 @@
-"""Helpers shared by the model loaders: devices, local-vs-hub sources, error messages."""
+"""Helpers shared by the model loaders: devices, local-vs-hub sources, error messages, and the
+by-name lookup both registries (backbones, text encoders) use."""
 
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +48,32 @@ def resolve_hf_source(weights: str | Path | None, default_hub_id: str) -> tuple[
         raise ModelUnavailableError(f"{text}: no such model folder (and not a hub id)")
     # A hub id, named by the user: downloading (if not cached) is their choice.
     return text, False, text
+
+
+def choices_text(available: dict[str, str], hf_name: str) -> str:
+    """What a registry offers on this machine, for an error message; ``hf_name`` (the model
+    loaded from a folder or hub id) is listed with its syntax when it is not cached."""
+    lines = [f"{name} ({desc})" for name, desc in available.items()]
+    if hf_name not in available:
+        lines.append(f"{hf_name} with weights=FOLDER_OR_HUB_ID (or '{hf_name}:FOLDER_OR_HUB_ID')")
+    return "; ".join(lines)
+
+
+def split_model_name(
+    kind: str, name: Any, weights: str | Path | None, choices: Callable[[], str]
+) -> tuple[str, str | Path | None]:
+    """``(registry key, weights)`` of a model name that may carry its weights after a colon
+    (``"dinov2:/models/dinov2-small"``); ``kind`` names the registry in messages."""
+    if not isinstance(name, str) or not name.strip():
+        raise ModelUnavailableError(f"{kind} {name!r}: expected a name; available: {choices()}")
+    key, sep, inline = name.strip().partition(":")
+    if sep:
+        if weights is not None:
+            raise InputError(f"{kind} {name!r}: weights given twice (in the name and weights=)")
+        if not inline:
+            raise ModelUnavailableError(f"{kind} {name!r}: empty weights after ':'")
+        weights = inline
+    return key, weights
 
 
 def hf_cached(hub_id: str) -> bool:

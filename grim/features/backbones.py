@@ -41,7 +41,14 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from grim.errors import InputError, ModelUnavailableError
-from grim.features._hf import check_device, hf_cached, hf_error, resolve_hf_source
+from grim.features._hf import (
+    check_device,
+    choices_text,
+    hf_cached,
+    hf_error,
+    resolve_hf_source,
+    split_model_name,
+)
 
 __all__ = [
     "DEFAULT_BACKBONE",
@@ -353,11 +360,7 @@ def available_backbones() -> dict[str, str]:
 
 
 def _choices_text() -> str:
-    avail = available_backbones()
-    lines = [f"{name} ({desc})" for name, desc in avail.items()]
-    if "dinov2" not in avail:
-        lines.append("dinov2 with weights=FOLDER_OR_HUB_ID (or 'dinov2:FOLDER_OR_HUB_ID')")
-    return "; ".join(lines)
+    return choices_text(available_backbones(), "dinov2")
 
 
 def get_backbone(
@@ -370,17 +373,7 @@ def get_backbone(
     Raises :class:`ModelUnavailableError` (listing what is available) for an unknown name or
     weights that cannot be loaded.
     """
-    if not isinstance(name, str) or not name.strip():
-        raise ModelUnavailableError(
-            f"backbone {name!r}: expected a name; available: {_choices_text()}"
-        )
-    key, sep, inline = name.strip().partition(":")
-    if sep:
-        if weights is not None:
-            raise InputError(f"backbone {name!r}: weights given twice (in the name and weights=)")
-        if not inline:
-            raise ModelUnavailableError(f"backbone {name!r}: empty weights after ':'")
-        weights = inline
+    key, weights = split_model_name("backbone", name, weights, _choices_text)
     if key not in _REGISTRY:
         raise ModelUnavailableError(f"unknown backbone {key!r}; available: {_choices_text()}")
     constructor = _REGISTRY[key][0]

@@ -24,7 +24,14 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from grim.errors import InputError, ModelUnavailableError
-from grim.features._hf import check_device, hf_cached, hf_error, resolve_hf_source
+from grim.features._hf import (
+    check_device,
+    choices_text,
+    hf_cached,
+    hf_error,
+    resolve_hf_source,
+    split_model_name,
+)
 
 __all__ = [
     "CLIP_DEFAULT_HUB_ID",
@@ -70,6 +77,9 @@ class _CachedEncoder:
 
     id: str
     dim: int
+    device: str
+    max_length: int
+    _tokenizer: Any
 
     def __init__(self, cache_size: int) -> None:
         if int(cache_size) < 0:
@@ -81,6 +91,16 @@ class _CachedEncoder:
 
     def _embed(self, texts: list[str]) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def _tokens(self, texts: list[str]) -> Any:
+        """``texts`` tokenized (padded, truncated to ``max_length``) as tensors on the device."""
+        return self._tokenizer(
+            texts,
+            padding=True,
+            truncation=True,
+            max_length=self.max_length,
+            return_tensors="pt",
+        ).to(self.device)
 
     def encode(self, texts: Sequence[str]) -> np.ndarray:
         items = _check_texts(texts)
@@ -164,13 +184,7 @@ class MiniLMTextEncoder(_CachedEncoder):
         import torch
 
         with torch.inference_mode():
-            tok = self._tokenizer(
-                texts,
-                padding=True,
-                truncation=True,
-                max_length=self.max_length,
-                return_tensors="pt",
-            ).to(self.device)
+            tok = self._tokens(texts)
             hidden = self._model(**tok).last_hidden_state  # (n, L, E)
             mask = tok["attention_mask"].unsqueeze(-1).to(hidden.dtype)
             pooled = (hidden * mask).sum(1) / mask.sum(1).clamp(min=1e-9)
@@ -212,13 +226,7 @@ class ClipTextEncoder(_CachedEncoder):
         import torch
 
         with torch.inference_mode():
-            tok = self._tokenizer(
-                texts,
-                padding=True,
-                truncation=True,
-                max_length=self.max_length,
-                return_tensors="pt",
-            ).to(self.device)
+            tok = self._tokens(texts)
             inputs = {k: v for k, v in tok.items() if k in ("input_ids", "attention_mask")}
             return self._model(**inputs).text_embeds.float().cpu().numpy()
 
@@ -255,11 +263,7 @@ def available_text_encoders() -> dict[str, str]:
 
 
 def _choices_text() -> str:
-    avail = available_text_encoders()
-    lines = [f"{name} ({desc})" for name, desc in avail.items()]
-    if "clip" not in avail:
-        lines.append("clip with weights=FOLDER_OR_HUB_ID (or 'clip:FOLDER_OR_HUB_ID')")
-    return "; ".join(lines)
+    return choices_text(available_text_encoders(), "clip")
 
 
 def get_text_encoder(
@@ -270,19 +274,7 @@ def get_text_encoder(
     Raises :class:`ModelUnavailableError` (listing what is available) for an unknown name or
     weights that cannot be loaded.
     """
-    if not isinstance(name, str) or not name.strip():
-        raise ModelUnavailableError(
-            f"text encoder {name!r}: expected a name; available: {_choices_text()}"
-        )
-    key, sep, inline = name.strip().partition(":")
-    if sep:
-        if weights is not None:
-            raise InputError(
-                f"text encoder {name!r}: weights given twice (in the name and weights=)"
-            )
-        if not inline:
-            raise ModelUnavailableError(f"text encoder {name!r}: empty weights after ':'")
-        weights = inline
+    key, weights = split_model_name("text encoder", name, weights, _choices_text)
     if key not in _REGISTRY:
         raise ModelUnavailableError(f"unknown text encoder {key!r}; available: {_choices_text()}")
     encoder: TextEncoder = _REGISTRY[key][0](device, weights)

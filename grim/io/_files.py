@@ -32,6 +32,16 @@ def label_of(path: PathLike, name: str | None) -> str:
     return name if name else str(path)
 
 
+def check_suffix(path: Path, label: str, allowed: tuple[str, ...], action: str) -> str:
+    """``path``'s lower-case suffix, or a :class:`LoadError` saying it cannot ``action`` (e.g.
+    "read point clouds") with it and which suffixes can."""
+    suffix = path.suffix.lower()
+    if suffix not in allowed:
+        shown = repr(path.suffix) if path.suffix else "no suffix"
+        raise LoadError(f"{label}: cannot {action} with {shown} (supported: {', '.join(allowed)})")
+    return suffix
+
+
 def check_exists(path: Path, label: str) -> None:
     if not path.exists():
         raise LoadError(f"{label}: no such file")

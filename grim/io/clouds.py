@@ -22,6 +22,7 @@ from grim.io._files import (
     as_load_error,
     check_exists,
     check_numeric,
+    check_suffix,
     label_of,
     load_npy,
     open_npz,
@@ -35,13 +36,7 @@ SAVE_SUFFIXES: tuple[str, ...] = (".npz", ".ply")
 
 
 def _suffix(path: Path, label: str, allowed: tuple[str, ...], verb: str) -> str:
-    suffix = path.suffix.lower()
-    if suffix not in allowed:
-        shown = repr(path.suffix) if path.suffix else "no suffix"
-        raise LoadError(
-            f"{label}: cannot {verb} point clouds with {shown} (supported: {', '.join(allowed)})"
-        )
-    return suffix
+    return check_suffix(path, label, allowed, f"{verb} point clouds")
 
 
 def _points_colors(arr: np.ndarray, label: str, what: str) -> tuple[np.ndarray, np.ndarray | None]:

@@ -35,6 +35,7 @@ from grim.io._files import (
     PathLike,
     as_load_error,
     check_numeric,
+    check_suffix,
     label_of,
     load_npy,
     open_npz,
@@ -54,13 +55,7 @@ def _check_format(fmt: str) -> str:
 
 
 def _check_suffix(path: Path, label: str) -> str:
-    suffix = path.suffix.lower()
-    if suffix not in GRASP_SUFFIXES:
-        shown = repr(path.suffix) if path.suffix else "no suffix"
-        raise LoadError(
-            f"{label}: cannot use grasp files with {shown} (supported: {', '.join(GRASP_SUFFIXES)})"
-        )
-    return suffix
+    return check_suffix(path, label, GRASP_SUFFIXES, "use grasp files")
 
 
 def _poses_to_set(poses: np.ndarray, fmt: str, widths: np.ndarray | None) -> GraspSet:

@@ -10,6 +10,7 @@ from typing import Any
 import click
 
 from grim.errors import GrimError
+from grim.io import GRASP_FORMATS
 
 DEFAULT_MEMORY = "memory_store"
 
@@ -40,14 +41,43 @@ class GrimGroup(click.Group):
         return super().group(*args, **kwargs)
 
 
-memory_option = click.option(
-    "--memory",
-    "memory_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_MEMORY,
-    show_default=True,
-    help="Memory store folder.",
-)
+def memory_option_with(help: str) -> Any:
+    """The ``--memory DIR`` option (into ``memory_dir``) with its own help text."""
+    return click.option(
+        "--memory",
+        "memory_dir",
+        type=click.Path(file_okay=False, path_type=Path),
+        default=DEFAULT_MEMORY,
+        show_default=True,
+        help=help,
+    )
+
+
+memory_option = memory_option_with("Memory store folder.")
+
+
+def input_file_option(flag: str, dest: str, help: str, *, required: bool = False) -> Any:
+    """An option naming an existing file, passed as a :class:`~pathlib.Path` (``None`` when
+    absent)."""
+    return click.option(
+        flag,
+        dest,
+        required=required,
+        default=None,
+        type=click.Path(exists=True, dir_okay=False, path_type=Path),
+        help=help,
+    )
+
+
+def grasp_format_option(flag: str, help: str, default: str | None = "internal") -> Any:
+    """An option choosing one of :data:`grim.io.GRASP_FORMATS`."""
+    return click.option(
+        flag,
+        type=click.Choice(GRASP_FORMATS),
+        default=default,
+        show_default=default is not None,
+        help=help,
+    )
 
 
 def echo_json(obj: Any) -> None:

@@ -21,7 +21,12 @@ import click
 from grim.errors import InputError, LoadError
 from grim.eval.records import METHODS
 from grim.eval.taskgrasp import SPLIT_MODES
-from grim_studio.commands._common import DEFAULT_MEMORY, echo_json, progress_enabled
+from grim_studio.commands._common import (
+    echo_json,
+    input_file_option,
+    memory_option_with,
+    progress_enabled,
+)
 
 
 @click.group("eval")
@@ -94,20 +99,18 @@ def _load_pairs(path: Path, scores_key: str | None) -> tuple[list[Any], str]:
 
 
 @eval_group.command("metrics")
-@click.option(
+@input_file_option(
     "--pairs",
     "pairs_path",
+    "JSON of scored pairs: {'pairs': {object: {task: {'labels': [...], KEY: [...]}}}}.",
     required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="JSON of scored pairs: {'pairs': {object: {task: {'labels': [...], KEY: [...]}}}}.",
 )
-@click.option(
+@input_file_option(
     "--misc",
     "misc_path",
-    required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="TaskGrasp's misc.pkl (the dataset's own file; it is unpickled) or a JSON object "
+    "TaskGrasp's misc.pkl (the dataset's own file; it is unpickled) or a JSON object "
     "mapping object ids to WordNet classes.",
+    required=True,
 )
 @click.option(
     "--scores-key",
@@ -171,14 +174,7 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
     show_default=True,
     help="grim; random (uniform scores); no-semantic (geometry-only alignment); no-refine.",
 )
-@click.option(
-    "--memory",
-    "memory_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_MEMORY,
-    show_default=True,
-    help="Memory store folder (not used by --method random).",
-)
+@memory_option_with("Memory store folder (not used by --method random).")
 @click.option(
     "--out",
     "out_dir",

@@ -33,12 +33,26 @@ backbone_option = click.option(
     "offline default; dinov2:FOLDER_OR_HUB_ID names its weights).",
 )
 
+device_option = click.option("--device", default="cpu", show_default=True, help="Torch device.")
+
+
+def views_option(help: str) -> Any:
+    """The ``--views N`` option (into ``n_views``): how many views to render."""
+    return click.option(
+        "--views",
+        "n_views",
+        type=click.IntRange(1, 64),
+        default=6,
+        show_default=True,
+        help=help,
+    )
+
 
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` to ``path`` atomically (temporary file, fsync, rename)."""
     import io
 
-    from grim._atomic import atomic_write
+    from grim import atomic_write
 
     path.resolve().parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
@@ -63,14 +77,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     "{i}_camerainfo.npy, {i}_pc.npy, {i}_to_fused.npy): lift from its real views.",
 )
 @backbone_option
-@click.option(
-    "--views",
-    "n_views",
-    type=click.IntRange(1, 64),
-    default=6,
-    show_default=True,
-    help="Virtual views to render (without --views-from).",
-)
+@views_option("Virtual views to render (without --views-from).")
 @click.option(
     "--image-size",
     type=click.IntRange(64, 2048),
@@ -78,7 +85,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     show_default=True,
     help="Side of the object-centred crop the backbone sees (and of rendered views).",
 )
-@click.option("--device", default="cpu", show_default=True, help="Torch device.")
+@device_option
 @click.option(
     "--out",
     "out_path",
@@ -158,15 +165,8 @@ def featurize(
 @backbone_option
 @memory_option
 @click.option("--force", is_flag=True, help="Also redo entries already featurized by the backbone.")
-@click.option(
-    "--views",
-    "n_views",
-    type=click.IntRange(1, 64),
-    default=6,
-    show_default=True,
-    help="Virtual views rendered per entry.",
-)
-@click.option("--device", default="cpu", show_default=True, help="Torch device.")
+@views_option("Virtual views rendered per entry.")
+@device_option
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def refeaturize(
     backbone: str, memory_dir: Path, force: bool, n_views: int, device: str, as_json: bool

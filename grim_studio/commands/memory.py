@@ -16,10 +16,15 @@ from typing import Any
 import click
 
 from grim.errors import InputError
-from grim.io import GRASP_FORMATS
 from grim.memory import ON_CONFLICT, MemoryStore, export_bundle, import_bundle, read_bundle
 from grim.types import SOURCES, Grasp, MemoryEntry
-from grim_studio.commands._common import GrimGroup, echo_json, memory_option
+from grim_studio.commands._common import (
+    GrimGroup,
+    echo_json,
+    grasp_format_option,
+    input_file_option,
+    memory_option,
+)
 
 
 def _open(memory_dir: Path, *, create: bool) -> MemoryStore:
@@ -118,26 +123,16 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
 
 
 @memory.command("add")
-@click.option(
-    "--cloud",
-    "cloud_path",
-    required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="Object point cloud (.ply, .pcd, .npy, .npz).",
+@input_file_option(
+    "--cloud", "cloud_path", "Object point cloud (.ply, .pcd, .npy, .npz).", required=True
 )
-@click.option(
-    "--grasp",
-    "grasp_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="One grasp: a 4x4 .npy pose, or a graspnet row (17 floats).",
+@input_file_option(
+    "--grasp", "grasp_path", "One grasp: a 4x4 .npy pose, or a graspnet row (17 floats)."
 )
-@click.option(
+@input_file_option(
     "--hand-keypoints",
     "hand_path",
-    default=None,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="Instead of --grasp: 21 hand keypoints (MediaPipe/OpenPose order, metres, in the "
+    "Instead of --grasp: 21 hand keypoints (MediaPipe/OpenPose order, metres, in the "
     "cloud's frame; .npy/.json/.txt) turned into a gripper pose as in the paper.",
 )
 @click.option("--task", required=True, help="Task text, e.g. 'pour'.")
@@ -149,13 +144,7 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
     show_default=True,
     help="Where the example came from.",
 )
-@click.option(
-    "--grasp-format",
-    type=click.Choice(GRASP_FORMATS),
-    default="internal",
-    show_default=True,
-    help="Convention of --grasp.",
-)
+@grasp_format_option("--grasp-format", "Convention of --grasp.")
 @click.option("--provenance", default=None, help="Notes on where the data came from.")
 @click.option(
     "--features/--no-features",

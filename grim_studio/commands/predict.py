@@ -35,7 +35,7 @@ from grim.errors import InputError
 from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.io import GRASP_FORMATS
 from grim.types import Grasp, GraspSet
-from grim_studio.commands._common import GrimCommand, memory_option
+from grim_studio.commands._common import GrimCommand, grasp_format_option, memory_option
 
 
 def _finite(x: float) -> float | None:
@@ -131,7 +131,7 @@ def prediction_to_json(pred: Any, grasp_format: str = "internal", top: int | Non
 
 
 def _write_json_atomic(path: Path, doc: dict) -> None:
-    from grim._atomic import atomic_write
+    from grim import atomic_write
 
     folder = Path(path).resolve().parent
     if not folder.is_dir():
@@ -157,18 +157,14 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
     help="Grasp candidates on the scene (.npy 4x4 stack or graspnet rows, .npz); "
     "sampled on the scene when absent.",
 )
-@click.option(
+@grasp_format_option(
     "--grasp-format",
-    type=click.Choice(GRASP_FORMATS),
-    default="internal",
-    show_default=True,
-    help="Convention of the grasps written (and of --candidates unless --candidates-format).",
+    "Convention of the grasps written (and of --candidates unless --candidates-format).",
 )
-@click.option(
+@grasp_format_option(
     "--candidates-format",
-    type=click.Choice(GRASP_FORMATS),
+    "Convention of the --candidates file [default: --grasp-format].",
     default=None,
-    help="Convention of the --candidates file [default: --grasp-format].",
 )
 @click.option(
     "--out",
