@@ -8,6 +8,8 @@ them and returns a :class:`Prediction`. Heavy models (torch) load only when a ba
 encoder is first used.
 """
 
+from grim._atomic import atomic_write
+from grim._version import __version__ as __version__
 from grim.align import AlignConfig, AlignmentResult, AlignmentTrace, IcpRun, align
 from grim.candidates import (
     SamplerConfig,
@@ -34,9 +36,10 @@ from grim.memory import (
     MemoryStore,
     export_bundle,
     import_bundle,
+    index_from_entries,
     read_bundle,
 )
-from grim.pipeline import Grim, GrimConfig, Prediction, index_from_entries
+from grim.pipeline import Grim, GrimConfig, Prediction
 from grim.retrieve import RetrievalHit, RetrievalResult, retrieve
 from grim.segmentation import Segmentation, segment_objects
 from grim.transfer import RankedGrasps, rerank, transfer_grasp
@@ -50,12 +53,11 @@ from grim.types import (
     RGBDView,
 )
 
-__version__ = "0.1.0"
-
 __all__ = [
     "DEFAULT_GRIPPER",
     "SOURCES",
     "align",
+    "atomic_write",
     "AlignConfig",
     "AlignmentResult",
     "AlignmentTrace",

@@ -13,15 +13,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, get_args
 
 import numpy as np
 
 from grim._atomic import atomic_target
 from grim.errors import InputError, LoadError
+from grim.geometry import check_last_rows
 from grim.gripper import (
     DEFAULT_GRIPPER,
+    GRASP_FORMATS,
     GRASPNET_ROW_LEN,
+    GraspFormat,
     acronym_to_internal,
     graspnet_rows_join,
     graspnet_rows_split,
@@ -33,15 +35,13 @@ from grim.io._files import (
     PathLike,
     as_load_error,
     check_numeric,
+    check_suffix,
     label_of,
     load_npy,
     open_npz,
 )
 from grim.types import GraspSet
 
-GraspFormat = Literal["internal", "taskgrasp", "graspnet", "acronym"]
-"""The grasp conventions a file may use (see :mod:`grim.gripper`)."""
-GRASP_FORMATS: tuple[str, ...] = get_args(GraspFormat)
 GRASP_SUFFIXES: tuple[str, ...] = (".npy", ".npz")
 GRASPNET_FIELDS: tuple[str, ...] = ("score", "height", "depth", "object_id")
 """Graspnet row columns kept as :class:`GraspSet` fields."""
@@ -55,23 +55,12 @@ def _check_format(fmt: str) -> str:
 
 
 def _check_suffix(path: Path, label: str) -> str:
-    suffix = path.suffix.lower()
-    if suffix not in GRASP_SUFFIXES:
-        shown = repr(path.suffix) if path.suffix else "no suffix"
-        raise LoadError(
-            f"{label}: cannot use grasp files with {shown} (supported: {', '.join(GRASP_SUFFIXES)})"
-        )
-    return suffix
+    return check_suffix(path, label, GRASP_SUFFIXES, "use grasp files")
 
 
 def _poses_to_set(poses: np.ndarray, fmt: str, widths: np.ndarray | None) -> GraspSet:
     arr = poses[None] if poses.shape == (4, 4) else poses
-    if not np.allclose(arr[:, 3, :], [0.0, 0.0, 0.0, 1.0]):
-        bad = int(np.flatnonzero(~np.all(np.isclose(arr[:, 3, :], [0, 0, 0, 1]), axis=1))[0])
-        raise InputError(
-            f"pose {bad} is not a rigid transform (last row {arr[bad, 3].tolist()}, "
-            "expected [0, 0, 0, 1])"
-        )
+    check_last_rows(arr, "pose")
     if fmt == "acronym":
         internal = acronym_to_internal(arr)
     elif fmt == "taskgrasp":

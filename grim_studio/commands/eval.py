@@ -19,7 +19,14 @@ from typing import Any
 import click
 
 from grim.errors import InputError, LoadError
-from grim_studio.commands._common import DEFAULT_MEMORY, echo_json, progress_enabled
+from grim.eval.records import METHODS
+from grim.eval.taskgrasp import SPLIT_MODES
+from grim_studio.commands._common import (
+    echo_json,
+    input_file_option,
+    memory_option_with,
+    progress_enabled,
+)
 
 
 @click.group("eval")
@@ -92,20 +99,18 @@ def _load_pairs(path: Path, scores_key: str | None) -> tuple[list[Any], str]:
 
 
 @eval_group.command("metrics")
-@click.option(
+@input_file_option(
     "--pairs",
     "pairs_path",
+    "JSON of scored pairs: {'pairs': {object: {task: {'labels': [...], KEY: [...]}}}}.",
     required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="JSON of scored pairs: {'pairs': {object: {task: {'labels': [...], KEY: [...]}}}}.",
 )
-@click.option(
+@input_file_option(
     "--misc",
     "misc_path",
-    required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="TaskGrasp's misc.pkl (the dataset's own file; it is unpickled) or a JSON object "
+    "TaskGrasp's misc.pkl (the dataset's own file; it is unpickled) or a JSON object "
     "mapping object ids to WordNet classes.",
+    required=True,
 )
 @click.option(
     "--scores-key",
@@ -151,7 +156,7 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
 )
 @click.option(
     "--split",
-    type=click.Choice(["o", "t", "i"]),
+    type=click.Choice(SPLIT_MODES),
     default="o",
     show_default=True,
     help="o: held-out object classes, t: held-out tasks, i: held-out instances (all memory).",
@@ -164,19 +169,12 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
 )
 @click.option(
     "--method",
-    type=click.Choice(["grim", "random", "no-semantic", "no-refine"]),
+    type=click.Choice(METHODS),
     default="grim",
     show_default=True,
     help="grim; random (uniform scores); no-semantic (geometry-only alignment); no-refine.",
 )
-@click.option(
-    "--memory",
-    "memory_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_MEMORY,
-    show_default=True,
-    help="Memory store folder (not used by --method random).",
-)
+@memory_option_with("Memory store folder (not used by --method random).")
 @click.option(
     "--out",
     "out_dir",
