@@ -158,19 +158,7 @@ def backproject_pixels(
     return np.stack([x, y, z], axis=1)
 
 
-# ---- batched homogeneous transforms (no checks; for code that built R and t itself) -----------
-# Added when grim/align.py became the grim.align package (its former _to_h / _inv_h).
-
-
-def to_homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``(..., 4, 4)`` rigid transforms ``[R, t; 0, 1]`` from rotations ``(..., 3, 3)`` and
-    translations ``(..., 3)``. Unchecked: for the fast paths whose ``R`` is a rotation by
-    construction (use :func:`check_rigid_transform` on user input)."""
-    T = np.zeros(R.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
+# ---- batched inverse (unchecked; the counterpart of to_homogeneous) -------------------------
 
 
 def invert_homogeneous(T: np.ndarray) -> np.ndarray:
@@ -182,7 +170,7 @@ def invert_homogeneous(T: np.ndarray) -> np.ndarray:
     return to_homogeneous(Rt, -np.einsum("...ij,...j->...i", Rt, t))
 
 
-# ---- surface normals (moved here from grim.candidates) ----------------------------------------
+# ---- surface normals -------------------------------------------------------------------------
 
 
 def estimate_normals(points: np.ndarray, *, radius: float = 0.012, max_nn: int = 30) -> np.ndarray:

@@ -12,12 +12,13 @@ from grim._validate import as_array
 from grim.errors import InputError
 from grim.gripper import (
     DEFAULT_GRIPPER,
+    GRASP_FORMATS,
+    GraspFormat,
     GripperModel,
     acronym_to_internal,
     graspnet_rows_split,
     taskgrasp_to_internal,
 )
-from grim.io.grasps import GRASP_FORMATS, GraspFormat
 from grim.types import GraspSet
 
 PoseFormat = GraspFormat
