@@ -8,6 +8,7 @@ them and returns a :class:`Prediction`. Heavy models (torch) load only when a ba
 encoder is first used.
 """
 
+from grim._atomic import atomic_write
 from grim.align import AlignConfig, AlignmentResult, AlignmentTrace, IcpRun, align
 from grim.candidates import (
     SamplerConfig,
@@ -56,6 +57,7 @@ __all__ = [
     "DEFAULT_GRIPPER",
     "SOURCES",
     "align",
+    "atomic_write",
     "AlignConfig",
     "AlignmentResult",
     "AlignmentTrace",

@@ -34,7 +34,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` to ``path`` atomically (temporary file, fsync, rename)."""
     import io
 
-    from grim._atomic import atomic_write
+    from grim import atomic_write
 
     path.resolve().parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()

@@ -130,7 +130,7 @@ def prediction_to_json(pred: Any, grasp_format: str = "internal", top: int | Non
 
 
 def _write_json_atomic(path: Path, doc: dict) -> None:
-    from grim._atomic import atomic_write
+    from grim import atomic_write
 
     folder = Path(path).resolve().parent
     if not folder.is_dir():
