@@ -35,8 +35,15 @@ sys.path.insert(0, str(ROOT))
 
 from grim_studio.app import Models, create_app  # noqa: E402
 from grim_studio.draw import pose_to_wxyz_position  # noqa: E402
+from grim_studio.panels.alignment import AlignmentPanel  # noqa: E402
+from grim_studio.panels.base import setv  # noqa: E402
+from grim_studio.panels.demo import DemoPanel  # noqa: E402
+from grim_studio.panels.features import FeaturesPanel  # noqa: E402
+from grim_studio.panels.grasps import GraspsPanel  # noqa: E402
+from grim_studio.panels.memory import MemoryPanel  # noqa: E402
 from grim_studio.panels.memory_view import MEMORY_NODE  # noqa: E402
-from grim_studio.panels.session import setv  # noqa: E402
+from grim_studio.panels.query import QueryPanel  # noqa: E402
+from grim_studio.panels.scene import ScenePanel  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = [
@@ -87,7 +94,7 @@ def summary(xs: list[float]) -> dict[str, float]:
 
 def bench_steps(session: Any) -> dict[str, Any]:
     """Every coarse candidate once, pose-only (ours) and re-sending the cloud (baseline)."""
-    panel = session.alignment_panel
+    panel = session.panel(AlignmentPanel)
     view = session.memory_view
     n = panel.trace.n_distinct
     uploads = session.cloud_uploads(MEMORY_NODE)
@@ -146,41 +153,44 @@ def screenshots(page: Any, session: Any, out: Path) -> list[Path]:
 
     tab("Scene")
     page.get_by_role("button", name="Find objects (remove plane, cluster)").click()
-    wait(lambda: session.scene.labels is not None)
+    scene_panel = session.panel(ScenePanel)
+    wait(lambda: scene_panel.labels is not None)
     shot("scene-segmented")
-    session.callback(session.scene_panel.select_object)(
-        np.flatnonzero(session.scene.labels == session.scene.labels[session.scene.object_index[0]])
+    labels = scene_panel.labels
+    session.callback(scene_panel.select_object)(
+        np.flatnonzero(labels == labels[session.scene.object_index[0]])
     )
     tab("Memory")
-    if "mug" in session.memory_panel.f_object.options:
-        session.callback(setv)(session.memory_panel.f_object, "mug")
-    session.callback(session.memory_panel.show_selected)()
+    memory_panel = session.panel(MemoryPanel)
+    if "mug" in memory_panel.filters.object.options:
+        session.callback(setv)(memory_panel.filters.object, "mug")
+    session.callback(memory_panel.show_selected)()
     shot("memory")
     tab("Query")
     page.get_by_role("button", name="Run query").click()
     wait(lambda: session.query is not None and session.query.prediction is not None, timeout=300)
     shot("query")
     tab("Align")
-    session.callback(session.alignment_panel.show_coarse)(12)
+    session.callback(session.panel(AlignmentPanel).show_coarse)(12)
     shot("align-coarse")
-    session.callback(session.alignment_panel.show_final)()
+    session.callback(session.panel(AlignmentPanel).show_final)()
     tab("Grasps")
     shot("grasps")
     tab("Features")
     page.get_by_role("combobox", name="Colour by").first.click()
     page.get_by_role("option", name="PCA features").click()
-    wait(lambda: session.features_panel.mode_value == "PCA features")
+    wait(lambda: session.panel(FeaturesPanel).mode_value == "PCA features")
     shot("features-pca")
-    setv(session.features_panel.mode, "RGB")
+    setv(session.panel(FeaturesPanel).mode, "RGB")
     tab("Teach")
-    session.callback(session.grasps_panel.show_candidates_now)(False)
+    session.callback(session.panel(GraspsPanel).show_candidates_now)(False)
     obj = session.scene.object_cloud.points
     cam = session.client.camera
     eye = np.asarray(cam.position)
     i = int(
         np.argmin(np.linalg.norm(obj - (obj.mean(axis=0) + 0.3 * (eye - obj.mean(axis=0))), axis=1))
     )
-    session.callback(session.demo_panel.place_at)(i, eye)
+    session.callback(session.panel(DemoPanel).place_at)(i, eye)
     shot("teach")
     return shots
 
@@ -227,7 +237,7 @@ def main() -> None:
                 "n": len(drawn),
             }
             assert page is not None and session is not None
-            session.callback(session.query_panel.run_query)()
+            session.callback(session.panel(QueryPanel).run_query)()
             if session.query is None or session.query.prediction is None:
                 raise RuntimeError(f"the query failed: {session.notifications}")
             result["query_ms"] = {k: round(v, 1) for k, v in session.query.timings_ms.items()}

@@ -27,8 +27,7 @@ from typing import Any, TypeVar
 
 import viser
 
-from grim.errors import InputError, MemoryStoreError
-from grim.memory import MemoryStore
+from grim import InputError, MemoryStore, MemoryStoreError
 
 log = logging.getLogger("grim_studio")
 
@@ -110,20 +109,19 @@ class Models:
         self.backbone_name = backbone
         self.text_model_name = text_model
         self.lock = threading.RLock()
-        self._backbone: Any = None
-        self._text: Any = None
+        self._loaded: dict[str, Any] = {}
+
+    def _load_once(self, kind: str, load: Callable[..., Any], name: str | None) -> Any:
+        """``load(name)`` (``load()`` for the default) the first time, the same model after."""
+        with self.lock:
+            if kind not in self._loaded:
+                self._loaded[kind] = load() if name is None else load(name)
+            return self._loaded[kind]
 
     def backbone(self) -> Any:
         from grim.features import get_backbone
 
-        with self.lock:
-            if self._backbone is None:
-                self._backbone = (
-                    get_backbone()
-                    if self.backbone_name is None
-                    else get_backbone(self.backbone_name)
-                )
-            return self._backbone
+        return self._load_once("backbone", get_backbone, self.backbone_name)
 
     def preload(self) -> None:
         """Load both models now (errors are logged; the first use reports them again)."""
@@ -136,14 +134,7 @@ class Models:
     def text_encoder(self) -> Any:
         from grim.features import get_text_encoder
 
-        with self.lock:
-            if self._text is None:
-                self._text = (
-                    get_text_encoder()
-                    if self.text_model_name is None
-                    else get_text_encoder(self.text_model_name)
-                )
-            return self._text
+        return self._load_once("text", get_text_encoder, self.text_model_name)
 
 
 @dataclass

@@ -72,6 +72,57 @@ def cloud_colors(
     return np.tile(np.asarray(tint, dtype=np.uint8), (n_points, 1))
 
 
+# Distinct colours for clusters (tab10 without its orange, which marks the memory cloud).
+_PALETTE = np.array(
+    [
+        [31, 119, 180],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [188, 189, 34],
+        [23, 190, 207],
+        [127, 127, 127],
+    ],
+    dtype=np.uint8,
+)
+_FADED = np.array([205, 205, 205], dtype=np.uint8)
+
+
+def scene_display_colors(
+    base: np.ndarray, object_index: np.ndarray, labels: np.ndarray | None = None
+) -> np.ndarray:
+    """``(N, 3)`` uint8 colours of a scene cloud: with cluster ``labels`` one distinct colour per
+    cluster (plane / noise ``-1`` grey); otherwise ``base`` with the points outside the target
+    object (``object_index``) faded."""
+    colors = np.array(base, dtype=np.uint8, copy=True)
+    n = len(colors)
+    if labels is not None:
+        return np.where(
+            labels[:, None] >= 0, _PALETTE[np.maximum(labels, 0) % len(_PALETTE)], _FADED
+        )
+    if len(object_index) < n:
+        keep = np.zeros(n, dtype=bool)
+        keep[object_index] = True
+        colors[~keep] = (0.35 * colors[~keep] + 0.65 * _FADED).astype(np.uint8)
+    return colors
+
+
+def object_feature_colors(
+    scene_rgb: np.ndarray | None, n_points: int, object_index: np.ndarray, object_colors: np.ndarray
+) -> np.ndarray:
+    """``(N, 3)`` uint8 colours of a scene whose target object is coloured by its features: the
+    object points get ``object_colors``, the rest faded RGB (grey without colours), so the
+    object stands out."""
+    if scene_rgb is None:
+        out = np.full((n_points, 3), 190, dtype=np.uint8)
+    else:
+        out = (0.3 * scene_rgb.astype(np.float64) + 0.7 * 215.0).astype(np.uint8)
+    out[object_index] = object_colors
+    return out
+
+
 def point_size_for(points: np.ndarray, shown: int | None = None) -> float:
     """A point size (metres) that makes a cloud look solid without overdraw: 1.3 times the
     30th-percentile nearest-neighbour spacing of the drawn points (measured on a fixed subset;

@@ -1,4 +1,4 @@
-"""The one decorator every studio callback goes through (grim_studio.panels.session.guard)."""
+"""The one decorator every studio callback goes through (grim_studio.panels.base.guard)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import threading
 import pytest
 
 from grim.errors import BundleError, GrimError, InputError, LoadError
-from grim_studio.panels.session import error_body, error_title, guard
+from grim_studio.panels.base import error_body, error_title, guard
 
 
 def test_a_failing_callback_becomes_a_notification_and_a_log_line(

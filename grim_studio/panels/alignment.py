@@ -18,27 +18,29 @@ import viser
 import viser.uplot as uplot
 
 from grim.errors import InputError
-from grim_studio.panels.session import setv
+from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.state import QueryResult
 
 if TYPE_CHECKING:
-    from grim.align import AlignmentTrace
-    from grim_studio.panels.session import ClientSession
+    from grim import AlignmentTrace
 
 PLAY_INTERVAL_S = 0.25
 
 
-class AlignmentPanel:
+class AlignmentPanel(Panel):
     """Controls of the *Align* tab."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
+    title = "Align"
+
+    def __init__(self, services: Services) -> None:
+        super().__init__(services)
         self.trace: AlignmentTrace | None = None
         self.order = np.zeros(0, dtype=int)
         self._rank_of = np.zeros(0, dtype=int)
         self._play_stop = threading.Event()
         self._player: threading.Thread | None = None
-        gui = session.client.gui
-        cb = session.callback
+        gui = services.client.gui
+        cb = services.callback
 
         self.info = gui.add_markdown("Run a query (Query tab) to see its alignment here.")
         self.active = "coarse"
@@ -116,6 +118,25 @@ class AlignmentPanel:
         self.playback.on_click(cb(lambda _: self._on_playback(str(self.playback.value))))
         self.final_button.on_click(cb(lambda _: self.show_final()))
 
+    # ---- events ----------------------------------------------------------------------------
+
+    def on_query_changed(self, query: QueryResult | None) -> None:
+        """Overlay the retrieved entry on the scene at GRIM's pose and load its trace."""
+        if query is None or query.prediction is None:
+            self.clear()
+            return
+        pred = query.prediction
+        self.services.memory_view.show(
+            pred.entry,
+            pred.T_scene_from_memory,
+            colors=self.services.features.memory_colors(pred.entry),
+            tint=True,
+        )
+        self.set_trace(pred.alignment.trace)
+
+    def close(self) -> None:
+        self.stop_playing()
+
     # ---- loading a trace -------------------------------------------------------------------
 
     def set_trace(self, trace: AlignmentTrace) -> None:
@@ -139,7 +160,7 @@ class AlignmentPanel:
             f"are refined: {kept}. Length unit {1e3 * trace.scale:.1f} mm; "
             + " · ".join(f"{key} {v:.0f} ms" for key, v in trace.timings_ms.items())
         )
-        with self.session.client.atomic():
+        with self.services.client.atomic():
             self.coarse.max = max(n - 1, 1)
             self.coarse.disabled = False
             self.cost_plot.visible = True
@@ -178,7 +199,7 @@ class AlignmentPanel:
         """Forget the trace (the scene or the query changed)."""
         self.stop_playing()
         self.trace = None
-        with self.session.client.atomic():
+        with self.services.client.atomic():
             self.info.content = "Run a query (Query tab) to see its alignment here."
             self.coarse_info.content = ""
             self.icp_info.content = ""
@@ -212,12 +233,12 @@ class AlignmentPanel:
             setv(self.coarse, int(rank))
             return
         T = self.candidate_pose(rank)
-        self.session.memory_view.set_pose(T)
+        self.services.memory_view.set_pose(T)
         d = int(self.order[rank])
         grid = trace.grid_indices(d)
         deg = np.degrees(trace.euler_grid[int(trace.first_grid_index[d])])
         top = np.flatnonzero(trace.top_indices == d)
-        with self.session.client.atomic():
+        with self.services.client.atomic():
             self.coarse_info.content = (
                 f"Rank **{rank}** of {trace.n_distinct} · grid index **#{int(trace.first_grid_index[d])}**"
                 + (
@@ -234,7 +255,7 @@ class AlignmentPanel:
             current[rank] = costs[rank]
             self.cost_plot.data = (ranks, costs, tops, current)
         self._set_active("coarse")
-        self.session.record_time("coarse_step", time.perf_counter() - t0)
+        self.services.record_time("coarse_step", time.perf_counter() - t0)
 
     def _on_icp_start(self, _: viser.GuiEvent) -> None:
         if self.trace is None or not self.trace.icp_runs:
@@ -265,11 +286,11 @@ class AlignmentPanel:
         if int(self.icp.value) != k:  # move the slider; its callback comes back here
             setv(self.icp, k)
             return
-        self.session.memory_view.set_pose(run.transforms[k])
+        self.services.memory_view.set_pose(run.transforms[k])
         it, fit, rmse = self._icp_data
         current = np.full_like(fit, np.nan)
         current[k] = fit[k]
-        with self.session.client.atomic():
+        with self.services.client.atomic():
             self.icp_info.content = (
                 f"Iteration **{k}** of {run.n_iterations} · fitness **{run.fitness[k]:.3f}** · "
                 f"RMSE **{1e3 * run.rmse[k]:.2f} mm**"
@@ -335,19 +356,21 @@ class AlignmentPanel:
 
         def run() -> None:
             while not stop.wait(PLAY_INTERVAL_S):
-                if not self.session.callback(one_step)():
+                if not self.services.callback(one_step)():
                     break
 
         self._player = threading.Thread(target=run, name="grim-align-play", daemon=True)
         self._player.start()
 
     def stop_playing(self) -> None:
-        """Stop playback (never waits for the player, which may be waiting for our lock)."""
+        """Stop playback (never waits for the player, which may be waiting for our lock: it
+        sees the stop before its next step and ends)."""
         self._play_stop.set()
-        self._player = None
 
     @property
     def playing(self) -> bool:
+        """Whether the player thread still runs (after :meth:`stop_playing` it ends without
+        another step)."""
         return self._player is not None and self._player.is_alive()
 
     def _need_trace(self) -> AlignmentTrace:

@@ -7,18 +7,14 @@ from __future__ import annotations
 import re
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import viser
 
+from grim import export_bundle, import_bundle
 from grim.errors import BundleError, InputError
-from grim.memory import export_bundle, import_bundle
-from grim_studio.panels.session import setv
+from grim_studio.panels.base import FilterDropdowns, Panel, Services
 
-if TYPE_CHECKING:
-    from grim_studio.panels.session import ClientSession
-
-ALL = "(all)"
 MAX_BUNDLE_UPLOAD_BYTES = 512 * 1024 * 1024
 
 
@@ -29,25 +25,25 @@ def bundle_filename(object_name: str | None, task: str | None, source: str | Non
     return f"grim-{slug}.zip"
 
 
-class BundlesPanel:
+class BundlesPanel(Panel):
     """Controls of the *Bundles* tab."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
+    title = "Bundles"
+
+    def __init__(self, services: Services) -> None:
+        super().__init__(services)
         self.summaries: list[Any] = []
         self.last_export: bytes | None = None
-        gui = session.client.gui
-        cb = session.callback
+        gui = services.client.gui
+        cb = services.callback
 
         with gui.add_folder("Export"):
-            self.f_object = gui.add_dropdown("Object", (ALL,))
-            self.f_task = gui.add_dropdown("Task", (ALL,))
-            self.f_source = gui.add_dropdown("Source", (ALL,))
+            self.filters = FilterDropdowns(gui)
             self.selection = gui.add_markdown("")
             self.export_button = gui.add_button(
                 "Export bundle (download)", icon=viser.Icon.DOWNLOAD
             )
-        with gui.add_folder("Import", visible=not session.read_only):
+        with gui.add_folder("Import", visible=not services.read_only):
             gui.add_markdown(
                 "Upload a `.zip` bundle: it is checked completely before anything is written."
             )
@@ -56,56 +52,40 @@ class BundlesPanel:
             )
             self.import_result = gui.add_markdown("")
 
-        for f in (self.f_object, self.f_task, self.f_source):
-            f.on_update(cb(lambda _: self._update_selection()))
+        self.filters.on_update(cb(lambda _: self._update_selection()))
         self.export_button.on_click(cb(lambda _: self.export()))
         self.upload.on_upload(cb(lambda _: self._on_upload()))
         self.refresh()
 
+    def on_memory_changed(self) -> None:
+        self.refresh()
+
     def refresh(self) -> None:
-        self.summaries = self.session.app.memory.read(lambda s: s.summaries())
-        with self.session.client.atomic():
-            for handle, key in (
-                (self.f_object, "object_name"),
-                (self.f_task, "task"),
-                (self.f_source, "source"),
-            ):
-                options = (ALL, *sorted({getattr(s, key) for s in self.summaries}))
-                current = handle.value if handle.value in options else ALL
-                handle.options = options
-                setv(handle, current)
+        """Re-read the summaries and offer their objects, tasks and sources as filters."""
+        self.summaries = self.services.memory.read(lambda s: s.summaries())
+        with self.services.client.atomic():
+            self.filters.set_summaries(self.summaries)
             self._update_selection()
 
-    def _filters(self) -> tuple[str | None, str | None, str | None]:
-        def val(h: Any) -> str | None:
-            return None if h.value == ALL else str(h.value)
-
-        return val(self.f_object), val(self.f_task), val(self.f_source)
-
     def _update_selection(self) -> None:
-        obj, task, src = self._filters()
-        n = sum(
-            1
-            for s in self.summaries
-            if obj in (None, s.object_name) and task in (None, s.task) and src in (None, s.source)
-        )
+        n = sum(1 for s in self.summaries if self.filters.matches(s))
         self.selection.content = f"**{n}** of {len(self.summaries)} entries selected"
         self.export_button.disabled = n == 0
 
     def export(self) -> bytes:
         """Export the selection and send it to this tab as a download; returns the bytes."""
-        obj, task, src = self._filters()
+        obj, task, src = self.filters.values()
         with tempfile.TemporaryDirectory(prefix="grim-export-") as tmp:
             out = Path(tmp) / "bundle.zip"
-            manifest = self.session.app.memory.read(
+            manifest = self.services.memory.read(
                 lambda s: export_bundle(s, out, object_name=obj, task=task, source=src)
             )
             data = out.read_bytes()
         name = bundle_filename(obj, task, src)
         self.last_export = data
-        self.session.client.send_file_download(name, data, save_immediately=True)
+        self.services.client.send_file_download(name, data, save_immediately=True)
         n = len(manifest.entries)
-        self.session.notify(
+        self.services.notify(
             "Bundle exported", f"{name}: {n} entries, {len(data) / 1e6:.2f} MB", seconds=5
         )
         return data
@@ -118,13 +98,12 @@ class BundlesPanel:
                 f"{name}: {len(file.content)} bytes is over the {MAX_BUNDLE_UPLOAD_BYTES} byte limit"
             )
         try:
-            ids = self.session.app.memory.write(lambda s: import_bundle(s, file.content, name=name))
+            ids = self.services.memory.write(lambda s: import_bundle(s, file.content, name=name))
         except BundleError as exc:
             self.import_result.content = f"**Refused** `{name}`: {exc}"
             raise
         self.import_result.content = f"Imported **{len(ids)}** entries from `{name}`: " + ", ".join(
             f"`{i}`" for i in ids[:10]
         )
-        self.session.notify("Bundle imported", f"{len(ids)} entries from {name}", seconds=5)
-        self.session.memory_panel.refresh()
-        self.refresh()
+        self.services.notify("Bundle imported", f"{len(ids)} entries from {name}", seconds=5)
+        self.services.memory_changed()

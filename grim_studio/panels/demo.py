@@ -10,7 +10,7 @@ revision of the retrieved entry, mapped into that entry's frame with the alignme
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import viser
@@ -26,22 +26,21 @@ from grim_studio.draw import (
     pose_to_wxyz_position,
     wxyz_position_to_pose,
 )
-from grim_studio.panels.session import setv
-
-if TYPE_CHECKING:
-    from grim_studio.panels.session import ClientSession
+from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.state import QueryResult, SceneState
 
 GIZMO_NODE = "/demo/gizmo"
 GRIPPER_NODE = "/demo/gizmo/gripper"
 MARKER_NODE = "/demo/clicked"
 
 
-class DemoPanel:
+class DemoPanel(Panel):
     """Controls of the *Teach* tab."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
-        self.armed = False
+    title = "Teach"
+
+    def __init__(self, services: Services) -> None:
+        super().__init__(services)
         self.clicked_point: np.ndarray | None = None
         self.clicked_index: int | None = None
         self.pose: np.ndarray | None = None
@@ -49,9 +48,9 @@ class DemoPanel:
         self._normals: tuple[int, np.ndarray] | None = None
         self._gizmo: viser.TransformControlsHandle | None = None
         self._gripper: viser.MeshHandle | None = None
-        gui = session.client.gui
-        cb = session.callback
-        ro = session.read_only
+        gui = services.client.gui
+        cb = services.callback
+        ro = services.read_only
 
         self.info = gui.add_markdown(
             "Read-only studio: demonstrations cannot be saved."
@@ -75,7 +74,7 @@ class DemoPanel:
         self.depth = gui.add_slider(
             "Depth past the surface (m)", -0.02, 0.04, 0.001, 0.0, visible=not ro
         )
-        self.task = gui.add_text("Task", session.app.config.task, visible=not ro)
+        self.task = gui.add_text("Task", services.config.task, visible=not ro)
         self.object_name = gui.add_text("Object name", "", visible=not ro)
         self.save_new = gui.add_button(
             "Save as new entry", icon=viser.Icon.DEVICE_FLOPPY, disabled=True, visible=not ro
@@ -92,49 +91,55 @@ class DemoPanel:
         self.save_correction.on_click(cb(lambda _: self.save_as_correction()))
         self.clear_button.on_click(cb(lambda _: self._clear()))
 
-    # ---- state changes from other panels ------------------------------------------------------
+    # ---- events ----------------------------------------------------------------------------
 
-    def scene_changed(self) -> None:
+    def on_scene_changed(self, scene: SceneState | None) -> None:
+        self.set_armed(False)
         self._clear()
         self._normals = None
-        self.arm_button.disabled = self.session.scene is None or self.session.read_only
-        scene = self.session.scene
+        self.arm_button.disabled = scene is None or self.services.read_only
         if scene is not None and not self.object_name.value:
             setv(self.object_name, scene.name.rsplit(".", 1)[0])
-        self.query_changed()
+        if scene is not None and scene.tasks and not self.task.value.strip():
+            setv(self.task, scene.tasks[0])  # the example scene's suggested task
 
-    def query_changed(self) -> None:
-        q = self.session.query
+    def on_query_changed(self, query: QueryResult | None) -> None:
+        self._update_correction()
+        if query is not None:
+            setv(self.task, query.task)
+            if query.entry is not None:
+                setv(self.object_name, query.entry.object_name)
+
+    def _update_correction(self) -> None:
+        """*Save correction* needs a placed gripper and a retrieved, aligned entry."""
+        q = self.services.query
         has_entry = q is not None and q.entry is not None and q.alignment is not None
         self.save_correction.disabled = not (has_entry and self.pose is not None)
-        if q is not None:
-            setv(self.task, q.task)
-            if q.entry is not None:
-                setv(self.object_name, q.entry.object_name)
-
-    def refresh(self) -> None:
-        """The memory changed elsewhere: nothing to redraw here."""
 
     # ---- clicking --------------------------------------------------------------------------
 
+    @property
+    def armed(self) -> bool:
+        """Whether the next click in the 3D view places the gripper."""
+        return self.services.clicks.is_armed("demo")
+
     def set_armed(self, on: bool) -> None:
-        if on and self.session.scene is None:
+        if on and self.services.scene is None:
             raise InputError("load a scene first (Scene tab)")
-        self.armed = on
         self.arm_button.label = (
             "Cancel clicking" if on else "Click on the object to place a gripper"
         )
         self.arm_button.color = "orange" if on else None
         if on:
             self.info.content = "Click on the scene object where the fingers should close."
-            # The candidate grippers would hide the object and catch the clicks.
-            self.session.grasps_panel.show_candidates_now(False)
-        self.session.update_click_mode()
+            self.services.clicks.arm("demo", self.handle_click)
+        else:
+            self.services.clicks.disarm("demo")
 
     def _object_normals(self) -> np.ndarray:
         from grim.candidates import estimate_normals
 
-        scene = self.session.scene
+        scene = self.services.scene
         assert scene is not None
         obj = scene.object_cloud
         key = id(scene.object_index)
@@ -145,15 +150,15 @@ class DemoPanel:
 
     def handle_click(self, event: viser.SceneClickEvent) -> None:
         """A click in click mode: place the gripper at the picked surface point."""
-        scene = self.session.scene
+        scene = self.services.scene
         if scene is None:
             return
         obj = scene.object_cloud
         hit = pick_point(
-            obj.points, event.ray_origin, event.ray_direction, self.session.pick_tolerance()
+            obj.points, event.ray_origin, event.ray_direction, self.services.pick_tolerance()
         )
         if hit is None:
-            self.session.notify(
+            self.services.notify(
                 "Missed the object",
                 "Click on a point of the scene object.",
                 color="yellow",
@@ -166,14 +171,14 @@ class DemoPanel:
     def place_at(self, index: int, eye: np.ndarray) -> np.ndarray:
         """Put the gripper on object point ``index``, approaching along the inward normal as
         seen from ``eye`` (the camera position); returns the pose."""
-        scene = self.session.scene
+        scene = self.services.scene
         assert scene is not None
         p = scene.object_cloud.points[index].astype(np.float64)
         n = self._object_normals()[index]
         if float(n @ (eye - p)) < 0:  # the outward normal faces the camera
             n = -n
         cam_R = wxyz_position_to_pose(
-            self.session.client.camera.wxyz, self.session.client.camera.position
+            self.services.client.camera.wxyz, self.services.client.camera.position
         )[:3, :3]
         R = default_demo_frame(-n, cam_R[:, 0])
         T = np.eye(4)
@@ -190,15 +195,15 @@ class DemoPanel:
 
     def _draw_gizmo(self) -> None:
         assert self.pose is not None
-        scn = self.session.client.scene
+        scn = self.services.client.scene
         wxyz, pos = pose_to_wxyz_position(self.pose)
         if self._gizmo is None:
             self._gizmo = scn.add_transform_controls(
                 GIZMO_NODE, scale=0.08, line_width=3.0, wxyz=wxyz, position=pos, depth_test=False
             )
-            self._gizmo.on_update(self.session.callback(self._on_gizmo))
+            self._gizmo.on_update(self.services.callback(self._on_gizmo))
         else:
-            with self.session.client.atomic():
+            with self.services.client.atomic():
                 self._gizmo.wxyz = wxyz
                 self._gizmo.position = pos
         self._redraw_gripper()
@@ -208,13 +213,13 @@ class DemoPanel:
             )
         self.save_new.disabled = False
         self.clear_button.disabled = False
-        self.query_changed()
+        self._update_correction()
 
     def _redraw_gripper(self) -> None:
         if self._gizmo is None:
             return
         verts, faces = gripper_mesh(float(self.width.value))
-        self._gripper = self.session.client.scene.add_mesh_simple(
+        self._gripper = self.services.client.scene.add_mesh_simple(
             GRIPPER_NODE, verts, faces, color=DEMO_COLOR, opacity=0.9
         )
 
@@ -247,7 +252,7 @@ class DemoPanel:
             self._gizmo.remove()
         self._gizmo = None
         self._gripper = None
-        handle = self.session.client.scene.get_handle_by_name(MARKER_NODE)
+        handle = self.services.client.scene.get_handle_by_name(MARKER_NODE)
         if handle is not None:
             handle.remove()
         self.pose = None
@@ -274,14 +279,14 @@ class DemoPanel:
 
     def save_as_new(self) -> MemoryEntry:
         """Store the scene object (cloud + features) with the placed grasp as a new entry."""
-        session = self.session
+        services = self.services
         grasp = self.current_grasp()
         task, obj = self._texts()
-        scene = session.scene
+        scene = services.scene
         assert scene is not None
-        cloud = session.features_panel.ensure_featurized()
-        enc = session.app.models.text_encoder()
-        with session.app.models.lock:
+        cloud = services.features.ensure()
+        enc = services.models.text_encoder()
+        with services.models.lock:
             emb = enc.encode([task])[0]
 
         def add(store: object) -> MemoryEntry:
@@ -298,18 +303,18 @@ class DemoPanel:
             )
             return store.add(entry)  # type: ignore[attr-defined,no-any-return]
 
-        saved = session.app.memory.write(add)
+        saved = services.memory.write(add)
         self.saved.append(saved)
-        session.notify(
+        services.notify(
             "Demonstration saved", f"new entry {saved.id}: {obj} · {task}", color="green", seconds=5
         )
-        session.memory_panel.refresh()
+        services.memory_changed()
         return saved
 
     def save_as_correction(self) -> MemoryEntry:
         """Store the placed grasp as a new revision of the retrieved entry (in its frame)."""
-        session = self.session
-        q = session.query
+        services = self.services
+        q = services.query
         if q is None or q.entry is None or q.alignment is None:
             raise InputError("run a query first: a correction revises the retrieved entry")
         grasp_scene = self.current_grasp()
@@ -317,7 +322,7 @@ class DemoPanel:
         T_memory_from_scene = np.linalg.inv(q.alignment.T_scene_from_memory)
         grasp_memory = Grasp(T_memory_from_scene @ grasp_scene.pose, grasp_scene.width)
         entry = q.entry
-        note = f"[grasp corrected in GRIM Studio on scene {session.scene.name if session.scene else '?'!r} ({utc_now()})]"
+        note = f"[grasp corrected in GRIM Studio on scene {services.scene.name if services.scene else '?'!r} ({utc_now()})]"
         changes: dict[str, Any] = {
             "grasp": grasp_memory,
             "provenance": f"{entry.provenance}\n{note}" if entry.provenance else note,
@@ -325,17 +330,17 @@ class DemoPanel:
         if obj != entry.object_name:
             changes["object_name"] = obj
         if task != entry.task:
-            enc = session.app.models.text_encoder()
-            with session.app.models.lock:
+            enc = services.models.text_encoder()
+            with services.models.lock:
                 changes["task_embedding"] = enc.encode([task])[0]
             changes["task"] = task
             changes["text_model"] = enc.id
-        saved = session.app.memory.write(lambda s: s.correct(entry.id, **changes))
+        saved = services.memory.write(lambda s: s.correct(entry.id, **changes))
         self.saved.append(saved)
-        session.memory_panel.refresh()
-        # Show GRIM's answer with the corrected entry (the retrieval ranking is kept).
-        session.query_panel.transfer_from(saved.id)
-        session.notify(
+        services.memory_changed()
+        # Show GRIM's answer from the corrected entry (same query, same candidates).
+        services.transfer_from(saved.id)
+        services.notify(
             "Correction saved",
             f"{saved.id} is now revision {saved.revision}",
             color="green",

@@ -4,7 +4,7 @@ drawn distinctly, a click on a gripper shows its score components, and a top-k t
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import viser
@@ -21,11 +21,8 @@ from grim_studio.draw import (
     rotations_to_wxyz,
     score_colors,
 )
-from grim_studio.panels.session import setv
-
-if TYPE_CHECKING:
-    from grim_studio.panels.query import QueryResult
-    from grim_studio.panels.session import ClientSession
+from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.state import QueryResult
 
 SCORES = {"S_final": "s_final", "S_task": "s_task", "S_geo": "s_geo"}
 CANDIDATES_NODE = "/grasps/candidates"
@@ -36,17 +33,19 @@ WIDTH_BIN = 0.005
 """Candidates are drawn at their opening rounded to this (one batched mesh per bin)."""
 
 
-class GraspsPanel:
+class GraspsPanel(Panel):
     """Controls of the *Grasps* tab."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
+    title = "Grasps"
+
+    def __init__(self, services: Services) -> None:
+        super().__init__(services)
         self.ranked: Any = None
         self._shown = np.zeros(0, dtype=int)
         self.clicked: int | None = None
         self._nodes: dict[str, Any] = {}
-        gui = session.client.gui
-        cb = session.callback
+        gui = services.client.gui
+        cb = services.callback
         self.info = gui.add_markdown("Run a query (Query tab) to see the candidate grasps.")
         self.score = gui.add_dropdown("Colour by", tuple(SCORES), initial_value="S_final")
         self.count = gui.add_slider("Shown (best first)", 1, 500, 1, 15, disabled=True)
@@ -64,6 +63,18 @@ class GraspsPanel:
         self.show_chosen.on_update(cb(lambda _: self._visibility()))
         self.show_memory.on_update(cb(lambda _: self._visibility()))
 
+    # ---- events ----------------------------------------------------------------------------
+
+    def on_query_changed(self, query: QueryResult | None) -> None:
+        if query is None or query.prediction is None:
+            self.clear()
+        else:
+            self.set_result(query)
+
+    def on_click_mode(self, armed: bool) -> None:
+        if armed:  # the candidate grippers would hide the scene and catch the clicks
+            self.show_candidates_now(False)
+
     # ---- results ---------------------------------------------------------------------------
 
     def set_result(self, q: QueryResult) -> None:
@@ -77,7 +88,7 @@ class GraspsPanel:
             self.info.content = "No candidate grasp was found on the scene object."
             self._remove_all()
             return
-        with self.session.client.atomic():
+        with self.services.client.atomic():
             self.count.max = max(n, 2)
             setv(self.count, min(int(self.count.value), n))
             self.count.disabled = False
@@ -142,7 +153,7 @@ class GraspsPanel:
             verts, faces = gripper_mesh(
                 float(np.clip(b * WIDTH_BIN, 0.0, DEFAULT_GRIPPER.max_width))
             )
-            handle = self.session.client.scene.add_batched_meshes_simple(
+            handle = self.services.client.scene.add_batched_meshes_simple(
                 f"{CANDIDATES_NODE}/w{int(b)}",
                 verts,
                 faces,
@@ -154,7 +165,7 @@ class GraspsPanel:
                 cast_shadow=False,
                 receive_shadow=False,
             )
-            handle.on_click(self.session.callback(self._click_handler(members)))
+            handle.on_click(self.services.callback(self._click_handler(members)))
             self._nodes[f"candidates/w{int(b)}"] = handle
         self.colorbar.content = colorbar_html(
             f"{self.score.value} of the {k} shown candidates", lo, hi
@@ -169,38 +180,48 @@ class GraspsPanel:
         return on_click
 
     def _draw_special(self) -> None:
-        scn = self.session.client.scene
-        for key in ("transferred", "chosen"):
+        """The transferred grasp G_S (magenta) and the chosen grasp (red, drawn a bit larger so
+        it shows around a candidate at the same pose)."""
+        transferred = self.ranked.transferred
+        best = self.ranked_grasps().take(0)
+        for key, node, pose, width, color, box, opacity, scale in (
+            (
+                "transferred",
+                TRANSFERRED_NODE,
+                transferred.pose,
+                transferred.width,
+                TRANSFERRED_COLOR,
+                self.show_transferred,
+                0.75,
+                1.0,
+            ),
+            (
+                "chosen",
+                CHOSEN_NODE,
+                best.poses()[0],
+                float(best.widths[0]),
+                CHOSEN_COLOR,
+                self.show_chosen,
+                None,
+                1.08,
+            ),
+        ):
             old = self._nodes.pop(key, None)
             if old is not None:
                 old.remove()
-        transferred = self.ranked.transferred
-        verts, faces = gripper_mesh(transferred.width)
-        wxyz, pos = pose_to_wxyz_position(transferred.pose)
-        self._nodes["transferred"] = scn.add_mesh_simple(
-            TRANSFERRED_NODE,
-            verts,
-            faces,
-            color=TRANSFERRED_COLOR,
-            wxyz=wxyz,
-            position=pos,
-            opacity=0.75,
-            visible=bool(self.show_transferred.value),
-        )
-        grasps = self.ranked_grasps()
-        best = grasps.take(0)
-        verts, faces = gripper_mesh(float(best.widths[0]))
-        wxyz, pos = pose_to_wxyz_position(best.poses()[0])
-        self._nodes["chosen"] = scn.add_mesh_simple(
-            CHOSEN_NODE,
-            verts,
-            faces,
-            color=CHOSEN_COLOR,
-            wxyz=wxyz,
-            position=pos,
-            scale=1.08,
-            visible=bool(self.show_chosen.value),
-        )
+            verts, faces = gripper_mesh(width)
+            wxyz, pos = pose_to_wxyz_position(pose)
+            self._nodes[key] = self.services.client.scene.add_mesh_simple(
+                node,
+                verts,
+                faces,
+                color=color,
+                wxyz=wxyz,
+                position=pos,
+                opacity=opacity,
+                scale=scale,
+                visible=bool(box.value),
+            )
 
     def show_candidates_now(self, visible: bool) -> None:
         """Show or hide the candidate grippers (and tick the box accordingly)."""
@@ -217,7 +238,7 @@ class GraspsPanel:
         for key, node in self._nodes.items():
             if key.startswith("candidates"):
                 node.visible = bool(self.show_candidates.value)
-        mv = self.session.memory_view
+        mv = self.services.memory_view
         if mv.handle is not None:
             mv.handle.visible = bool(self.show_memory.value)
 

@@ -3,7 +3,7 @@ its task / object text (a new revision), delete (to the trash) and restore."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import viser
@@ -11,12 +11,8 @@ import viser
 from grim.errors import InputError
 from grim.types import MemoryEntry
 from grim_studio.draw import html_table
-from grim_studio.panels.session import setv
+from grim_studio.panels.base import FilterDropdowns, Panel, Services, setv
 
-if TYPE_CHECKING:
-    from grim_studio.panels.session import ClientSession
-
-ALL = "(all)"
 NONE = "(memory is empty)"
 
 
@@ -25,47 +21,47 @@ def entry_label(summary: Any) -> str:
     return f"{summary.id} · {summary.object_name} · {summary.task}"
 
 
-class MemoryPanel:
+class MemoryPanel(Panel):
     """Controls of the *Memory* tab."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
+    title = "Memory"
+
+    def __init__(self, services: Services) -> None:
+        super().__init__(services)
         self.summaries: list[Any] = []
         self.filtered: list[Any] = []
         self.deleted: list[str] = []
         self.shown_id: str | None = None
-        gui = session.client.gui
-        cb = session.callback
+        gui = services.client.gui
+        cb = services.callback
+        ro = services.read_only
 
         self.counts = gui.add_markdown("")
         with gui.add_folder("Filter"):
-            self.f_object = gui.add_dropdown("Object", (ALL,))
-            self.f_task = gui.add_dropdown("Task", (ALL,))
-            self.f_source = gui.add_dropdown("Source", (ALL,))
+            self.filters = FilterDropdowns(gui)
         self.table = gui.add_html("")
         with gui.add_folder("Entry"):
             self.entry = gui.add_dropdown("Entry", (NONE,), disabled=True)
             self.entry_info = gui.add_markdown("")
             self.show_button = gui.add_button("Show beside the scene", disabled=True)
             self.hide_button = gui.add_button("Hide", disabled=True)
-            self.edit_object = gui.add_text("New object name", "", visible=not session.read_only)
-            self.edit_task = gui.add_text("New task", "", visible=not session.read_only)
+            self.edit_object = gui.add_text("New object name", "", visible=not ro)
+            self.edit_task = gui.add_text("New task", "", visible=not ro)
             self.save_edit = gui.add_button(
-                "Save edit (new revision)", disabled=True, visible=not session.read_only
+                "Save edit (new revision)", disabled=True, visible=not ro
             )
             self.delete_button = gui.add_button(
                 "Delete (to the trash)",
                 color="red",
                 icon=viser.Icon.TRASH,
                 disabled=True,
-                visible=not session.read_only,
+                visible=not ro,
             )
-        with gui.add_folder("Trash", expand_by_default=False, visible=not session.read_only):
+        with gui.add_folder("Trash", expand_by_default=False, visible=not ro):
             self.trash = gui.add_dropdown("Deleted entry", ("(trash is empty)",), disabled=True)
             self.restore_button = gui.add_button("Restore", icon=viser.Icon.RESTORE, disabled=True)
 
-        for f in (self.f_object, self.f_task, self.f_source):
-            f.on_update(cb(lambda _: self._apply_filter()))
+        self.filters.on_update(cb(lambda _: self._apply_filter()))
         self.entry.on_update(cb(lambda _: self._entry_selected()))
         self.show_button.on_click(cb(lambda _: self.show_selected()))
         self.hide_button.on_click(cb(lambda _: self._hide()))
@@ -76,21 +72,15 @@ class MemoryPanel:
 
     # ---- listing ---------------------------------------------------------------------------
 
+    def on_memory_changed(self) -> None:
+        self.refresh()
+
     def refresh(self) -> None:
         """Re-read the summaries (cheap: metadata only) and redraw the lists."""
-        mem = self.session.app.memory
+        mem = self.services.memory
         self.summaries, self.deleted = mem.read(lambda s: (s.summaries(), s.deleted_ids()))
-        with self.session.client.atomic():
-            for handle, key in (
-                (self.f_object, "object_name"),
-                (self.f_task, "task"),
-                (self.f_source, "source"),
-            ):
-                values = sorted({getattr(s, key) for s in self.summaries})
-                options = (ALL, *values)
-                current = handle.value if handle.value in options else ALL
-                handle.options = options
-                setv(handle, current)
+        with self.services.client.atomic():
+            self.filters.set_summaries(self.summaries)
             self._apply_filter()
             if self.deleted:
                 self.trash.options = tuple(self.deleted)
@@ -102,14 +92,7 @@ class MemoryPanel:
                 self.restore_button.disabled = True
 
     def _apply_filter(self) -> None:
-        def ok(s: Any) -> bool:
-            return (
-                self.f_object.value in (ALL, s.object_name)
-                and self.f_task.value in (ALL, s.task)
-                and self.f_source.value in (ALL, s.source)
-            )
-
-        self.filtered = [s for s in self.summaries if ok(s)]
+        self.filtered = [s for s in self.summaries if self.filters.matches(s)]
         n, k = len(self.summaries), len(self.filtered)
         by_source: dict[str, int] = {}
         for s in self.summaries:
@@ -165,7 +148,7 @@ class MemoryPanel:
         s = self.selected_summary()
         if s is None:
             raise InputError("choose an entry first")
-        entry = self.session.app.memory.read(lambda st: st.get(s.id))
+        entry = self.services.memory.read(lambda st: st.get(s.id))
         self.show_entry(entry)
         return entry
 
@@ -173,23 +156,21 @@ class MemoryPanel:
         """Draw ``entry`` beside the scene object (to its +x side), with its grasp."""
         from grim_studio.draw import wxyz_position_to_pose
 
-        cam = self.session.client.camera
+        cam = self.services.client.camera
         right = wxyz_position_to_pose(cam.wxyz, cam.position)[:3, 0]
         right = right - right[2] * np.array([0.0, 0.0, 1.0])  # keep the two objects level
         if np.linalg.norm(right) < 1e-6:
             right = np.array([1.0, 0.0, 0.0])
-        T = beside_pose(
-            entry, self.session.scene.object_cloud.points if self.session.scene else None, right
-        )
-        self.session.memory_view.show(
-            entry, T, colors=self.session.features_panel.memory_colors(entry)
-        )
-        self.session.memory_view.show_grasp(True)
+        scene = self.services.scene
+        T = beside_pose(entry, scene.object_cloud.points if scene else None, right)
+        view = self.services.memory_view
+        view.show(entry, T, colors=self.services.features.memory_colors(entry))
+        view.show_grasp(True)
         self.shown_id = entry.id
         self.hide_button.disabled = False
 
     def _hide(self) -> None:
-        self.session.memory_view.hide()
+        self.services.memory_view.hide()
         self.shown_id = None
         self.hide_button.disabled = True
 
@@ -207,37 +188,37 @@ class MemoryPanel:
             changes["object_name"] = obj
         if task != s.task:
             changes["task"] = task
-            enc = self.session.app.models.text_encoder()
-            with self.session.app.models.lock:
+            enc = self.services.models.text_encoder()
+            with self.services.models.lock:
                 changes["task_embedding"] = enc.encode([task])[0]
             changes["text_model"] = enc.id
         if not changes:
             raise InputError("nothing changed: edit the object name or the task first")
-        new = self.session.app.memory.write(lambda st: st.correct(s.id, **changes))
-        self.session.notify("Entry updated", f"{new.id} is now revision {new.revision}", seconds=4)
-        self.refresh()
+        new = self.services.memory.write(lambda st: st.correct(s.id, **changes))
+        self.services.notify("Entry updated", f"{new.id} is now revision {new.revision}", seconds=4)
+        self.services.memory_changed()
 
     def _delete(self) -> None:
         s = self.selected_summary()
         if s is None:
             raise InputError("choose an entry first")
-        self.session.app.memory.write(lambda st: st.delete(s.id))
+        self.services.memory.write(lambda st: st.delete(s.id))
         if self.shown_id == s.id:
             self._hide()
-        self.session.notify(
+        self.services.notify(
             "Entry deleted",
             f"{s.id} moved to the trash (Trash → Restore brings it back)",
             seconds=5,
         )
-        self.refresh()
+        self.services.memory_changed()
 
     def _restore(self) -> None:
         eid = self.trash.value
         if eid not in self.deleted:
             raise InputError("choose a deleted entry first")
-        self.session.app.memory.write(lambda st: st.restore(eid))
-        self.session.notify("Entry restored", eid, seconds=4)
-        self.refresh()
+        self.services.memory.write(lambda st: st.restore(eid))
+        self.services.notify("Entry restored", eid, seconds=4)
+        self.services.memory_changed()
 
 
 def beside_pose(

@@ -7,7 +7,7 @@ never re-sends the cloud.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import numpy as np
 import viser
@@ -23,18 +23,22 @@ from grim_studio.draw import (
     pose_to_wxyz_position,
 )
 
-if TYPE_CHECKING:
-    from grim_studio.panels.session import ClientSession
-
 MEMORY_NODE = "/memory/cloud"
 MEMORY_GRASP_NODE = "/memory/cloud/grasp"
 
 
 class MemoryView:
-    """Shows at most one memory entry in the 3D view."""
+    """Shows at most one memory entry in the 3D view (a service of the tab's session)."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        add_cloud: Callable[..., viser.PointCloudHandle],
+        max_points: int,
+    ) -> None:
+        self.client = client
+        self._add_cloud = add_cloud
+        self.max_points = max_points
         self.entry: MemoryEntry | None = None
         self.handle: viser.PointCloudHandle | None = None
         self._grasp: viser.MeshHandle | None = None
@@ -73,12 +77,10 @@ class MemoryView:
         ):
             self.entry = entry
             cloud = entry.cloud
-            self._display_idx = display_indices(
-                len(cloud), self.session.app.config.max_display_points
-            )
+            self._display_idx = display_indices(len(cloud), self.max_points)
             cols = self._colors(colors)
             wxyz, pos = pose_to_wxyz_position(T_world_from_memory)
-            self.handle = self.session.add_cloud(
+            self.handle = self._add_cloud(
                 MEMORY_NODE,
                 cloud.points[self._display_idx],
                 cols[self._display_idx],
@@ -89,7 +91,7 @@ class MemoryView:
             )
             verts, faces = gripper_mesh(entry.grasp.width)
             gw, gp = pose_to_wxyz_position(entry.grasp.pose)
-            self._grasp = self.session.client.scene.add_mesh_simple(
+            self._grasp = self.client.scene.add_mesh_simple(
                 MEMORY_GRASP_NODE,
                 verts,
                 faces,
@@ -110,7 +112,7 @@ class MemoryView:
         if self.handle is None:
             return
         wxyz, pos = pose_to_wxyz_position(T_world_from_memory)
-        with self.session.client.atomic():
+        with self.client.atomic():
             self.handle.wxyz = wxyz
             self.handle.position = pos
         self.pose = np.asarray(T_world_from_memory, dtype=np.float64).copy()

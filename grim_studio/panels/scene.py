@@ -8,51 +8,25 @@ over ``max_display_points`` are drawn from a fixed subset; every computation use
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import viser
 
 from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
-from grim_studio.draw import (
-    cloud_colors,
-    display_indices,
-    pick_point,
-    point_size_for,
-    wxyz_position_to_pose,
-)
-from grim_studio.panels.session import SceneState, setv
-
-if TYPE_CHECKING:
-    from grim_studio.panels.session import ClientSession
+from grim_studio.draw import pick_point, wxyz_position_to_pose
+from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.state import SceneState
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npz", ".npy")
 """File types the loaders read (and the upload button accepts)."""
 
 MAX_UPLOAD_BYTES = 200 * 1024 * 1024
 
-SCENE_NODE = "/scene/cloud"
 CROP_NODE = "/scene/crop"
-
-# Distinct colours for clusters (tab10 without its orange, which marks the memory cloud).
-_PALETTE = np.array(
-    [
-        [31, 119, 180],
-        [44, 160, 44],
-        [214, 39, 40],
-        [148, 103, 189],
-        [140, 86, 75],
-        [227, 119, 194],
-        [188, 189, 34],
-        [23, 190, 207],
-        [127, 127, 127],
-    ],
-    dtype=np.uint8,
-)
-_FADED = np.array([205, 205, 205], dtype=np.uint8)
 
 
 def list_examples(folder: Path) -> list[Path]:
@@ -175,19 +149,23 @@ def read_frame_folder(folder: Path) -> Frame:
     )
 
 
-class ScenePanel:
+class ScenePanel(Panel):
     """Controls of the *Scene* tab."""
 
-    def __init__(self, session: ClientSession) -> None:
-        self.session = session
+    title = "Scene"
+
+    def __init__(self, services: Services) -> None:
+        super().__init__(services)
         self.picking = False
-        self._display_idx: np.ndarray | None = None
-        self._cloud_handle: viser.PointCloudHandle | None = None
+        self.labels: np.ndarray | None = None
+        """``(N,)`` cluster label per scene point after *Find objects* (``-1`` = plane / noise),
+        until a cluster is picked or the scene changes; ``None`` otherwise."""
+        self._shown_cloud: FeatureCloud | None = None
         self._crop: viser.TransformControlsHandle | None = None
         self._crop_box: viser.BoxHandle | None = None
-        gui = session.client.gui
-        cb = session.callback
-        self.examples = list_examples(session.app.config.examples_dir)
+        gui = services.client.gui
+        cb = services.callback
+        self.examples = list_examples(services.config.examples_dir)
 
         with gui.add_folder("Load a scene"):
             names = [p.name for p in self.examples] or ["(no example scenes yet)"]
@@ -258,9 +236,14 @@ class ScenePanel:
             raise LoadError(f"{path}: no such file or folder")
         if path.is_dir():
             frame = read_frame_folder(path)
-            self.set_cloud(frame.cloud, frame.name, views=(frame.view,), target=frame.target)
-            if frame.tasks:
-                self.session.suggest_tasks(frame.tasks, frame.description)
+            self.set_cloud(
+                frame.cloud,
+                frame.name,
+                views=(frame.view,),
+                target=frame.target,
+                tasks=frame.tasks,
+                description=frame.description,
+            )
         else:
             self.set_cloud(load_cloud(path), path.name)
 
@@ -300,88 +283,48 @@ class ScenePanel:
         *,
         views: tuple[RGBDView, ...] = (),
         target: np.ndarray | None = None,
+        tasks: tuple[str, ...] = (),
+        description: str = "",
     ) -> None:
         """Make ``cloud`` this tab's scene. The target object is ``target`` (point indices, e.g.
         from an example's object mask) or, until the user picks one, the whole cloud."""
-        session = self.session
         index = np.arange(len(cloud)) if target is None or len(target) < 10 else np.asarray(target)
-        session.scene = SceneState(cloud=cloud, name=name, object_index=index, views=views)
-        self._display_idx = display_indices(len(cloud), session.app.config.max_display_points)
-        self._remove_crop()
-        setv(self.crop_toggle, False)
-        self.picking = False
-        self._draw_cloud()
-        self._frame_camera(session.scene.object_cloud.points)
-        for h in (self.segment_button, self.crop_toggle, self.whole_button):
-            h.disabled = False
-        self.pick_button.disabled = True
-        self._update_info()
-        session.scene_changed()
+        scene = SceneState(
+            cloud=cloud,
+            name=name,
+            object_index=index,
+            views=views,
+            tasks=tasks,
+            description=description,
+        )
+        self.services.set_scene(scene)
         how = (
             ""
             if len(index) == len(cloud)
             else f", target object {len(index):,} points (from the example's mask)"
         )
-        session.notify("Scene loaded", f"{name}: {len(cloud):,} points{how}", seconds=4)
+        self.services.notify("Scene loaded", f"{name}: {len(cloud):,} points{how}", seconds=4)
 
-    # ---- drawing ---------------------------------------------------------------------------
-
-    def display_colors(self) -> np.ndarray:
-        """Colours of the displayed points: segmentation colours, the target object highlighted,
-        or the features panel's PCA colours."""
-        scene = self.session.scene
-        assert scene is not None and self._display_idx is not None
-        n = len(scene.cloud)
-        base = self.session.features_panel.scene_colors()
-        if base is None:
-            base = cloud_colors(scene.cloud.colors, n)
-        colors = np.array(base, dtype=np.uint8, copy=True)
-        if scene.labels is not None:
-            lab = scene.labels
-            colors = np.where(
-                lab[:, None] >= 0, _PALETTE[np.maximum(lab, 0) % len(_PALETTE)], _FADED
-            )
-        elif len(scene.object_index) < n:
-            keep = np.zeros(n, dtype=bool)
-            keep[scene.object_index] = True
-            colors[~keep] = (0.35 * colors[~keep] + 0.65 * _FADED).astype(np.uint8)
-        return colors[self._display_idx]
-
-    def _draw_cloud(self) -> None:
-        scene = self.session.scene
-        assert scene is not None and self._display_idx is not None
-        pts = scene.cloud.points[self._display_idx]
-        self._cloud_handle = self.session.add_cloud(
-            SCENE_NODE,
-            pts,
-            self.display_colors(),
-            point_size=point_size_for(scene.cloud.points, len(self._display_idx)),
-            point_shape="circle",
-        )
-
-    def recolor(self) -> None:
-        """Re-send only the colours of the scene cloud (its points stay)."""
-        if self._cloud_handle is not None and self.session.scene is not None:
-            self._cloud_handle.colors = self.display_colors()
-
-    def _frame_camera(self, points: np.ndarray) -> None:
-        cam = self.session.client.camera
-        lo, hi = points.min(axis=0), points.max(axis=0)
-        centre = (lo + hi) / 2.0
-        diameter = float(np.linalg.norm(hi - lo)) or 0.3
-        direction = np.array([1.0, -1.2, 0.9])
-        direction /= np.linalg.norm(direction)
-        cam.look_at = centre
-        cam.position = centre + 1.6 * diameter * direction
-        cam.look_at = centre
+    def on_scene_changed(self, scene: SceneState | None) -> None:
+        new_cloud = scene is None or self._shown_cloud is not scene.cloud
+        self._shown_cloud = None if scene is None else scene.cloud
+        self.labels = None
+        self.set_picking(False)
+        if new_cloud:
+            self._remove_crop()
+            setv(self.crop_toggle, False)
+        for h in (self.segment_button, self.crop_toggle, self.whole_button):
+            h.disabled = scene is None
+        self.pick_button.disabled = True
+        self._update_info()
 
     def _update_info(self) -> None:
-        scene = self.session.scene
+        scene = self.services.scene
         if scene is None:
             self.object_info.content = "Load a scene first."
             return
         n, m = len(scene.cloud), len(scene.object_index)
-        shown = len(self._display_idx) if self._display_idx is not None else n
+        shown = self.services.scene_view.n_shown
         lines = [
             f"Scene **{scene.name}**: {n:,} points" + (f" (drawing {shown:,})" if shown < n else "")
         ]
@@ -389,8 +332,8 @@ class ScenePanel:
             lines.append("Target object: **the whole cloud**")
         else:
             lines.append(f"Target object: **{m:,} points**")
-        if scene.labels is not None:
-            k = int(scene.labels.max()) + 1 if scene.labels.size and scene.labels.max() >= 0 else 0
+        if self.labels is not None:
+            k = int(self.labels.max()) + 1 if self.labels.size and self.labels.max() >= 0 else 0
             lines.append(f"{k} clusters found; click *Click a cluster* then a coloured cluster")
         self.object_info.content = "  \n".join(lines)
 
@@ -402,20 +345,20 @@ class ScenePanel:
         scene = self._need_scene()
         poses = [v.T_world_from_camera for v in scene.views if v.T_world_from_camera is not None]
         viewpoint = poses[0][:3, 3] if poses else (np.zeros(3) if scene.views else None)
-        with self.session.busy("Finding objects", "removing the dominant plane and clustering"):
+        with self.services.busy("Finding objects", "removing the dominant plane and clustering"):
             seg = segment_objects(scene.cloud, viewpoint=viewpoint)
         labels = np.asarray(seg.labels, dtype=int)
         if labels.shape != (len(scene.cloud),):
             raise InputError(
                 f"segmentation returned {labels.shape} labels for {len(scene.cloud)} points"
             )
-        scene.labels = labels  # the target object stays until a cluster is picked
+        self.labels = labels  # the target object stays until a cluster is picked
         if labels.max(initial=-1) < 0:
-            self.session.notify(
+            self.services.notify(
                 "No objects found", "Everything was plane or noise; try a crop box.", color="yellow"
             )
         self.pick_button.disabled = labels.max(initial=-1) < 0
-        self.recolor()
+        self.services.scene_view.set_labels(labels)
         self._update_info()
 
     def _on_pick_toggle(self, _: viser.GuiEvent) -> None:
@@ -424,24 +367,29 @@ class ScenePanel:
     def set_picking(self, on: bool) -> None:
         self.picking = on
         self.pick_button.label = "Cancel picking" if on else "Click a cluster to pick it"
-        self.session.update_click_mode()
+        if on:
+            self.services.clicks.arm("scene", self.handle_click)
+        else:
+            self.services.clicks.disarm("scene")
 
     def handle_click(self, event: viser.SceneClickEvent) -> None:
         """A click in picking mode: the cluster under the cursor becomes the target object."""
         scene = self._need_scene()
-        if scene.labels is None:
+        if self.labels is None:
             return
         hit = pick_point(
-            scene.cloud.points, event.ray_origin, event.ray_direction, self.session.pick_tolerance()
+            scene.cloud.points,
+            event.ray_origin,
+            event.ray_direction,
+            self.services.pick_tolerance(),
         )
-        if hit is None or scene.labels[hit] < 0:
-            self.session.notify(
+        if hit is None or self.labels[hit] < 0:
+            self.services.notify(
                 "Nothing picked", "Click on a coloured cluster.", color="yellow", seconds=3
             )
             return
-        label = int(scene.labels[hit])
-        self.select_object(np.flatnonzero(scene.labels == label))
-        self.set_picking(False)
+        label = int(self.labels[hit])
+        self.select_object(np.flatnonzero(self.labels == label))
 
     def select_object(self, index: np.ndarray) -> None:
         """Make the scene points ``index`` the target object."""
@@ -449,17 +397,10 @@ class ScenePanel:
         index = np.asarray(index, dtype=int)
         if index.size < 10:
             raise InputError(f"the selection has {index.size} points; an object needs at least 10")
-        scene.object_index = index
-        scene.labels = None
-        scene.featurized = None
-        self.pick_button.disabled = True
-        self.recolor()
-        self._update_info()
-        self.session.scene_changed()
+        self.services.set_scene(replace(scene, object_index=index))
 
     def _on_whole(self, _: viser.GuiEvent) -> None:
         scene = self._need_scene()
-        scene.labels = None
         self.select_object(np.arange(len(scene.cloud)))
 
     # ---- crop box --------------------------------------------------------------------------
@@ -476,7 +417,7 @@ class ScenePanel:
         centre = (pts.min(axis=0) + pts.max(axis=0)) / 2.0
         size = np.maximum(np.ptp(pts, axis=0) * 1.05, 0.01)
         setv(self.crop_size, (float(size[0]), float(size[1]), float(size[2])))
-        scn = self.session.client.scene
+        scn = self.services.client.scene
         self._crop = scn.add_transform_controls(
             CROP_NODE, scale=float(max(size.max(), 0.05)), position=centre, disable_rotations=False
         )
@@ -509,6 +450,7 @@ class ScenePanel:
             self._crop_box = None
 
     def _need_scene(self) -> SceneState:
-        if self.session.scene is None:
+        scene = self.services.scene
+        if scene is None:
             raise InputError("load a scene first (Scene tab)")
-        return self.session.scene
+        return scene

@@ -1,199 +1,157 @@
-"""The state of one browser tab, and the one decorator every GUI callback goes through.
+"""The state of one browser tab, its panels, and the one decorator every GUI callback goes through.
 
-A :class:`ClientSession` owns everything one tab has loaded or computed (scene, target
-object, features, query, alignment, grasps, demonstration) and the panels that show it. viser
-runs ``def`` callbacks on a thread pool; :meth:`ClientSession.callback` makes every callback of
-a tab run one at a time under the session's lock, and turns any exception into a notification
-in that tab and a log line -- a failing callback never takes the server down.
+A :class:`ClientSession` owns everything one tab has loaded or computed (the scene and query
+records, the services of :mod:`grim_studio.panels.services`) and builds one panel per entry of
+:data:`TABS`. It is the only place that knows the panels: a panel changes a record through the
+session (:class:`~grim_studio.panels.base.Services`), and the session tells every panel through
+its hooks. viser runs ``def`` callbacks on a thread pool; :meth:`ClientSession.callback` makes
+every callback of a tab run one at a time under the session's lock, and turns any exception into
+a notification in that tab and a log line -- a failing callback never takes the server down.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import viser
 
-from grim.errors import (
-    BundleError,
-    FeatureMismatchError,
-    GrimError,
-    InputError,
-    LoadError,
-    MemoryStoreError,
-    ModelUnavailableError,
-    PipelineError,
-)
-from grim.types import FeatureCloud, RGBDView
+from grim.errors import GrimError, InputError
+from grim_studio.draw import pixel_tolerance_rad
+from grim_studio.panels.alignment import AlignmentPanel
+from grim_studio.panels.base import Panel, error_body, error_title, guard
+from grim_studio.panels.bundles import BundlesPanel
+from grim_studio.panels.demo import DemoPanel
+from grim_studio.panels.features import FeaturesPanel
+from grim_studio.panels.grasps import GraspsPanel
+from grim_studio.panels.memory import MemoryPanel
+from grim_studio.panels.memory_view import MemoryView
+from grim_studio.panels.query import QueryPanel
+from grim_studio.panels.scene import ScenePanel
+from grim_studio.panels.services import SceneClicks, SceneFeatures, SceneView, run_grim
+from grim_studio.state import QueryResult, SceneState
 
 if TYPE_CHECKING:
-    from grim_studio.app import StudioApp
+    from grim_studio.app import Models, SharedMemory, StudioApp, StudioConfig
 
 log = logging.getLogger("grim_studio")
 
-F = TypeVar("F", bound=Callable[..., Any])
+P = TypeVar("P", bound=Panel)
 
-_ERROR_TITLES: tuple[tuple[type[GrimError], str], ...] = (
-    (LoadError, "Could not load the file"),
-    (BundleError, "Bundle refused"),
-    (MemoryStoreError, "Memory store problem"),
-    (FeatureMismatchError, "Features do not match"),
-    (ModelUnavailableError, "Model unavailable"),
-    (PipelineError, "GRIM could not run"),
-    (InputError, "Invalid input"),
+TABS: tuple[type[Panel], ...] = (
+    ScenePanel,
+    MemoryPanel,
+    FeaturesPanel,
+    QueryPanel,
+    AlignmentPanel,
+    GraspsPanel,
+    DemoPanel,
+    BundlesPanel,
 )
-
-
-def setv(handle: Any, value: Any) -> None:
-    """Set a viser GUI handle's ``value`` (viser's setter takes more types than its getter
-    returns, which mypy cannot express; this is the one place that hides it)."""
-    handle.value = value
-
-
-def error_title(exc: BaseException) -> str:
-    """A short notification title for an exception."""
-    for cls, title in _ERROR_TITLES:
-        if isinstance(exc, cls):
-            return title
-    if isinstance(exc, GrimError):
-        return "GRIM error"
-    return "Internal error"
-
-
-def error_body(exc: BaseException) -> str:
-    """The notification text: GRIM's own message, or the exception type and text for a bug."""
-    if isinstance(exc, GrimError):
-        return str(exc)
-    return f"{type(exc).__name__}: {exc} (details are in the server log)"
-
-
-def guard(fn: F, *, lock: threading.RLock, notify: Callable[[str, str], None], what: str = "") -> F:
-    """Wrap a GUI callback: run it under ``lock``; on an exception log it and ``notify(title,
-    body)`` instead of raising (the exception never reaches viser's thread pool)."""
-    name = what or getattr(fn, "__qualname__", repr(fn))
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            with lock:
-                return fn(*args, **kwargs)
-        except GrimError as exc:
-            log.warning("%s: %s: %s", name, type(exc).__name__, exc)
-            notify(error_title(exc), error_body(exc))
-        except Exception as exc:
-            log.exception("callback %s failed", name)
-            notify(error_title(exc), error_body(exc))
-        return None
-
-    return wrapper  # type: ignore[return-value]
-
-
-@dataclass
-class SceneState:
-    """What the scene panel loaded and what the user picked as the target object.
-
-    Attributes:
-        cloud: the whole scene cloud, in the scene (= viewer world) frame.
-        name: a label (file name, example name).
-        object_index: ``(M,)`` indices of the target object's points in ``cloud`` (all points
-            until the user picks an object).
-        labels: ``(N,)`` cluster label per point after segmentation (``-1`` = plane / noise),
-            or ``None``.
-        featurized: the target object with per-point features (``None`` until featurized).
-        views: the RGB-D views the cloud came from (features are lifted from them), or ``()``.
-    """
-
-    cloud: FeatureCloud
-    name: str
-    object_index: np.ndarray
-    labels: np.ndarray | None = None
-    featurized: FeatureCloud | None = None
-    views: tuple[RGBDView, ...] = ()
-
-    @property
-    def object_cloud(self) -> FeatureCloud:
-        """The target object (a subset of the scene cloud, scene frame)."""
-        if len(self.object_index) == len(self.cloud):
-            return self.cloud
-        return self.cloud.subset(self.object_index)
+"""The tabs, in order: the session builds one panel of each and tells each of every event."""
 
 
 class ClientSession:
-    """Everything one browser tab has: its state, its panels and its callbacks.
+    """Everything one browser tab has: its records, its services, its panels and its callbacks.
 
     Attributes:
         app: the :class:`~grim_studio.app.StudioApp`.
         client: the viser client handle of the tab.
         lock: held while any callback of this tab runs.
-        scene: the loaded scene (:class:`SceneState`) or ``None``.
-        query: the query panel's results (see :mod:`grim_studio.panels.query`) or ``None``.
+        panels: the tab's panels, in the order of :data:`TABS`.
         ready: ``True`` once the panels are built.
+        notifications: every ``(title, body)`` shown in this tab (for tests).
     """
 
     def __init__(self, app: StudioApp, client: viser.ClientHandle) -> None:
         self.app = app
         self.client = client
         self.lock = threading.RLock()
-        self.scene: SceneState | None = None
-        self.query: Any = None
+        self._scene: SceneState | None = None
+        self._query: QueryResult | None = None
+        self.panels: tuple[Panel, ...] = ()
         self.ready = False
         self.closed = False
         self.notifications: list[tuple[str, str]] = []
         self._cloud_uploads: dict[str, int] = {}
-        self._click_cb: Callable[..., Any] | None = None
+
+    # ---- what panels read ------------------------------------------------------------------
+
+    @property
+    def config(self) -> StudioConfig:
+        return self.app.config
+
+    @property
+    def memory(self) -> SharedMemory:
+        return self.app.memory
+
+    @property
+    def models(self) -> Models:
+        return self.app.models
 
     @property
     def read_only(self) -> bool:
         return self.app.config.read_only
 
+    @property
+    def scene(self) -> SceneState | None:
+        """The loaded scene, or ``None``."""
+        return self._scene
+
+    @property
+    def query(self) -> QueryResult | None:
+        """The current query, or ``None``."""
+        return self._query
+
+    def panel(self, cls: type[P]) -> P:
+        """This tab's panel of class ``cls``."""
+        for p in self.panels:
+            if isinstance(p, cls):
+                return p
+        raise KeyError(f"no {cls.__name__} in this tab (TABS: {[t.__name__ for t in TABS]})")
+
     # ---- building ------------------------------------------------------------------------
 
     def build(self) -> None:
-        """Build the panels of this tab and load the configured scene."""
-        from grim_studio.panels.alignment import AlignmentPanel
-        from grim_studio.panels.bundles import BundlesPanel
-        from grim_studio.panels.demo import DemoPanel
-        from grim_studio.panels.features import FeaturesPanel
-        from grim_studio.panels.grasps import GraspsPanel
-        from grim_studio.panels.memory import MemoryPanel
-        from grim_studio.panels.memory_view import MemoryView
-        from grim_studio.panels.query import QueryPanel
-        from grim_studio.panels.scene import ScenePanel
-
+        """Build the services and the panels of this tab, and load the configured scene."""
         gui = self.client.gui
-        client = self.client
-        self.memory_view = MemoryView(self)
-        with client.atomic():
+        with self.client.atomic():
             self.status = gui.add_markdown(self._status_text())
+            # Featurizing runs from several tabs (Features, Query, Teach): its bar sits above them.
+            progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+            self.memory_view = MemoryView(
+                self.client, self.add_cloud, self.app.config.max_display_points
+            )
+            self.features = SceneFeatures(
+                self.app.models,
+                busy=self.busy,
+                record_time=self.record_time,
+                progress=progress,
+            )
+            self.scene_view = SceneView(
+                self.client,
+                self.add_cloud,
+                self.features,
+                lambda: self.memory_view.entry,
+                self.app.config.max_display_points,
+            )
+            self.clicks = SceneClicks(self.client, self.callback, self._fan_click_mode)
             tabs = gui.add_tab_group()
-            with tabs.add_tab("Scene"):
-                self.scene_panel = ScenePanel(self)
-            with tabs.add_tab("Memory"):
-                self.memory_panel = MemoryPanel(self)
-            with tabs.add_tab("Features"):
-                self.features_panel = FeaturesPanel(self)
-            with tabs.add_tab("Query"):
-                self.query_panel = QueryPanel(self)
-            with tabs.add_tab("Align"):
-                self.alignment_panel = AlignmentPanel(self)
-            with tabs.add_tab("Grasps"):
-                self.grasps_panel = GraspsPanel(self)
-            with tabs.add_tab("Teach"):
-                self.demo_panel = DemoPanel(self)
-            with tabs.add_tab("Bundles"):
-                self.bundles_panel = BundlesPanel(self)
+            panels = []
+            for cls in TABS:
+                with tabs.add_tab(cls.title):
+                    panels.append(cls(self))
+            self.panels = tuple(panels)
             self.tabs = tabs
         if self.app.config.scene is not None:
             with self.lock:
                 try:
-                    self.scene_panel.load_path(self.app.config.scene)
+                    self.panel(ScenePanel).load_path(self.app.config.scene)
                 except GrimError as exc:
                     self.notify_error(error_title(exc), error_body(exc))
         self.ready = True
@@ -201,9 +159,8 @@ class ClientSession:
     def close(self) -> None:
         """Stop background work of this tab (called on disconnect and server stop)."""
         self.closed = True
-        panel = getattr(self, "alignment_panel", None)
-        if panel is not None:
-            panel.stop_playing()
+        for p in self.panels:
+            p.close()
 
     # ---- callbacks, notifications ----------------------------------------------------------
 
@@ -236,32 +193,12 @@ class ClientSession:
         finally:
             handle.remove()
 
-    # ---- scene clicks (routed to the panel that armed a click mode) -------------------------
-
-    def update_click_mode(self) -> None:
-        """Listen to scene clicks only while a panel has armed a click mode."""
-        want = self.demo_panel.armed or self.scene_panel.picking
-        if want and self._click_cb is None:
-            self._click_cb = self.callback(self._on_scene_click)
-            self.client.scene.on_click()(self._click_cb)
-        elif not want and self._click_cb is not None:
-            self.client.scene.remove_click_callback(self._click_cb)
-            self._click_cb = None
-
-    def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
-        if self.demo_panel.armed:
-            self.demo_panel.handle_click(event)
-        elif self.scene_panel.picking:
-            self.scene_panel.handle_click(event)
-
     def pick_tolerance(self, pixels: float = 6.0) -> float:
         """Angle of a few pixels in this tab's camera (the click-ray tolerance)."""
-        from grim_studio.draw import pixel_tolerance_rad
-
         cam = self.client.camera
         return pixel_tolerance_rad(cam.fov, cam.image_height, pixels)
 
-    # ---- drawing helpers ------------------------------------------------------------------
+    # ---- drawing, timings ------------------------------------------------------------------
 
     def add_cloud(
         self, name: str, points: np.ndarray, colors: np.ndarray, **kwargs: Any
@@ -285,39 +222,47 @@ class ClientSession:
         finally:
             self.record_time(name, time.perf_counter() - t0)
 
-    # ---- cross-panel events ---------------------------------------------------------------
+    # ---- events: a record changes, every panel hears of it ---------------------------------
 
     def _status_text(self) -> str:
         parts = []
-        if self.scene is None:
+        if self._scene is None:
             parts.append("**Scene:** none (load one in *Scene*)")
         else:
-            n_obj = len(self.scene.object_index)
+            n_obj = len(self._scene.object_index)
             parts.append(
-                f"**Scene:** {self.scene.name} · {len(self.scene.cloud):,} pts · object {n_obj:,} pts"
+                f"**Scene:** {self._scene.name} · {len(self._scene.cloud):,} pts · object {n_obj:,} pts"
             )
         if self.read_only:
             parts.append("read-only")
         return " · ".join(parts)
 
-    def refresh_status(self) -> None:
+    def set_scene(self, scene: SceneState | None) -> None:
+        """The scene or the target object changed: draw it, drop everything computed from the
+        old one (features, query), and tell every panel."""
+        self._scene = scene
+        self.features.reset(scene)
+        self.scene_view.show(scene)
         self.status.content = self._status_text()
+        for p in self.panels:
+            p.on_scene_changed(scene)
+        self.set_query(None)
 
-    def scene_changed(self) -> None:
-        """The scene or the target object changed: drop everything computed from it."""
-        self.query = None
-        self.refresh_status()
-        self.features_panel.scene_changed()
-        self.query_panel.scene_changed()
-        self.alignment_panel.clear()
-        self.grasps_panel.clear()
-        self.demo_panel.scene_changed()
+    def set_query(self, query: QueryResult | None) -> None:
+        """A new query result (or none): tell every panel."""
+        self._query = query
+        for p in self.panels:
+            p.on_query_changed(query)
 
-    def suggest_tasks(self, tasks: tuple[str, ...], description: str = "") -> None:
-        """An example scene suggests tasks: fill the query (and demo) task when empty."""
-        self.query_panel.suggest(tasks, description)
-        if tasks and not self.demo_panel.task.value.strip():
-            setv(self.demo_panel.task, tasks[0])
+    def transfer_from(self, entry_id: str | None) -> QueryResult:
+        """Run GRIM for the current query from entry ``entry_id`` (``None``: the top hit)."""
+        if self._query is None:
+            raise InputError("run a query first")
+        what = "the top hit" if entry_id is None else entry_id
+        with self.busy("Aligning and transferring", f"from {what}"):
+            result = run_grim(self._query, entry_id, memory=self.app.memory, models=self.app.models)
+        self.set_query(result)
+        return result
 
     def memory_changed(self) -> None:
         """The memory store changed (this tab, another tab or another process)."""
@@ -326,6 +271,9 @@ class ClientSession:
         self.callback(self._memory_changed)()
 
     def _memory_changed(self) -> None:
-        self.memory_panel.refresh()
-        self.bundles_panel.refresh()
-        self.demo_panel.refresh()
+        for p in self.panels:
+            p.on_memory_changed()
+
+    def _fan_click_mode(self, armed: bool) -> None:
+        for p in self.panels:
+            p.on_click_mode(armed)
