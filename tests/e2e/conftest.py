@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -138,6 +138,50 @@ def examples_dir() -> Path:
     if not (d / EXAMPLE / "scene.json").is_file():
         pytest.fail(f"the shipped example scene {d / EXAMPLE} is missing")
     return d
+
+
+@pytest.fixture
+def studio(
+    browser: Any, memory_dir: Path, examples_dir: Path, models: Any, artifacts: Path
+) -> Iterator[Callable[..., list[Any]]]:
+    """Start the studio for one test: ``studio(prefix, tabs=1, **create_app options)`` serves
+    this test's memory copy and the example scenes (on a free port, with the shared models and
+    the test display budget), opens ``tabs`` pages on it and returns one open ``StudioDriver``
+    per page (the server built its panels; ``driver.opened_s`` says how long that took). Pages
+    and servers are closed after the test."""
+    from grim_studio.app import create_app
+
+    from .driver import StudioDriver
+
+    apps: list[Any] = []
+    pages: list[Any] = []
+
+    def start(prefix: str, *, tabs: int = 1, **options: Any) -> list[StudioDriver]:
+        kwargs: dict[str, Any] = {
+            "port": 0,
+            "examples_dir": examples_dir,
+            "models": models,
+            "max_display_points": DISPLAY_POINTS,
+            **options,
+        }
+        app = create_app(memory_dir, **kwargs)
+        apps.append(app)
+        drivers = []
+        for k in range(tabs):
+            page = browser.new_page()
+            pages.append(page)
+            d = StudioDriver(page, app, artifacts, prefix if tabs == 1 else f"{prefix}-{k}")
+            d.opened_s = d.open()
+            drivers.append(d)
+        return drivers
+
+    try:
+        yield start
+    finally:
+        for page in pages:
+            page.close()
+        for app in apps:
+            app.stop()
 
 
 @pytest.fixture(scope="session")

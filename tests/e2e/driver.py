@@ -3,6 +3,7 @@ uploads, screenshots, and 3D clicks at the pixel where a world point projects.""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +25,8 @@ class StudioDriver:
         self.artifacts = artifacts
         self.prefix = prefix
         self.session: Any = None
+        self.opened_s: float | None = None
+        """Seconds :meth:`open` took (navigation start to the tab being interactive)."""
         self._shots = 0
 
     # ---- page ------------------------------------------------------------------------------
@@ -130,6 +133,30 @@ class StudioDriver:
             m.move(u0 + (u1 - u0) * k / steps, v0 + (v1 - v0) * k / steps)
             time.sleep(0.03)
         m.up()
+
+
+def run_together(*fns: Callable[[], Any], timeout: float = 120.0) -> None:
+    """Run ``fns`` on one thread each, released at the same moment; re-raise the first
+    exception any of them raised here, in the test's thread."""
+    go = threading.Barrier(len(fns))
+    errors: list[BaseException] = []
+
+    def run(fn: Callable[[], Any]) -> None:
+        try:
+            go.wait()
+            fn()
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(fn,), daemon=True) for fn in fns]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=timeout)
+    if errors:
+        raise errors[0]
+    if any(t.is_alive() for t in threads):
+        pytest.fail(f"a thread was still running after {timeout} s")
 
 
 def wait_until(pred: Callable[[], Any], timeout: float = 60.0, what: str = "condition") -> Any:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import urllib.request
 from pathlib import Path
 from typing import Any
@@ -11,10 +10,11 @@ import numpy as np
 import pytest
 
 from grim.memory import MemoryStore
-from grim_studio.app import create_app
+from grim_studio.panels.demo import DemoPanel
+from grim_studio.panels.memory import MemoryPanel
 
-from .conftest import DISPLAY_POINTS, EXAMPLE
-from .driver import StudioDriver, wait_until
+from .conftest import EXAMPLE
+from .driver import run_together, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -31,118 +31,80 @@ WRITE_CONTROLS = {
 
 @pytest.mark.slow
 def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
-    browser: Any, memory_dir: Path, examples_dir: Path, models: Any, artifacts: Path
+    studio: Any, memory_dir: Path
 ) -> None:
-    app = create_app(
-        memory_dir,
-        port=0,
-        examples_dir=examples_dir,
-        models=models,
-        max_display_points=DISPLAY_POINTS,
-        poll_interval_s=0.5,
-    )
-    pages = [browser.new_page(), browser.new_page()]
-    try:
-        drivers = [StudioDriver(p, app, artifacts, f"tabs-{k}") for k, p in enumerate(pages)]
-        for d in drivers:
-            d.open()
-        n0 = len(MemoryStore(memory_dir).ids())
-        for d in drivers:
-            d.select("Example", EXAMPLE)
-            d.click("Load example")
+    drivers = studio("tabs", tabs=2, poll_interval_s=0.5)
+    n0 = len(MemoryStore(memory_dir).ids())
+    for d in drivers:
+        d.select("Example", EXAMPLE)
+        d.click("Load example")
+        wait_until(lambda d=d: d.session.scene is not None, timeout=60, what="the scene to load")
+    # Place a gripper in each tab through the tab's own panel (the click itself is covered by
+    # the flow test), then press both tabs' save buttons at the same moment.
+    for k, d in enumerate(drivers):
+        s = d.session
+        pts = s.scene.object_cloud.points
+        demo = s.panel(DemoPanel)
+        s.callback(demo.place_at)(k * 50, pts.mean(axis=0) + np.array([0.0, -0.5, 0.3]))
+        assert demo.pose is not None
+    d0, d1 = drivers
+    for k, d in enumerate(drivers):
+        d.tab("Teach")
+        d.fill("Task", ("hand over", "lift")[k])
+    wait_until(lambda: d1.session.panel(DemoPanel).task.value == "lift", what="the task text")
+    run_together(*(d.session.callback(d.session.panel(DemoPanel).save_as_new) for d in drivers))
+    store = MemoryStore(memory_dir, create=False)
+    assert len(store.ids()) == n0 + 2, [s.notifications for s in (d0.session, d1.session)]
+    assert store.verify() == []
+    saved = [d.session.panel(DemoPanel).saved[-1].id for d in drivers]
+    assert len(set(saved)) == 2 and all(i in store.ids() for i in saved)
+    # Each tab's memory list shows both new entries (the watcher refreshed them).
+    for d in drivers:
+        d.tab("Memory")
+        d.wait_text(f"{n0 + 2} entries")
+        for i in saved:
             wait_until(
-                lambda d=d: d.session.scene is not None, timeout=60, what="the scene to load"
+                lambda d=d, i=i: any(s.id == i for s in d.session.panel(MemoryPanel).summaries),
+                what=f"{i} in the list",
             )
-        # Place a gripper in each tab through the tab's own panel (the click itself is covered by
-        # the flow test), then press both tabs' save buttons at the same moment.
-        for k, d in enumerate(drivers):
-            s = d.session
-            pts = s.scene.object_cloud.points
-            s.callback(s.demo_panel.place_at)(k * 50, pts.mean(axis=0) + np.array([0.0, -0.5, 0.3]))
-            assert s.demo_panel.pose is not None
-        d0, d1 = drivers
-        for k, d in enumerate(drivers):
-            d.tab("Teach")
-            d.fill("Task", ("hand over", "lift")[k])
-        wait_until(lambda: d1.session.demo_panel.task.value == "lift", what="the task text")
-        go = threading.Barrier(2)
-
-        def press(d: StudioDriver) -> None:
-            go.wait()
-            d.session.callback(d.session.demo_panel.save_as_new)()
-
-        threads = [threading.Thread(target=press, args=(d,)) for d in drivers]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(timeout=120)
-        store = MemoryStore(memory_dir, create=False)
-        assert len(store.ids()) == n0 + 2, [s.notifications for s in (d0.session, d1.session)]
-        assert store.verify() == []
-        saved = [d.session.demo_panel.saved[-1].id for d in drivers]
-        assert len(set(saved)) == 2 and all(i in store.ids() for i in saved)
-        # Each tab's memory list shows both new entries (the watcher refreshed them).
-        for d in drivers:
-            d.tab("Memory")
-            d.wait_text(f"{n0 + 2} entries")
-            for i in saved:
-                wait_until(
-                    lambda d=d, i=i: any(s.id == i for s in d.session.memory_panel.summaries),
-                    what=f"{i} in the list",
-                )
-        drivers[1].shot("memory-after-two-saves")
-        # A write by another process (the CLI, a script) shows up too: the server polls the
-        # store's generation counter.
-        MemoryStore(memory_dir, create=False).delete(saved[0])
-        for d in drivers:
-            d.wait_text(f"{n0 + 1} entries")
-            d.wait_text("1 in the trash")
-        # Tab 1 restores it from the trash; tab 0 edits an entry's task: both tabs see both.
-        trash = d1.page.get_by_text("Trash", exact=True).filter(visible=True)
-        trash.first.click()  # open the folder
-        d1.select("Deleted entry", saved[0])
-        d1.click("Restore")
-        wait_until(lambda: saved[0] in MemoryStore(memory_dir).ids(), what="the restore")
-        s0 = d0.session
-        d0.select("Entry", next(o for o in s0.memory_panel.entry.options if saved[1] in o))
-        d0.fill("New task", "lift the mug")
-        d0.click("Save edit (new revision)")
+    drivers[1].shot("memory-after-two-saves")
+    # A write by another process (the CLI, a script) shows up too: the server polls the
+    # store's generation counter.
+    MemoryStore(memory_dir, create=False).delete(saved[0])
+    for d in drivers:
+        d.wait_text(f"{n0 + 1} entries")
+        d.wait_text("1 in the trash")
+    # Tab 1 restores it from the trash; tab 0 edits an entry's task: both tabs see both.
+    trash = d1.page.get_by_text("Trash", exact=True).filter(visible=True)
+    trash.first.click()  # open the folder
+    d1.select("Deleted entry", saved[0])
+    d1.click("Restore")
+    wait_until(lambda: saved[0] in MemoryStore(memory_dir).ids(), what="the restore")
+    s0 = d0.session
+    d0.select("Entry", next(o for o in s0.panel(MemoryPanel).entry.options if saved[1] in o))
+    d0.fill("New task", "lift the mug")
+    d0.click("Save edit (new revision)")
+    wait_until(
+        lambda: MemoryStore(memory_dir).get(saved[1]).task == "lift the mug", what="the edit"
+    )
+    assert MemoryStore(memory_dir).get(saved[1]).revision == 2
+    for d in drivers:
+        d.wait_text(f"{n0 + 2} entries")
         wait_until(
-            lambda: MemoryStore(memory_dir).get(saved[1]).task == "lift the mug", what="the edit"
+            lambda d=d: any(
+                s.id == saved[1] and s.task == "lift the mug"
+                for s in d.session.panel(MemoryPanel).summaries
+            ),
+            what="the edited task in every tab",
         )
-        assert MemoryStore(memory_dir).get(saved[1]).revision == 2
-        for d in drivers:
-            d.wait_text(f"{n0 + 2} entries")
-            wait_until(
-                lambda d=d: any(
-                    s.id == saved[1] and s.task == "lift the mug"
-                    for s in d.session.memory_panel.summaries
-                ),
-                what="the edited task in every tab",
-            )
-        d1.shot("memory-after-edit-and-restore")
-    finally:
-        for p in pages:
-            p.close()
-        app.stop()
+    d1.shot("memory-after-edit-and-restore")
 
 
-def test_read_only_hides_every_control_that_writes(
-    browser: Any, memory_dir: Path, examples_dir: Path, models: Any, artifacts: Path
-) -> None:
+def test_read_only_hides_every_control_that_writes(studio: Any, memory_dir: Path) -> None:
     before = sorted(p.name for p in memory_dir.rglob("*"))
-    app = create_app(
-        memory_dir,
-        port=0,
-        examples_dir=examples_dir,
-        models=models,
-        max_display_points=DISPLAY_POINTS,
-        read_only=True,
-    )
-    page = browser.new_page()
+    [d] = studio("readonly", read_only=True)
+    page = d.page
     try:
-        d = StudioDriver(page, app, artifacts, "readonly")
-        d.open()
         d.tab("Bundles")
         assert d.button("Export bundle (download)").is_visible()  # reading is fine
         for tab, names in WRITE_CONTROLS.items():
@@ -156,44 +118,24 @@ def test_read_only_hides_every_control_that_writes(
         d.shot("memory")
     finally:
         page.close()
-        app.stop()
+        d.app.stop()  # the store is compared once the server is done with it
     assert sorted(p.name for p in memory_dir.rglob("*")) == before
 
 
 def test_a_corrupt_scene_upload_is_reported_and_the_server_keeps_serving(
-    browser: Any,
-    memory_dir: Path,
-    examples_dir: Path,
-    models: Any,
-    artifacts: Path,
-    tmp_path: Path,
-    real_view_npy: Path,
+    studio: Any, tmp_path: Path, real_view_npy: Path
 ) -> None:
-    app = create_app(
-        memory_dir,
-        port=0,
-        examples_dir=examples_dir,
-        models=models,
-        max_display_points=DISPLAY_POINTS,
-    )
-    page = browser.new_page()
-    try:
-        d = StudioDriver(page, app, artifacts, "corrupt-scene")
-        d.open()
-        bad = tmp_path / "broken.ply"
-        bad.write_bytes(
-            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1 2\n"
-        )
-        d.upload("Upload a cloud", bad)
-        d.wait_text("Could not load the file")
-        d.shot("refused")
-        assert d.session.scene is None
-        with urllib.request.urlopen(app.url, timeout=10) as resp:
-            assert resp.status == 200
-        # The same tab still works: a real captured cloud uploads fine.
-        d.upload("Upload a cloud", real_view_npy)
-        wait_until(lambda: d.session.scene is not None, what="the good upload to load")
-        assert len(d.session.scene.cloud) > 1000
-    finally:
-        page.close()
-        app.stop()
+    [d] = studio("corrupt-scene")
+    app = d.app
+    bad = tmp_path / "broken.ply"
+    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1 2\n")
+    d.upload("Upload a cloud", bad)
+    d.wait_text("Could not load the file")
+    d.shot("refused")
+    assert d.session.scene is None
+    with urllib.request.urlopen(app.url, timeout=10) as resp:
+        assert resp.status == 200
+    # The same tab still works: a real captured cloud uploads fine.
+    d.upload("Upload a cloud", real_view_npy)
+    wait_until(lambda: d.session.scene is not None, what="the good upload to load")
+    assert len(d.session.scene.cloud) > 1000
