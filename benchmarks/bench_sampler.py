@@ -401,13 +401,14 @@ def section_real(args: argparse.Namespace) -> dict:
 def section_scenes(args: argparse.Namespace) -> dict:
     sys.path.insert(0, str(ROOT / "examples"))
     import ycb_utils
-    from quickstart import SCENES, load_example_scene
 
+    from grim.io import load_scene_folder
     from grim.parts import part_of_point
 
     out: dict = {}
-    for folder in sorted(p for p in SCENES.iterdir() if (p / "scene.json").is_file()):
-        scene = load_example_scene(folder)
+    scenes = ROOT / "examples" / "scenes"
+    for folder in sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file()):
+        scene = load_scene_folder(folder)
         obj = scene.target_object
         T_world_from_object = np.asarray(obj["T_world_from_object"])
         T_object_from_world = np.linalg.inv(T_world_from_object)

@@ -26,9 +26,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "examples" / "scenes"
 
 
-load_example_scene = load_scene_folder  # the name benchmarks/bench_sampler.py imports from here
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", type=Path, default=SCENES / "mug_and_bowl")

@@ -7,10 +7,8 @@ over ``max_display_points`` are drawn from a fixed subset; every computation use
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import viser
@@ -60,93 +58,6 @@ def parse_intrinsics(text: str) -> np.ndarray | str:
             f"intrinsics {text!r}: expected four numbers fx, fy, cx, cy, got {len(vals)}"
         )
     return np.asarray(vals)
-
-
-@dataclass(frozen=True)
-class Frame:
-    """An RGB-D frame folder read for the studio: the cloud, its view, and what the folder's
-    ``scene.json`` says (the target object's points, suggested tasks)."""
-
-    name: str
-    cloud: FeatureCloud
-    view: RGBDView
-    target: np.ndarray | None
-    tasks: tuple[str, ...]
-    description: str
-
-
-def read_frame_folder(folder: Path) -> Frame:
-    """Read an RGB-D frame folder: ``scene.json`` (as written by ``examples/render_scenes.py``:
-    ``files`` {color, depth, intrinsics, camera_pose, mask}, ``depth_scale``, ``target``,
-    ``objects`` [{mask_id, target}], ``tasks`` [{task}]), or, without one, the conventional
-    names ``color.png``, ``depth.png``/``depth.npy``, ``intrinsics.json``/``.npy`` and an
-    optional ``camera_pose.npy``. The files themselves are read by :mod:`grim.io`."""
-    from grim.io import load_rgbd, rgbd_to_cloud
-
-    meta: dict[str, Any] = {}
-    if (folder / "scene.json").is_file():
-        try:
-            meta = json.loads((folder / "scene.json").read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise LoadError(f"{folder / 'scene.json'}: not valid JSON ({exc})") from exc
-        if not isinstance(meta, dict):
-            raise LoadError(f"{folder / 'scene.json'}: expected a JSON object")
-    raw_files = meta.get("files")
-    files: dict[str, Any] = raw_files if isinstance(raw_files, dict) else {}
-
-    def pick(key: str, *names: str) -> Path | None:
-        if isinstance(files.get(key), str):
-            return folder / files[key]
-        for n in names:
-            if (folder / n).is_file():
-                return folder / n
-        return None
-
-    color = pick("color", "color.png", "color.jpg")
-    depth = pick("depth", "depth.png", "depth.npy")
-    intr = pick("intrinsics", "intrinsics.json", "intrinsics.npy", "K.npy")
-    if color is None or depth is None or intr is None:
-        raise LoadError(
-            f"{folder}: not an RGB-D frame folder (needs scene.json, or color.png + depth.png/.npy "
-            "+ intrinsics.json/.npy)"
-        )
-    pose = pick("camera_pose", "camera_pose.npy")
-    view = load_rgbd(
-        color, depth, str(intr), depth_scale=float(meta.get("depth_scale", 1000.0)), pose=pose
-    )
-    cloud, pixels = rgbd_to_cloud(view)
-    target = None
-    mask_path = pick("mask", "mask.png")
-    raw_objects = meta.get("objects")
-    objects: list[Any] = raw_objects if isinstance(raw_objects, list) else []
-    targets = [
-        o
-        for o in objects
-        if isinstance(o, dict) and o.get("target") and isinstance(o.get("mask_id"), int)
-    ]
-    if mask_path is not None and mask_path.is_file() and targets:
-        from PIL import Image
-
-        try:
-            mask = np.asarray(Image.open(mask_path))
-        except OSError as exc:
-            raise LoadError(f"{mask_path}: not an image ({exc})") from exc
-        if mask.shape[:2] == view.shape:
-            ids = mask[pixels[:, 0], pixels[:, 1]]
-            target = np.flatnonzero(ids == int(targets[0]["mask_id"]))
-    tasks = tuple(
-        str(t["task"])
-        for t in meta.get("tasks", [])
-        if isinstance(t, dict) and isinstance(t.get("task"), str)
-    )
-    return Frame(
-        name=str(meta.get("name") or folder.name),
-        cloud=cloud,
-        view=view,
-        target=target,
-        tasks=tasks,
-        description=str(meta.get("description", "")),
-    )
 
 
 class ScenePanel(Panel):
@@ -228,19 +139,19 @@ class ScenePanel(Panel):
 
     def load_path(self, path: Path) -> None:
         """Load a cloud file, or an RGB-D frame folder (an example scene), from the server."""
-        from grim.io import load_cloud
+        from grim.io import load_cloud, load_scene_folder
 
         if not str(path) or str(path) == ".":
             raise InputError("path: type the path of a cloud file or an RGB-D frame folder")
         if not path.exists():
             raise LoadError(f"{path}: no such file or folder")
         if path.is_dir():
-            frame = read_frame_folder(path)
+            frame = load_scene_folder(path)
             self.set_cloud(
                 frame.cloud,
                 frame.name,
                 views=(frame.view,),
-                target=frame.target,
+                target=frame.target_indices,
                 tasks=frame.tasks,
                 description=frame.description,
             )
