@@ -40,8 +40,13 @@ def private_grim_imports(source: str) -> list[str]:
     return [
         f"line {line}: {name}"
         for line, name in imported_modules(source)
-        if name.split(".")[0] == "grim" and any(p.startswith("_") for p in name.split(".")[1:])
+        if name.split(".")[0] == "grim" and any(_is_private(p) for p in name.split(".")[1:])
     ]
+
+
+def _is_private(part: str) -> bool:
+    """``_x`` is private; a dunder such as ``__version__`` is public."""
+    return part.startswith("_") and not (part.startswith("__") and part.endswith("__"))
 
 
 def _sources(package: str) -> list[Path]:
@@ -60,6 +65,7 @@ def test_the_checker_sees_every_kind_of_import():
         "    from grim.memory import _codec\n"
         "    from grim.memory._codec import x\n"
         "from grim.align import align\n"
+        "from grim import __version__\n"
         "from . import _local\n"
     )
     assert upward_imports(src) == [
@@ -82,3 +88,56 @@ def test_grim_imports_no_ui_and_no_cli(path: Path):
 @pytest.mark.parametrize("path", _sources("grim_studio"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_grim_studio_uses_only_the_public_api_of_grim(path: Path):
     assert private_grim_imports(path.read_text()) == []
+
+
+PANELS = ROOT / "grim_studio" / "panels"
+PANEL_INFRASTRUCTURE = {"__init__", "base", "services", "memory_view", "session"}
+"""Modules of ``grim_studio/panels`` that are not tabs: the leaf (``base``), the session's
+services and the session itself, which alone knows the tabs (its ``TABS`` list)."""
+TAB_MODULES = sorted(p.stem for p in PANELS.glob("*.py") if p.stem not in PANEL_INFRASTRUCTURE)
+
+
+def panel_imports(source: str) -> set[str]:
+    """The ``grim_studio.panels`` modules ``source`` imports (``from grim_studio.panels.x import
+    y`` gives ``x``), anywhere in it, type-checking imports included."""
+    prefix = "grim_studio.panels."
+    return {
+        name[len(prefix) :].split(".")[0]
+        for _, name in imported_modules(source)
+        if name.startswith(prefix)
+    }
+
+
+def test_the_tabs_are_found():
+    assert {"scene", "memory", "query", "alignment", "grasps"} <= set(TAB_MODULES)
+
+
+@pytest.mark.parametrize("tab", TAB_MODULES)
+def test_a_tab_imports_neither_the_session_nor_another_tab(tab: str):
+    imported = panel_imports((PANELS / f"{tab}.py").read_text())
+    assert imported & ({"session"} | set(TAB_MODULES)) - {tab} == set()
+
+
+@pytest.mark.parametrize("leaf", ["base", "services", "memory_view"])
+def test_the_shared_panel_modules_import_no_tab_and_not_the_session(leaf: str):
+    imported = panel_imports((PANELS / f"{leaf}.py").read_text())
+    assert imported & ({"session"} | set(TAB_MODULES)) == set()
+
+
+def test_the_session_builds_every_tab_from_one_tabs_list():
+    tree = ast.parse((PANELS / "session.py").read_text())
+    tabs = [
+        node
+        for node in tree.body
+        if isinstance(node, ast.AnnAssign | ast.Assign)
+        and "TABS"
+        in [
+            t.id
+            for t in (node.targets if isinstance(node, ast.Assign) else [node.target])
+            if isinstance(t, ast.Name)
+        ]
+    ]
+    assert len(tabs) == 1, "session.py must define TABS once, at module level"
+    value = tabs[0].value
+    assert isinstance(value, ast.Tuple | ast.List)
+    assert len(value.elts) == len(TAB_MODULES)
