@@ -141,3 +141,117 @@ def test_the_session_builds_every_tab_from_one_tabs_list():
     value = tabs[0].value
     assert isinstance(value, ast.Tuple | ast.List)
     assert len(value.elts) == len(TAB_MODULES)
+
+
+def import_graph(package: str) -> dict[str, set[str]]:
+    """Module -> the modules of ``package`` it imports at run time (lazy imports inside functions
+    included; ``if TYPE_CHECKING:`` imports and a package's imports of its own submodules, its
+    re-exports, left out). ``from a.b import c`` points at ``a.b.c`` when that is a module."""
+    modules: dict[str, Path] = {}
+    for path in _sources(package):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        modules[".".join(parts)] = path
+    graph: dict[str, set[str]] = {name: set() for name in modules}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text())
+        type_only = {
+            id(inner)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.dump(node.test)
+            for stmt in node.body
+            for inner in ast.walk(stmt)
+        }
+        for node in ast.walk(tree):
+            if id(node) in type_only:
+                continue
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                targets = [
+                    f"{node.module}.{a.name}"
+                    if f"{node.module}.{a.name}" in modules
+                    else node.module
+                    for a in node.names
+                ]
+            for target in targets:
+                while target and target not in modules:
+                    target = target.rpartition(".")[0]
+                if target and target != name and not target.startswith(name + "."):
+                    graph[name].add(target)
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    order: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        order[v] = low[v] = len(order)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in order:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], order[w])
+        if low[v] == order[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in graph:
+        if v not in order:
+            visit(v)
+    return cycles
+
+
+def test_the_cycle_finder_finds_a_cycle_through_a_lazy_import():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert import_cycles(graph) == [["a", "b", "c"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []
+
+
+@pytest.mark.parametrize("package", ["grim", "grim_studio"])
+def test_no_module_imports_itself_through_others(package: str):
+    graph = import_graph(package)
+    assert "grim.eval.scorers" in graph or package != "grim"
+    assert import_cycles(graph) == []
+
+
+def top_level_imports(source: str, package: str) -> list[str]:
+    """Names taken from ``package``'s own ``__init__`` (``from grim import X`` where ``X`` is
+    not a submodule): a module inside the package that does this imports the package that is
+    loading it."""
+    submodules = {p.stem for p in (ROOT / package).iterdir() if p.suffix == ".py" or p.is_dir()}
+    return [
+        f"line {node.lineno}: from {package} import {alias.name}"
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module == package
+        for alias in node.names
+        if alias.name not in submodules
+    ]
+
+
+def test_the_top_level_check_sees_a_lazy_import_of_the_package():
+    src = "def f():\n    from grim import __version__\nfrom grim import io\n"
+    assert top_level_imports(src, "grim") == ["line 2: from grim import __version__"]
+
+
+@pytest.mark.parametrize(
+    "path",
+    [p for p in _sources("grim") if p != ROOT / "grim" / "__init__.py"],
+    ids=lambda p: str(p.relative_to(ROOT)),
+)
+def test_no_grim_module_imports_the_top_level_grim_package(path: Path):
+    assert top_level_imports(path.read_text(), "grim") == []
