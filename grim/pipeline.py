@@ -30,8 +30,9 @@ orientation or quality term -- see :attr:`Prediction.scores`.
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, Literal
@@ -362,147 +363,42 @@ class Grim:
             nothing left after the filters, a retrieved entry without features.
         """
         cfg = self.config
-        timings: dict[str, float] = {}
-        t_all = time.perf_counter()
-        if not isinstance(scene_cloud, FeatureCloud):
-            raise InputError(
-                f"scene_cloud: expected a FeatureCloud, got {type(scene_cloud).__name__}"
-            )
-        if not isinstance(task, str) or not task.strip():
-            raise InputError(f"task: must be a non-empty string, got {task!r}")
-        task = task.strip()
-        if candidates is not None and not isinstance(candidates, GraspSet):
-            raise InputError(f"candidates: expected a GraspSet, got {type(candidates).__name__}")
-        if viewpoint is not None:
-            viewpoint = as_array(viewpoint, "viewpoint", shape=(3,))
+        clock = _Clock()
+        task, viewpoint = _checked_query(scene_cloud, task, candidates, viewpoint)
         index = self.index()
         if len(index) == 0:
             raise PipelineError(
                 "the memory is empty: add entries first (e.g. `grim-studio memory add ...`)"
             )
-        needs_features = cfg.align.use_features or cfg.alpha > 0
-
-        # 1. features of the scene
-        scene = scene_cloud
-        if scene.features is None and needs_features:
-            t0 = time.perf_counter()
-            from grim.features import featurize_cloud
-
-            scene = featurize_cloud(scene, self.backbone, n_virtual_views=cfg.n_virtual_views)
-            timings["featurize"] = (time.perf_counter() - t0) * 1e3
-        if scene.features is not None and index.feature_model not in (None, scene.feature_model):
-            raise FeatureMismatchError(
-                f"the scene's features come from {scene.feature_model!r} but the memory's from "
-                f"{index.feature_model!r}; featurize the scene with {index.feature_model!r} "
-                "(or refeaturize the memory)"
+        scene = self._scene_with_features(scene_cloud, index, clock)  # 1. featurize
+        emb, text_model = self._task_embedding(task, task_embedding, clock)  # 2. embed
+        with clock("retrieval"):  # 3. retrieve
+            retrieval = retrieve(
+                index,
+                None if scene.features is None else scene.mean_feature(),
+                emb,
+                alpha=cfg.alpha,
+                exclude_objects=exclude_objects,
+                exclude_tasks=exclude_tasks,
+                feature_model=scene.feature_model,
+                text_model=text_model,
             )
-
-        # 2. the task embedding
-        if task_embedding is None:
-            t0 = time.perf_counter()
-            enc = self.text_encoder
-            emb = np.asarray(enc.encode([task])[0], dtype=np.float64)
-            text_model = str(enc.id)
-            timings["embed"] = (time.perf_counter() - t0) * 1e3
-        else:
-            emb = as_array(task_embedding, "task_embedding", shape=(None,))
-            text_model = (
-                str(self._text_encoder.id) if self._text_encoder is not None else cfg.text_model
-            )
-
-        # 3. retrieval
-        t0 = time.perf_counter()
-        retrieval = retrieve(
-            index,
-            None if scene.features is None else scene.mean_feature(),
-            emb,
-            alpha=cfg.alpha,
-            exclude_objects=exclude_objects,
-            exclude_tasks=exclude_tasks,
-            feature_model=scene.feature_model,
-            text_model=text_model,
-        )
-        timings["retrieval"] = (time.perf_counter() - t0) * 1e3
-
-        # 4. the entry
-        t0 = time.perf_counter()
-        if entry_id is None:
-            hit_id = retrieval.best.entry_id
-        else:
-            kept = set(retrieval.entry_ids)
-            if entry_id not in kept:
-                raise InputError(
-                    f"entry_id {entry_id!r} is not among the {len(kept)} entries left by the "
-                    "filters"
-                )
-            hit_id = entry_id
-        entry = self._get(hit_id)
-        if not isinstance(entry, MemoryEntry):
-            raise PipelineError(f"the memory returned no entry for id {hit_id!r}")
-        timings["entry"] = (time.perf_counter() - t0) * 1e3
-        if cfg.align.use_features and entry.cloud.features is None:
-            raise PipelineError(
-                f"memory entry {entry.id!r} has no features, so it cannot be aligned "
-                "semantically; run `grim-studio memory refeaturize` (or align geometry only)"
-            )
-
-        # 5. alignment
-        t0 = time.perf_counter()
-        alignment = align(entry.cloud, scene, cfg.align)
-        timings["align"] = (time.perf_counter() - t0) * 1e3
-        for key in ("pca", "coarse", "icp"):
-            if key in alignment.trace.timings_ms:
-                timings[key] = alignment.trace.timings_ms[key]
-
-        # 6. transfer
-        t0 = time.perf_counter()
-        transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
-        timings["transfer"] = (time.perf_counter() - t0) * 1e3
-
-        # 7. candidates and re-ranking
+        with clock("entry"):
+            entry = self._entry(retrieval, entry_id)
+        with clock("align"):  # 4. align
+            alignment = align(entry.cloud, scene, cfg.align)
+        clock.take(alignment.trace.timings_ms, ("pca", "coarse", "icp"))
+        with clock("transfer"):  # 5. transfer
+            transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
         notes: list[str] = []
-        cands = candidates
-        if cands is None and cfg.refine:
-            t0 = time.perf_counter()
-            from grim.candidates import sample_candidates
-
-            cands = sample_candidates(
-                scene,
-                gripper=self.gripper,
-                n_candidates=cfg.n_candidates,
-                seed=cfg.seed,
-                viewpoint=viewpoint,
-            )
-            if cfg.include_transferred:
-                cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
-                notes.append(note)
-            timings["candidates"] = (time.perf_counter() - t0) * 1e3
+        cands = self._candidates(scene, transferred, candidates, viewpoint, notes, clock)  # 6.
         ranked = None
         if cands is not None:
-            t0 = time.perf_counter()
-            ranked = rerank(transferred, cands, sigma=cfg.sigma, w_task=cfg.w_task, w_geo=cfg.w_geo)
-            timings["rerank"] = (time.perf_counter() - t0) * 1e3
-
-        chosen: Grasp = transferred
-        chosen_from: ChosenFrom = "transferred"
-        chosen_index: int | None = None
-        if not cfg.refine:
-            notes.append("refinement is off: the transferred grasp is the answer")
-        elif ranked is None or ranked.is_empty:
-            notes.append("no grasp candidates on the scene object: the transferred grasp is chosen")
-        else:
-            best = ranked.best
-            assert best is not None
-            chosen, chosen_from, chosen_index = best, "candidate", ranked.best_index
-            kind = None if cands is None else cands.fields.get("kind")
-            if kind is not None and chosen_index is not None:
-                from grim.candidates import GRASP_KINDS
-
-                if kind[chosen_index] == GRASP_KINDS.index("transferred"):
-                    notes.append(
-                        "the chosen candidate is the transferred grasp, fitted to the scene"
-                    )
-        timings["total"] = (time.perf_counter() - t_all) * 1e3
+            with clock("rerank"):  # 7. re-rank
+                ranked = rerank(
+                    transferred, cands, sigma=cfg.sigma, w_task=cfg.w_task, w_geo=cfg.w_geo
+                )
+        chosen, chosen_from, chosen_index = _choose(transferred, cands, ranked, cfg.refine, notes)
         return Prediction(
             task=task,
             scene=scene,
@@ -516,6 +412,155 @@ class Grim:
             chosen_from=chosen_from,
             chosen_index=chosen_index,
             notes=tuple(notes),
-            timings_ms=timings,
+            timings_ms=clock.total(),
             config=cfg,
         )
+
+    # -- the steps of predict ------------------------------------------------------------------
+
+    def _scene_with_features(
+        self, scene: FeatureCloud, index: MemoryIndex, clock: _Clock
+    ) -> FeatureCloud:
+        """The scene cloud, featurized with the memory's backbone when it has no features and
+        the configuration needs them; its features must come from the memory's model."""
+        cfg = self.config
+        if scene.features is None and (cfg.align.use_features or cfg.alpha > 0):
+            with clock("featurize"):
+                from grim.features import featurize_cloud
+
+                scene = featurize_cloud(scene, self.backbone, n_virtual_views=cfg.n_virtual_views)
+        if scene.features is not None and index.feature_model not in (None, scene.feature_model):
+            raise FeatureMismatchError(
+                f"the scene's features come from {scene.feature_model!r} but the memory's from "
+                f"{index.feature_model!r}; featurize the scene with {index.feature_model!r} "
+                "(or refeaturize the memory)"
+            )
+        return scene
+
+    def _task_embedding(
+        self, task: str, task_embedding: np.ndarray | None, clock: _Clock
+    ) -> tuple[np.ndarray, str]:
+        """The task's embedding and the id of the text model it comes from."""
+        if task_embedding is not None:
+            emb = as_array(task_embedding, "task_embedding", shape=(None,))
+            encoder = self._text_encoder
+            return emb, str(encoder.id) if encoder is not None else self.config.text_model
+        with clock("embed"):
+            enc = self.text_encoder
+            emb = np.asarray(enc.encode([task])[0], dtype=np.float64)
+        return emb, str(enc.id)
+
+    def _entry(self, retrieval: RetrievalResult, entry_id: str | None) -> MemoryEntry:
+        """The retrieval's best entry, or ``entry_id`` when it is among the hits; it must carry
+        features when the alignment uses them."""
+        if entry_id is None:
+            hit_id = retrieval.best.entry_id
+        else:
+            kept = set(retrieval.entry_ids)
+            if entry_id not in kept:
+                raise InputError(
+                    f"entry_id {entry_id!r} is not among the {len(kept)} entries left by the "
+                    "filters"
+                )
+            hit_id = entry_id
+        entry = self._get(hit_id)
+        if not isinstance(entry, MemoryEntry):
+            raise PipelineError(f"the memory returned no entry for id {hit_id!r}")
+        if self.config.align.use_features and entry.cloud.features is None:
+            raise PipelineError(
+                f"memory entry {entry.id!r} has no features, so it cannot be aligned "
+                "semantically; run `grim-studio memory refeaturize` (or align geometry only)"
+            )
+        return entry
+
+    def _candidates(
+        self,
+        scene: FeatureCloud,
+        transferred: Grasp,
+        candidates: GraspSet | None,
+        viewpoint: np.ndarray | None,
+        notes: list[str],
+        clock: _Clock,
+    ) -> GraspSet | None:
+        """The given candidates, or (with refinement on) candidates sampled on the scene,
+        plus the fitted ``G_S`` when ``include_transferred`` is set."""
+        cfg = self.config
+        if candidates is not None or not cfg.refine:
+            return candidates
+        with clock("candidates"):
+            from grim.candidates import sample_candidates
+
+            cands = sample_candidates(
+                scene,
+                gripper=self.gripper,
+                n_candidates=cfg.n_candidates,
+                seed=cfg.seed,
+                viewpoint=viewpoint,
+            )
+            if cfg.include_transferred:
+                cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
+                notes.append(note)
+        return cands
+
+
+# ---- helpers of Grim.predict -------------------------------------------------------------------
+
+
+class _Clock:
+    """Wall-clock milliseconds of each named step of one query, and of the whole query."""
+
+    def __init__(self) -> None:
+        self._start = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = (time.perf_counter() - t0) * 1e3
+
+    def take(self, timings: Mapping[str, float], names: Iterable[str]) -> None:
+        """Copy a stage's own sub-timings (e.g. the alignment's pca/coarse/icp)."""
+        self.timings.update({k: timings[k] for k in names if k in timings})
+
+    def total(self) -> dict[str, float]:
+        self.timings["total"] = (time.perf_counter() - self._start) * 1e3
+        return self.timings
+
+
+def _checked_query(
+    scene_cloud: object, task: object, candidates: object, viewpoint: object
+) -> tuple[str, np.ndarray | None]:
+    """The stripped task and the viewpoint as an array; raises InputError on bad arguments."""
+    if not isinstance(scene_cloud, FeatureCloud):
+        raise InputError(f"scene_cloud: expected a FeatureCloud, got {type(scene_cloud).__name__}")
+    if not isinstance(task, str) or not task.strip():
+        raise InputError(f"task: must be a non-empty string, got {task!r}")
+    if candidates is not None and not isinstance(candidates, GraspSet):
+        raise InputError(f"candidates: expected a GraspSet, got {type(candidates).__name__}")
+    checked_viewpoint = None if viewpoint is None else as_array(viewpoint, "viewpoint", shape=(3,))
+    return task.strip(), checked_viewpoint
+
+
+def _choose(
+    transferred: Grasp,
+    candidates: GraspSet | None,
+    ranked: RankedGrasps | None,
+    refine: bool,
+    notes: list[str],
+) -> tuple[Grasp, ChosenFrom, int | None]:
+    """The answer: the best re-ranked candidate, else ``G_S`` itself (with a note saying why)."""
+    if not refine:
+        notes.append("refinement is off: the transferred grasp is the answer")
+        return transferred, "transferred", None
+    if ranked is None or ranked.is_empty or ranked.best is None:
+        notes.append("no grasp candidates on the scene object: the transferred grasp is chosen")
+        return transferred, "transferred", None
+    index = ranked.best_index
+    kind = None if candidates is None else candidates.fields.get("kind")
+    if kind is not None and index is not None:
+        from grim.candidates import GRASP_KINDS
+
+        if kind[index] == GRASP_KINDS.index("transferred"):
+            notes.append("the chosen candidate is the transferred grasp, fitted to the scene")
+    return ranked.best, "candidate", index
