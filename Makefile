@@ -1,7 +1,7 @@
 # Two commands do everything on a fresh machine:
 #   make serve   set up .venv and start the studio on the shipped memory and first example scene
 #   make test    set up .venv (+ dev tools, Chromium) and run lint, type check and the whole suite
-.PHONY: serve test lint typecheck pytest bench setup setup-dev clean
+.PHONY: serve test lint typecheck pytest bench mutate setup setup-dev clean
 
 VENV := .venv
 BIN := $(VENV)/bin
@@ -38,6 +38,9 @@ test: setup-dev
 
 bench: setup-dev
 	set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b; done
+
+mutate: setup-dev
+	$(BIN)/python tools/mutate.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
