@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from fixtures.features import efficientnet, tiny_dinov2_dir
+from fixtures.features import assert_unavailable_offline, efficientnet, tiny_dinov2_dir
 
 from grim.errors import InputError, ModelUnavailableError
 from grim.features.backbones import (
@@ -193,21 +190,7 @@ def test_dinov2_without_weights_never_downloads(tmp_path):
     """No folder and nothing in the HF cache: a clear error (local_files_only), no network.
     Run in a fresh interpreter whose Hugging Face cache is an empty folder, so the answer does
     not depend on what this machine has cached."""
-    code = (
-        "from grim.errors import ModelUnavailableError\n"
-        "from grim.features.backbones import available_backbones, get_backbone\n"
-        "assert 'dinov2' not in available_backbones()\n"
-        "try:\n"
-        "    get_backbone('dinov2')\n"
-        "except ModelUnavailableError as exc:\n"
-        "    assert 'Pass a local folder' in str(exc), exc\n"
-        "else:\n"
-        "    raise SystemExit('no error')\n"
-    )
-    env = {**os.environ, "HF_HOME": str(tmp_path), "HF_HUB_CACHE": str(tmp_path / "hub")}
-    env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert_unavailable_offline("grim.features.backbones:get_backbone", "dinov2", tmp_path)
 
 
 def test_dinov2_folder_without_a_model_is_a_clear_error(tmp_path):

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from fixtures.features import minilm, tiny_clip_dir
+from fixtures.features import assert_unavailable_offline, minilm, tiny_clip_dir
 
 from grim.errors import InputError, ModelUnavailableError
 from grim.features.text import (
@@ -133,21 +130,7 @@ def test_clip_embeddings_are_the_normalised_projected_text_embeds(clip, clip_dir
 def test_clip_without_weights_never_downloads(tmp_path):
     """Run in a fresh interpreter whose Hugging Face cache is an empty folder, so the answer
     does not depend on what this machine has cached."""
-    code = (
-        "from grim.errors import ModelUnavailableError\n"
-        "from grim.features.text import available_text_encoders, get_text_encoder\n"
-        "assert 'clip' not in available_text_encoders()\n"
-        "try:\n"
-        "    get_text_encoder('clip')\n"
-        "except ModelUnavailableError as exc:\n"
-        "    assert 'Pass a local folder' in str(exc), exc\n"
-        "else:\n"
-        "    raise SystemExit('no error')\n"
-    )
-    env = {**os.environ, "HF_HOME": str(tmp_path), "HF_HUB_CACHE": str(tmp_path / "hub")}
-    env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert_unavailable_offline("grim.features.text:get_text_encoder", "clip", tmp_path)
 
 
 # ---- registry --------------------------------------------------------------------------------
