@@ -34,14 +34,16 @@ Outside formats and the exact maps
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
-import trimesh
 
 from grim._validate import as_array
 from grim.errors import InputError
 from grim.geometry import check_rotations as check_rotations
+
+if TYPE_CHECKING:  # pragma: no cover
+    import trimesh
 
 GraspFormat = Literal["internal", "taskgrasp", "graspnet", "acronym"]
 """The grasp conventions GRIM converts between (module docstring): ours, TaskGrasp's 4x4,
@@ -229,6 +231,8 @@ class GripperModel:
 
     def mesh(self, width: float | None = None) -> trimesh.Trimesh:
         """A triangle mesh of the gripper (fingers, palm, stem) in the gripper frame."""
+        import trimesh  # lazily: a 1-3 s import that only drawing needs
+
         w = self.max_width if width is None else width
         parts = []
         for centre, half in self.boxes(w):
