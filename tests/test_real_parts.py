@@ -261,3 +261,23 @@ def test_every_real_spatula_has_its_blade_at_the_wide_end(real: dict) -> None:
 def _spread(values: np.ndarray) -> float:
     lo, hi = np.percentile(values, [5, 95])
     return float(hi - lo)
+
+
+# ---- the benchmark's tally -------------------------------------------------------------------
+
+
+def _record(group: str, method: str, gs_ok: bool, ok: bool) -> dict:
+    return {"group": group, "method": method, "gs_ok": gs_ok, "ok": ok}
+
+
+def test_the_benchmark_counts_right_grasps_per_group_and_checks_its_targets() -> None:
+    br = load_script("benchmarks/bench_real.py")
+    records = [_record("mug", "default", True, True) for _ in range(9)]
+    records += [_record("pan", "default", True, False), _record("pan", "default", False, True)]
+    records += [_record("mug", "worse", True, False), _record("mug", "worse", True, True)]
+    counts = br.totals(records)
+    assert counts["default"]["mug"] == {"n": 9, "gs": 9, "chosen": 9}
+    assert counts["default"]["pan"] == {"n": 2, "gs": 1, "chosen": 1}
+    assert counts["default"]["all"] == {"n": 11, "gs": 10, "chosen": 10}
+    assert br.targets(counts["default"]) == (True, True)  # 10/11 >= 90 %
+    assert br.targets(counts["worse"]) == (False, False)  # 1 of 2, below G_S's 2
