@@ -416,7 +416,8 @@ def label_mug(points: np.ndarray, seed: int = 0) -> PartLabels:
 def _width_profile(s: np.ndarray, w: np.ndarray, n_bins: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Bin centres along ``s`` and the width (5th to 95th percentile of ``w``) in each bin;
     NaN where a bin holds fewer than 5 points."""
-    edges = np.linspace(*np.percentile(s, [0.5, 99.5]), n_bins + 1)
+    lo, hi = np.percentile(s, [0.5, 99.5])
+    edges = np.linspace(float(lo), float(hi), n_bins + 1)
     which = np.clip(np.searchsorted(edges, s) - 1, 0, n_bins - 1)
     widths = np.full(n_bins, np.nan)
     for k in range(n_bins):

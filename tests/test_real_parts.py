@@ -8,6 +8,8 @@ part a hand-made grasp holds is what lies between its pads.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -68,8 +70,8 @@ def single_view(kind: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     pts = np.concatenate(points) @ R.T
     camera = pts.mean(axis=0) + R @ np.array([0.35, -0.2, 0.3])
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    _, seen = cloud.hidden_point_removal(camera, 100.0)
-    seen = np.asarray(seen)
+    _, visible = cloud.hidden_point_removal(camera, 100.0)
+    seen = np.asarray(visible)
     noisy = pts[seen] + rng.normal(scale=0.0015, size=(len(seen), 3))
     return noisy, np.asarray(names)[seen], R[:, 2]
 
@@ -141,7 +143,7 @@ def _grasp(centre: list[float], width: float = 0.04) -> Grasp:
     return Grasp(pose, width)
 
 
-def _two_bars() -> tuple[np.ndarray, object]:
+def _two_bars() -> tuple[np.ndarray, Any]:
     """Two bars of points along y, 1 mm apart: "handle" at x = 0, "blade" at x = 5 cm."""
     y = np.linspace(-0.0505, 0.0495, 101)
     bar = np.c_[np.zeros_like(y), y, np.zeros_like(y)]
@@ -195,7 +197,7 @@ def test_labels_and_points_must_match() -> None:
 
 
 @pytest.fixture(scope="module")
-def real(shared_data: object) -> dict[str, tuple[np.ndarray, object]]:
+def real(shared_data: object) -> dict[str, tuple[np.ndarray, Any]]:
     """Every real mug, pan and spatula view (10,000 points, as the benchmark uses them) and
     its labels."""
     rv = load_script("benchmarks/real_views.py")
@@ -211,7 +213,7 @@ def real(shared_data: object) -> dict[str, tuple[np.ndarray, object]]:
     return out
 
 
-def _views(real: dict, category: str) -> list[tuple[str, np.ndarray, object]]:
+def _views(real: dict, category: str) -> list[tuple[str, np.ndarray, Any]]:
     found = [(n, p, lab) for n, (p, lab) in real.items() if lab.category == category]
     assert found, f"no real {category} view"
     return found
