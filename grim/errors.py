@@ -36,3 +36,8 @@ class FeatureMismatchError(GrimError):
 
 class PipelineError(GrimError):
     """A pipeline stage could not run on what it was given (empty memory after filters ...)."""
+
+
+class RegistrationError(PipelineError):
+    """A view could not be registered to a memory entry well enough to merge it (says how
+    well it fit and what was needed)."""

@@ -173,6 +173,29 @@ def test_correcting_nothing_or_a_missing_entry_is_refused(tmp_path):
         store.get(e.id, revision=2)
 
 
+def test_a_correction_from_a_stale_revision_is_refused_and_writes_nothing(tmp_path):
+    store = MemoryStore(tmp_path)
+    e = store.add(make_entry(0))
+    store.correct(e.id, task="stir", expected_revision=1)  # still at 1: allowed
+    before, gen = tree_hash(tmp_path), store.generation()
+    with pytest.raises(MemoryStoreError, match="at revision 2, not 1"):
+        store.correct(e.id, provenance="computed from revision 1", expected_revision=1)
+    assert tree_hash(tmp_path) == before and store.generation() == gen
+    assert store.correct(e.id, provenance="fresh", expected_revision=2).revision == 3
+
+
+def test_provenance_reads_one_revision_s_notes(tmp_path):
+    store = MemoryStore(tmp_path)
+    e = store.add(make_entry(0))
+    store.correct(e.id, provenance="second notes")
+    assert store.provenance(e.id) == "second notes"
+    assert store.provenance(e.id, revision=1) == e.provenance != "second notes"
+    with pytest.raises(MemoryStoreError, match="revisions 1..2"):
+        store.provenance(e.id, revision=3)
+    with pytest.raises(MemoryStoreError, match="no entry 'ghost'"):
+        store.provenance("ghost")
+
+
 def test_delete_moves_to_the_trash_and_restore_brings_every_revision_back(tmp_path):
     store = MemoryStore(tmp_path)
     e = store.add(make_entry(0))

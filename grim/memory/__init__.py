@@ -1,6 +1,7 @@
 """The memory: entries on disk with revisions, a trash and a cached retrieval index
 (:class:`MemoryStore`), bundles to share a selection of entries (:func:`export_bundle`,
-:func:`import_bundle`), and the index rule both the store and :func:`index_from_entries` use."""
+:func:`import_bundle`), the index rule both the store and :func:`index_from_entries` use, and
+partial entries grown by more views of their object (:func:`merge_view`, :class:`EntryViews`)."""
 
 from grim.memory._codec import EntrySummary
 from grim.memory.bundle import (
@@ -14,6 +15,17 @@ from grim.memory.bundle import (
 )
 from grim.memory.index import index_from_entries
 from grim.memory.store import ON_CONFLICT, MemoryStore
+from grim.memory.views import (
+    EntryViews,
+    MergedView,
+    ViewMergeConfig,
+    ViewRegistration,
+    entry_views,
+    merge_view,
+    register_view,
+    single_view,
+    with_views,
+)
 
 __all__ = [
     "ON_CONFLICT",
@@ -22,9 +34,18 @@ __all__ = [
     "BundleFile",
     "BundleManifest",
     "EntrySummary",
+    "EntryViews",
     "MemoryStore",
+    "MergedView",
+    "ViewMergeConfig",
+    "ViewRegistration",
+    "entry_views",
     "export_bundle",
     "import_bundle",
     "index_from_entries",
+    "merge_view",
     "read_bundle",
+    "register_view",
+    "single_view",
+    "with_views",
 ]

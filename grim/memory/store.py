@@ -73,7 +73,7 @@ import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -110,6 +110,9 @@ from grim.types import (
     check_entry_id,
     utc_now,
 )
+
+if TYPE_CHECKING:
+    from grim.memory.views import MergedView, ViewMergeConfig
 
 log = logging.getLogger(__name__)
 
@@ -640,6 +643,16 @@ class MemoryStore:
                 log.warning("skipping entry %s: %s", s.id, exc)
         return out
 
+    def provenance(self, entry_id: str, revision: int | None = None) -> str:
+        """The provenance notes of an entry (current revision unless ``revision``), read from
+        its metadata only (no arrays)."""
+        d = self._live_dir(entry_id)
+        head = self._head(d)
+        rev = head if revision is None else revision
+        if not isinstance(rev, int) or not 1 <= rev <= head:
+            raise MemoryStoreError(f"entry {entry_id!r} has revisions 1..{head}, not {revision!r}")
+        return str(self._read_meta(d, rev)["provenance"])
+
     def revisions(self, entry_id: str) -> list[EntrySummary]:
         """Summaries of every revision of an entry, oldest first."""
         d = self._live_dir(entry_id)
@@ -747,6 +760,7 @@ class MemoryStore:
         task_embedding: np.ndarray | None = None,
         text_model: str | None = None,
         source: str | None = None,
+        expected_revision: int | None = None,
     ) -> MemoryEntry:
         """Make a new revision of an entry with the given fields changed; earlier revisions stay
         readable (:meth:`revisions`, ``get(id, revision=k)``).
@@ -754,11 +768,19 @@ class MemoryStore:
         ``provenance`` replaces the notes (pass the old text plus yours to append). Changing
         ``task`` without a new ``task_embedding`` drops the embedding (it would describe the old
         text). A revision that changes no array reuses the previous revision's ``.npz``.
+        ``expected_revision`` makes the write conditional: it is refused, and nothing written,
+        unless the entry is still at that revision (a change computed from revision k must not
+        overwrite a revision k + 1 another writer made meanwhile).
         """
         with self._write_lock():
             d = self._live_dir(entry_id)
             self._clean_entry_dir(d)
             head = self._head(d)
+            if expected_revision is not None and expected_revision != head:
+                raise MemoryStoreError(
+                    f"entry {entry_id!r} is at revision {head}, not {expected_revision}: it was "
+                    "changed meanwhile; read it again and redo the change"
+                )
             cur = self._load(d, head)
             changes: dict[str, Any] = {}
             for name, val in (
@@ -803,6 +825,36 @@ class MemoryStore:
             _pause_point("after-commit")
             self._refresh_index(old_gen, new_gen, changed=[entry_id], removed=[])
             return self._load(d, rev)
+
+    def add_view(
+        self,
+        entry_id: str,
+        view: FeatureCloud,
+        *,
+        camera_position: np.ndarray | None = None,
+        note: str = "",
+        config: ViewMergeConfig | None = None,
+    ) -> MergedView:
+        """Register another view of an entry's object to it, merge it into its cloud and store
+        the result as a new revision (:func:`grim.memory.views.merge_view`; the grasp is kept).
+
+        The registration runs without the write lock (it takes seconds); the write is then
+        conditional on the entry still being at the revision that was merged
+        (``correct(expected_revision=...)``). A view that does not register raises
+        :class:`~grim.errors.RegistrationError` and nothing is written. Returns the merge with
+        ``entry`` as stored.
+        """
+        from grim.memory.views import merge_view
+
+        entry = self.get(entry_id)
+        merged = merge_view(entry, view, camera_position=camera_position, note=note, config=config)
+        stored = self.correct(
+            entry_id,
+            cloud=merged.entry.cloud,
+            provenance=merged.entry.provenance,
+            expected_revision=entry.revision,
+        )
+        return dataclasses.replace(merged, entry=stored)
 
     def delete(self, entry_id: str) -> None:
         """Move an entry (all its revisions) to the trash; :meth:`restore` brings it back."""
