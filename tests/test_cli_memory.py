@@ -296,3 +296,51 @@ def test_add_needs_exactly_one_of_grasp_and_hand_keypoints(tmp_path, cloud_file)
             "--no-features", "--memory", str(mem))  # fmt: skip
     assert_one_line_error(r, "exactly one of --grasp and --hand-keypoints")
     assert not mem.exists()
+
+
+# ---- add-view ----------------------------------------------------------------------------------
+
+
+def test_add_view_merges_a_real_second_view_and_show_reports_two_views(tmp_path, shared_data):
+    from fixtures.scenes import write_scene_folder
+    from fixtures.views import entry_from, featurized, real_views
+
+    view0, cloud0 = featurized("mug/0")
+    view1 = real_views().taskgrasp_mug(1)  # the command featurizes it
+    store = MemoryStore(tmp_path / "mem")
+    entry = store.add(entry_from(view0, cloud0))
+    shown = json.loads(run("show", entry.id, "--memory", str(store.root), "--json").output)
+    assert shown["views"]["count"] == 1 and shown["views"]["partial"] is True
+    scene = write_scene_folder(
+        view1.view, view1.mask, tmp_path / "view1", name="018_mug view 1", object_name="mug"
+    )
+    r = run("add-view", entry.id, "--scene", str(scene), "--memory", str(store.root))
+    assert r.exit_code == 0, r.output
+    assert f"added view 2 to {entry.id} (revision 2)" in r.output
+    doc = json.loads(run("show", entry.id, "--memory", str(store.root), "--json").output)
+    assert doc["revision"] == 2 and doc["views"]["count"] == 2
+    assert doc["n_points"] > len(cloud0) and doc["grasp"]["pose"] == entry.grasp.pose.tolist()
+    text = run("show", entry.id, "--memory", str(store.root)).output
+    assert "views:" in text and "2 views" in text
+
+
+def test_add_view_of_another_object_is_one_line_error_and_changes_nothing(tmp_path):
+    from grim.io import save_cloud
+
+    store = MemoryStore(tmp_path / "mem")
+    entry = store.add(make_entry(0, n_points=400))
+    other = tmp_path / "other.npz"  # another object, with features of the entry's backbone
+    save_cloud(other, make_entry(5, n_points=400).cloud)
+    before = tree_hash(store.root)
+    r = run("add-view", entry.id, "--scene", str(other), "--memory", str(store.root))
+    assert_one_line_error(r, "does not register to the entry", "The entry was not changed")
+    assert tree_hash(store.root) == before
+
+
+def test_add_view_to_an_entry_without_features_or_a_missing_entry_is_refused(tmp_path, cloud_file):
+    store = MemoryStore(tmp_path / "mem")
+    bare = store.add(make_entry(0, feature_model=None))
+    r = run("add-view", bare.id, "--scene", str(cloud_file), "--memory", str(store.root))
+    assert_one_line_error(r, "the entry has no features", "memory refeaturize")
+    r = run("add-view", "ghost", "--scene", str(cloud_file), "--memory", str(store.root))
+    assert_one_line_error(r, "no entry 'ghost'")

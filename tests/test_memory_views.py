@@ -8,13 +8,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from fixtures import load_script
-from fixtures.features import efficientnet
 from fixtures.memory import make_entry, tree_hash
+from fixtures.views import entry_from, featurized
 from scipy.spatial import cKDTree
 
 from grim.errors import FeatureMismatchError, InputError, RegistrationError
-from grim.features import featurize_cloud
 from grim.memory import (
     EntryViews,
     MemoryStore,
@@ -25,7 +23,7 @@ from grim.memory import (
     with_views,
 )
 from grim.memory.views import thin_to_budget
-from grim.types import FeatureCloud, Grasp, MemoryEntry
+from grim.types import FeatureCloud
 
 # ---- the views record (no data needed) -------------------------------------------------------
 
@@ -103,34 +101,9 @@ def test_merge_config_refuses_nonsense():
 
 
 @pytest.fixture(scope="module")
-def real_views(shared_data: Path) -> Any:
-    return load_script("benchmarks/real_views.py")
-
-
-def _featurized(rv: Any) -> FeatureCloud:
-    return featurize_cloud(rv.cloud, efficientnet(), views=[rv.view])
-
-
-@pytest.fixture(scope="module")
-def mug(real_views: Any) -> dict[int, tuple[Any, FeatureCloud]]:
+def mug(shared_data: Path) -> dict[int, tuple[Any, FeatureCloud]]:
     """Views 0 and 1 of 018_mug (each in its own frame), features lifted from their images."""
-    return {
-        i: (real_views.taskgrasp_mug(i), _featurized(real_views.taskgrasp_mug(i))) for i in (0, 1)
-    }
-
-
-def _entry_from(view: Any, cloud: FeatureCloud) -> MemoryEntry:
-    pose = np.eye(4)
-    pose[:3, 3] = cloud.centroid
-    return MemoryEntry(
-        id="mug-view0",
-        object_name="mug",
-        task="pour",
-        cloud=cloud,
-        grasp=Grasp(pose, 0.06),
-        source="expert_demo",
-        provenance="taught on view 0\n" + single_view(cloud.points, view.viewpoint).line(),
-    )
+    return {i: featurized(f"mug/{i}") for i in (0, 1)}
 
 
 def _coverage(points: np.ndarray, reference: np.ndarray, distance: float = 0.01) -> float:
@@ -141,7 +114,7 @@ def _coverage(points: np.ndarray, reference: np.ndarray, distance: float = 0.01)
 @pytest.fixture(scope="module")
 def merged(mug: dict[int, tuple[Any, FeatureCloud]]) -> Any:
     (v0, c0), (v1, c1) = mug[0], mug[1]
-    return merge_view(_entry_from(v0, c0), c1, camera_position=v1.viewpoint, note="view 1")
+    return merge_view(entry_from(v0, c0), c1, camera_position=v1.viewpoint, note="view 1")
 
 
 def test_the_second_view_is_registered_into_the_entry_frame(mug, merged):
@@ -162,7 +135,7 @@ def test_the_merged_entry_covers_more_of_the_fused_scan_than_either_view(mug, me
 
 def test_the_merge_keeps_the_grasp_and_every_point_s_own_feature(mug, merged):
     (v0, c0), (_, c1) = mug[0], mug[1]
-    entry = _entry_from(v0, c0)
+    entry = entry_from(v0, c0)
     out = merged.entry
     assert out.id == entry.id and np.array_equal(out.grasp.pose, entry.grasp.pose)
     assert len(out.cloud) == merged.n_points <= max(40_000, len(c0))
@@ -179,29 +152,29 @@ def test_the_merged_provenance_records_two_views_and_where_the_cameras_were(merg
     views = entry_views(merged.entry.provenance)
     assert views is not None and views.count == 2 == merged.views.count
     assert len(views.camera_directions) == 2
-    assert merged.entry.provenance.startswith("taught on view 0\n")
+    assert merged.entry.provenance.startswith("taught on taskgrasp/018_mug/0\n")
     assert "view 2 added from view 1" in merged.entry.provenance
 
 
-def test_a_view_of_another_object_is_refused(mug, real_views):
+def test_a_view_of_another_object_is_refused(mug):
     (v0, c0) = mug[0]
-    pan = _featurized(real_views.realsense("pan_1"))
+    _, pan = featurized("pan_1")
     with pytest.raises(RegistrationError, match=r"only \d+% of its points lie within 5 mm"):
-        merge_view(_entry_from(v0, c0), pan)
+        merge_view(entry_from(v0, c0), pan)
 
 
 def test_a_view_from_another_backbone_is_refused(mug):
     (v0, c0), (_, c1) = mug[0], mug[1]
     other = FeatureCloud(c1.points, features=c1.features, feature_model="another-backbone")
     with pytest.raises(FeatureMismatchError, match="another-backbone"):
-        merge_view(_entry_from(v0, c0), other)
+        merge_view(entry_from(v0, c0), other)
 
 
-def test_the_store_adds_a_view_as_a_new_revision_and_refuses_a_bad_one(tmp_path, mug, real_views):
+def test_the_store_adds_a_view_as_a_new_revision_and_refuses_a_bad_one(tmp_path, mug):
     (v0, c0), (v1, c1) = mug[0], mug[1]
     store = MemoryStore(tmp_path / "mem")
-    first = store.add(_entry_from(v0, c0))
-    spatula = _featurized(real_views.realsense("spat_1"))
+    first = store.add(entry_from(v0, c0))
+    _, spatula = featurized("spat_1")
     before = tree_hash(tmp_path / "mem")
     with pytest.raises(RegistrationError):
         store.add_view(first.id, spatula)

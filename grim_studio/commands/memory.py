@@ -1,8 +1,11 @@
 """``grim-studio memory ...``: inspect and edit a memory store, and share bundles of it.
 
-Sub-commands: ``list``, ``show``, ``add``, ``export``, ``import``, ``verify``, ``revisions``,
-``delete``, ``restore``. ``add`` featurizes new entries with
-:func:`grim.features.integration.featurize_entry_inputs` unless ``--no-features``. Every error GRIM raises on purpose is one line on stderr and exit code 1.
+Sub-commands: ``list``, ``show``, ``add``, ``add-view``, ``export``, ``import``, ``verify``,
+``revisions``, ``delete``, ``restore``. ``add`` featurizes new entries with
+:func:`grim.features.integration.featurize_entry_inputs` unless ``--no-features``. ``add-view``
+registers another view of an entry's object to it and merges it in
+(:meth:`grim.memory.MemoryStore.add_view`). Every error GRIM raises on purpose is one line on
+stderr and exit code 1.
 """
 
 from __future__ import annotations
@@ -14,10 +17,19 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from grim.errors import InputError
-from grim.memory import ON_CONFLICT, MemoryStore, export_bundle, import_bundle, read_bundle
-from grim.types import SOURCES, Grasp, MemoryEntry
+from grim.memory import (
+    ON_CONFLICT,
+    MemoryStore,
+    ViewMergeConfig,
+    entry_views,
+    export_bundle,
+    import_bundle,
+    read_bundle,
+)
+from grim.types import SOURCES, FeatureCloud, Grasp, MemoryEntry
 from grim_studio.commands._common import (
     GrimGroup,
     echo_json,
@@ -36,6 +48,20 @@ def _split_ids(values: Sequence[str]) -> list[str] | None:
     return ids or None
 
 
+def _views_json(provenance: str) -> dict[str, Any] | None:
+    """The entry's recorded views (``None`` when its provenance records none)."""
+    views = entry_views(provenance)
+    if views is None:
+        return None
+    side = views.unseen_side
+    return {
+        "count": views.count,
+        "partial": views.partial,
+        "unseen_side": None if side is None else [round(float(v), 4) for v in side],
+        "summary": views.describe(),
+    }
+
+
 def _entry_json(entry: MemoryEntry, n_revisions: int) -> dict[str, Any]:
     c = entry.cloud
     return {
@@ -47,6 +73,7 @@ def _entry_json(entry: MemoryEntry, n_revisions: int) -> dict[str, Any]:
         "revisions": n_revisions,
         "created": entry.created,
         "provenance": entry.provenance,
+        "views": _views_json(entry.provenance),
         "n_points": len(c),
         "has_colors": c.colors is not None,
         "has_normals": c.normals is not None,
@@ -114,6 +141,8 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
         echo_json(doc)
         return
     pose = doc.pop("grasp")
+    views = doc.pop("views")
+    doc["views"] = "-" if views is None else views["summary"]
     for key, val in doc.items():
         click.echo(f"{key + ':':<20}{'-' if val is None else val}")
     click.echo(f"{'grasp width:':<20}{pose['width']:.4f} m")
@@ -210,6 +239,72 @@ def add_cmd(
         text_model=text_model,
     )
     click.echo(store.add(entry).id)
+
+
+def _view_from_scene(path: Path, feature_model: str | None) -> tuple[FeatureCloud, Any, str]:
+    """The target object of a scene folder (features lifted from its RGB-D frame) or a cloud
+    file (its own features when they are the entry's, else from rendered views), with the
+    camera centre (``None`` when unknown) and a label."""
+    from grim.features import featurize_cloud, get_backbone
+    from grim.io import load_cloud, load_scene_folder
+
+    if feature_model is None:
+        raise InputError("the entry has no features: run `memory refeaturize` before adding views")
+    if path.is_dir():
+        frame = load_scene_folder(path)
+        cloud = frame.target if frame.target is not None else frame.cloud
+        pose = frame.view.T_world_from_camera
+        camera = pose[:3, 3] if pose is not None else np.zeros(3)
+        return (
+            featurize_cloud(cloud, get_backbone(feature_model), views=[frame.view]),
+            camera,
+            frame.name,
+        )
+    cloud = load_cloud(path)
+    if cloud.features is None or cloud.feature_model != feature_model:
+        bare = FeatureCloud(cloud.points, colors=cloud.colors, normals=cloud.normals)
+        cloud = featurize_cloud(bare, get_backbone(feature_model))
+    return cloud, None, path.name
+
+
+@memory.command("add-view")
+@click.argument("entry_id", metavar="ID")
+@click.option(
+    "--scene",
+    "scene_path",
+    required=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="Another view of the entry's object: a scene folder (RGB-D frame; its target object, "
+    "features from its image) or an object cloud file (.npz with features, .ply, .pcd, .npy).",
+)
+@click.option(
+    "--min-fitness",
+    type=click.FloatRange(0.0, 1.0),
+    default=ViewMergeConfig().min_fitness,
+    show_default=True,
+    help="Refuse the view when a smaller share of its points registers to the entry.",
+)
+@memory_option
+def add_view_cmd(entry_id: str, scene_path: Path, min_fitness: float, memory_dir: Path) -> None:
+    """Register another view of an entry's object to it and merge it in (a new revision; the
+    grasp is kept). A view that does not register is refused and nothing is written."""
+    store = _open(memory_dir, create=False)
+    view, camera, label = _view_from_scene(scene_path, store.get(entry_id).feature_model)
+    merged = store.add_view(
+        entry_id,
+        view,
+        camera_position=camera,
+        note=f"`grim-studio memory add-view --scene {label}`",
+        config=ViewMergeConfig(min_fitness=min_fitness),
+    )
+    reg = merged.registration
+    click.echo(
+        f"added view {merged.views.count} to {entry_id} (revision {merged.entry.revision}): "
+        f"registration fitness {reg.fitness:.2f} at {1e3 * reg.inlier_distance:.0f} mm, "
+        f"RMSE {1e3 * reg.rmse:.1f} mm, {merged.new_points:,} new points, "
+        f"{merged.n_points:,} points in all"
+    )
+    click.echo(f"views: {merged.views.describe()}")
 
 
 @memory.command("export")
