@@ -163,6 +163,12 @@ def test_a_view_of_another_object_is_refused(mug):
         merge_view(entry_from(v0, c0), pan)
 
 
+def test_the_view_the_entry_was_taught_on_adds_nothing_and_is_refused(mug):
+    (v0, c0) = mug[0]
+    with pytest.raises(InputError, match="adds almost no new surface"):
+        merge_view(entry_from(v0, c0), c0, camera_position=v0.viewpoint)
+
+
 def test_a_view_from_another_backbone_is_refused(mug):
     (v0, c0), (_, c1) = mug[0], mug[1]
     other = FeatureCloud(c1.points, features=c1.features, feature_model="another-backbone")

@@ -213,6 +213,8 @@ class ViewMergeConfig:
             ``None``: twice the entry's median point spacing.
         max_points: point budget of the merged cloud; ``None``: the larger of
             :data:`DEFAULT_MAX_POINTS` and the entry's own count.
+        min_new_share: the view is refused when a smaller share of its points is new surface
+            (it shows what the entry already has, e.g. the very view it was taught on).
     """
 
     align: AlignConfig | None = None
@@ -223,6 +225,7 @@ class ViewMergeConfig:
     min_fitness: float = 0.7
     duplicate_distance: float | None = None
     max_points: int | None = None
+    min_new_share: float = 0.02
 
     def __post_init__(self) -> None:
         lengths = [self.icp_voxel, self.inlier_distance, *self.icp_distances]
@@ -230,8 +233,9 @@ class ViewMergeConfig:
             lengths.append(self.duplicate_distance)
         if not self.icp_distances or not all(np.isfinite(v) and v > 0 for v in lengths):
             raise InputError("ViewMergeConfig: distances must be finite and > 0 metres")
-        if not 0.0 <= self.min_fitness <= 1.0:
-            raise InputError(f"ViewMergeConfig: min_fitness {self.min_fitness} not in [0, 1]")
+        for name in ("min_fitness", "min_new_share"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise InputError(f"ViewMergeConfig: {name} {getattr(self, name)} not in [0, 1]")
         if self.icp_iterations < 1 or (self.max_points is not None and self.max_points < 10):
             raise InputError("ViewMergeConfig: icp_iterations >= 1 and max_points >= 10")
 
@@ -448,7 +452,8 @@ def merge_view(
         registration: a :func:`register_view` result for this very pair, to skip registering.
 
     Raises:
-        RegistrationError: the view does not register to the entry (nothing is changed).
+        RegistrationError: the view does not register to the entry.
+        InputError: the view adds almost no new surface (``min_new_share``).
     """
     cfg = ViewMergeConfig() if config is None else config
     reg = register_view(entry.cloud, view, cfg) if registration is None else registration
@@ -457,6 +462,12 @@ def merge_view(
     mapped = transform_points(T, view.points.astype(np.float64))
     dup = cfg.duplicate_distance if cfg.duplicate_distance is not None else 2 * _spacing(entry_pts)
     new = np.flatnonzero(cKDTree(entry_pts).query(mapped)[0] > dup)
+    if len(new) < cfg.min_new_share * len(mapped):
+        raise InputError(
+            f"the view adds almost no new surface ({len(new):,} of its {len(mapped):,} points "
+            "are new): it shows what the entry already has. Capture the object from another "
+            "side. The entry was not changed."
+        )
     merged = _merged_cloud(entry.cloud, view, T, new)
     budget = (
         cfg.max_points if cfg.max_points is not None else max(DEFAULT_MAX_POINTS, len(entry_pts))
