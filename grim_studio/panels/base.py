@@ -98,6 +98,11 @@ def guard(fn: F, *, lock: threading.RLock, notify: Callable[[str, str], None], w
     return wrapper  # type: ignore[return-value]
 
 
+def entry_label(summary: Any) -> str:
+    """The dropdown label of a memory entry summary: ``id · object · task``."""
+    return f"{summary.id} · {summary.object_name} · {summary.task}"
+
+
 class FilterDropdowns:
     """Three dropdowns -- object, task, source -- that filter memory entry summaries (the memory
     and bundles panels both filter the same way)."""

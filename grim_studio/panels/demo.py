@@ -6,17 +6,25 @@ inward surface normal (normals from :func:`grim.candidates.estimate_normals`, tu
 camera), and a transform gizmo adjusts it. *Save as new entry* stores the scene object's cloud
 and features with the grasp (source ``expert_demo``); *Save correction* stores the grasp as a new
 revision of the retrieved entry, mapped into that entry's frame with the alignment.
+
+An entry saved from one RGB-D view is partial: its provenance records the view and where the
+camera was (:func:`grim.memory.single_view`), and the tab says which side is missing. *Add the
+scene object as a view* then registers another view of the same object, loaded as the scene, to
+a chosen entry and merges it in as a new revision (:func:`grim.memory.merge_view`); a view that
+does not register is refused and the entry stays as it was.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 import viser
 
-from grim.errors import InputError
+from grim.errors import InputError, RegistrationError
 from grim.gripper import DEFAULT_GRIPPER
+from grim.memory import EntryViews, MergedView, merge_view, with_views
 from grim.types import Grasp, MemoryEntry, utc_now
 from grim_studio.draw import (
     DEMO_COLOR,
@@ -26,12 +34,40 @@ from grim_studio.draw import (
     pose_to_wxyz_position,
     wxyz_position_to_pose,
 )
-from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.panels.base import Panel, Services, entry_label, setv
 from grim_studio.state import QueryResult, SceneState
 
 GIZMO_NODE = "/demo/gizmo"
 GRIPPER_NODE = "/demo/gizmo/gripper"
 MARKER_NODE = "/demo/clicked"
+NO_ENTRY = "(no entry yet)"
+VIEWS_HINT = (
+    "An entry saved from one RGB-D view holds only the side its camera saw. To fill it in, "
+    "load another view of the same object (Scene tab), choose the entry here and add the view."
+)
+
+
+def scene_views(scene: SceneState, points: np.ndarray) -> EntryViews | None:
+    """The views the scene object was seen in, with their camera directions (a view without
+    a pose was taken in the scene's frame: its camera sits at the origin); ``None`` for a
+    cloud file, whose views are not known."""
+    if not scene.views:
+        return None
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2.0
+    dirs = []
+    for view in scene.views:
+        pose = view.T_world_from_camera
+        cam = np.zeros(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, 3]
+        dirs.append((centre - cam) / max(float(np.linalg.norm(centre - cam)), 1e-9))
+    return EntryViews(len(scene.views), np.array(dirs))
+
+
+def scene_camera(scene: SceneState) -> np.ndarray | None:
+    """The camera centre of the scene's (first) view in the scene frame, or ``None``."""
+    if not scene.views:
+        return None
+    pose = scene.views[0].T_world_from_camera
+    return np.zeros(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, 3].copy()
 
 
 class DemoPanel(Panel):
@@ -45,6 +81,9 @@ class DemoPanel(Panel):
         self.clicked_index: int | None = None
         self.pose: np.ndarray | None = None
         self.saved: list[MemoryEntry] = []
+        self.merges: list[MergedView] = []
+        """Every view added in this tab (the merge records, newest last)."""
+        self._entry_labels: dict[str, str] = {}
         self._normals: tuple[int, np.ndarray] | None = None
         self._gizmo: viser.TransformControlsHandle | None = None
         self._gripper: viser.MeshHandle | None = None
@@ -83,6 +122,12 @@ class DemoPanel(Panel):
             "Save correction of the retrieved entry", disabled=True, visible=not ro
         )
         self.clear_button = gui.add_button("Remove the gripper", disabled=True, visible=not ro)
+        with gui.add_folder("More views of an entry", visible=not ro):
+            self.views_info = gui.add_markdown(VIEWS_HINT)
+            self.view_entry = gui.add_dropdown("Entry to add the view to", (NO_ENTRY,))
+            self.add_view_button = gui.add_button(
+                "Add the scene object as a view of this entry", disabled=True
+            )
 
         self.arm_button.on_click(cb(lambda _: self.set_armed(not self.armed)))
         self.width.on_update(cb(lambda _: self._redraw_gripper()))
@@ -90,6 +135,10 @@ class DemoPanel(Panel):
         self.save_new.on_click(cb(lambda _: self.save_as_new()))
         self.save_correction.on_click(cb(lambda _: self.save_as_correction()))
         self.clear_button.on_click(cb(lambda _: self._clear()))
+        self.view_entry.on_update(cb(lambda _: self._update_add_view()))
+        self.add_view_button.on_click(cb(lambda _: self.add_view()))
+        if not ro:
+            self._list_entries()
 
     # ---- events ----------------------------------------------------------------------------
 
@@ -102,6 +151,11 @@ class DemoPanel(Panel):
             setv(self.object_name, scene.name.rsplit(".", 1)[0])
         if scene is not None and scene.tasks and not self.task.value.strip():
             setv(self.task, scene.tasks[0])  # the example scene's suggested task
+        self._update_add_view()
+
+    def on_memory_changed(self) -> None:
+        if not self.services.read_only:
+            self._list_entries()
 
     def on_query_changed(self, query: QueryResult | None) -> None:
         self._update_correction()
@@ -289,6 +343,9 @@ class DemoPanel(Panel):
         with services.models.lock:
             emb = enc.encode([task])[0]
 
+        views = scene_views(scene, cloud.points)
+        note = f"expert demonstration in GRIM Studio on scene {scene.name!r} ({utc_now()})"
+
         def add(store: object) -> MemoryEntry:
             entry = MemoryEntry(
                 id=store.new_id(obj),  # type: ignore[attr-defined]
@@ -297,7 +354,7 @@ class DemoPanel(Panel):
                 cloud=cloud,
                 grasp=grasp,
                 source="expert_demo",
-                provenance=f"expert demonstration in GRIM Studio on scene {scene.name!r} ({utc_now()})",
+                provenance=note if views is None else with_views(note, views),
                 task_embedding=emb,
                 text_model=enc.id,
             )
@@ -309,7 +366,19 @@ class DemoPanel(Panel):
             "Demonstration saved", f"new entry {saved.id}: {obj} · {task}", color="green", seconds=5
         )
         services.memory_changed()
+        self._choose_entry(saved.id)
+        if views is not None and views.partial:
+            self._say_partial(saved.id, views)
         return saved
+
+    def _say_partial(self, entry_id: str, views: EntryViews) -> None:
+        """Tell the user the entry is partial, which side is missing, and how to fill it in."""
+        text = (
+            f"Partial entry `{entry_id}`: {views.describe()}. Load another view of the same "
+            "object (Scene tab), then press *Add the scene object as a view of this entry*."
+        )
+        self.views_info.content = text
+        self.services.notify("Partial entry", text.replace("`", "").replace("*", ""), seconds=12)
 
     def save_as_correction(self) -> MemoryEntry:
         """Store the placed grasp as a new revision of the retrieved entry (in its frame)."""
@@ -347,3 +416,72 @@ class DemoPanel(Panel):
             seconds=5,
         )
         return saved
+
+    # ---- more views of an entry --------------------------------------------------------------
+
+    def _list_entries(self) -> None:
+        """Offer every live entry in the entry dropdown, keeping the current choice."""
+        summaries = self.services.memory.read(lambda st: st.summaries())
+        self._entry_labels = {entry_label(s): s.id for s in summaries}
+        labels = tuple(self._entry_labels) or (NO_ENTRY,)
+        current = self.view_entry.value if self.view_entry.value in labels else labels[0]
+        self.view_entry.options = labels
+        setv(self.view_entry, current)
+        self._update_add_view()
+
+    def _choose_entry(self, entry_id: str) -> None:
+        label = next((k for k, v in self._entry_labels.items() if v == entry_id), None)
+        if label is not None:
+            setv(self.view_entry, label)
+        self._update_add_view()
+
+    def chosen_entry_id(self) -> str | None:
+        """The id of the entry the *add view* button adds to, or ``None``."""
+        return self._entry_labels.get(str(self.view_entry.value))
+
+    def _update_add_view(self) -> None:
+        ok = self.services.scene is not None and self.chosen_entry_id() is not None
+        self.add_view_button.disabled = self.services.read_only or not ok
+
+    def add_view(self) -> MergedView | None:
+        """Register the scene object (another view of the chosen entry's object) to the entry,
+        merge it in and store the result as a new revision; ``None`` when it was refused."""
+        services = self.services
+        scene = services.scene
+        entry_id = self.chosen_entry_id()
+        if scene is None or entry_id is None:
+            raise InputError("load another view of the object (Scene tab) and choose an entry")
+        cloud = services.features.ensure()
+        entry = services.memory.read(lambda st: st.get(entry_id))
+        note = f"scene {scene.name!r} in GRIM Studio ({utc_now()})"
+        with services.busy("Adding the view", f"registering {len(cloud):,} points to {entry_id}"):
+            try:
+                merged = merge_view(entry, cloud, camera_position=scene_camera(scene), note=note)
+            except RegistrationError as exc:
+                self.views_info.content = f"**View refused.** {exc}"
+                services.notify("View refused", str(exc), color="red", seconds=None)
+                return None
+        saved = services.memory.write(
+            lambda st: st.correct(
+                entry.id,
+                cloud=merged.entry.cloud,
+                provenance=merged.entry.provenance,
+                expected_revision=entry.revision,
+            )
+        )
+        result = dataclasses.replace(merged, entry=saved)
+        self.merges.append(result)
+        reg = merged.registration
+        self.views_info.content = (
+            f"`{saved.id}` (revision {saved.revision}): {merged.views.describe()}. The view "
+            f"registered with fitness {reg.fitness:.2f} (RMSE {1e3 * reg.rmse:.1f} mm) and added "
+            f"{merged.new_points:,} points ({merged.n_points:,} in all)."
+        )
+        services.notify(
+            "View added",
+            f"{saved.id} now has {merged.views.count} views (revision {saved.revision})",
+            color="green",
+            seconds=6,
+        )
+        services.memory_changed()
+        return result

@@ -1,5 +1,6 @@
-"""Memory panel: browse and filter the entries, show one beside the scene with its grasp, edit
-its task / object text (a new revision), delete (to the trash) and restore."""
+"""Memory panel: browse and filter the entries, show one beside the scene with its grasp and the
+views its cloud was built from (partial entries say which side is missing), edit its task /
+object text (a new revision), delete (to the trash) and restore."""
 
 from __future__ import annotations
 
@@ -9,16 +10,12 @@ import numpy as np
 import viser
 
 from grim.errors import InputError
+from grim.memory import entry_views
 from grim.types import MemoryEntry
 from grim_studio.draw import html_table
-from grim_studio.panels.base import FilterDropdowns, Panel, Services, setv
+from grim_studio.panels.base import FilterDropdowns, Panel, Services, entry_label, setv
 
 NONE = "(memory is empty)"
-
-
-def entry_label(summary: Any) -> str:
-    """The dropdown label of an entry summary: ``id · object · task``."""
-    return f"{summary.id} · {summary.object_name} · {summary.task}"
 
 
 class MemoryPanel(Panel):
@@ -135,9 +132,11 @@ class MemoryPanel(Panel):
         if s is None:
             self.entry_info.content = ""
             return
+        views = entry_views(self.services.memory.read(lambda st: st.provenance(s.id)))
         self.entry_info.content = (
             f"`{s.id}` rev {s.revision} · {s.source} · {s.n_points:,} points · "
             f"features {s.feature_model or 'none'} · text {s.text_model or 'none'} · {s.created}"
+            f"  \n**Views:** {'not recorded' if views is None else views.describe()}"
         )
         setv(self.edit_object, s.object_name)
         setv(self.edit_task, s.task)
