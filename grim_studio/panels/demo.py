@@ -24,8 +24,8 @@ import viser
 
 from grim.errors import InputError, RegistrationError
 from grim.gripper import DEFAULT_GRIPPER
-from grim.memory import EntryViews, MergedView, merge_view, with_views
-from grim.types import Grasp, MemoryEntry, utc_now
+from grim.memory import EntryViews, MergedView, camera_direction, merge_view, with_views
+from grim.types import Grasp, MemoryEntry, RGBDView, utc_now
 from grim_studio.draw import (
     DEMO_COLOR,
     default_demo_frame,
@@ -47,27 +47,25 @@ VIEWS_HINT = (
 )
 
 
+def view_camera(view: RGBDView) -> np.ndarray:
+    """The camera centre of ``view`` in the scene frame (a view without a pose was taken in the
+    scene's frame: its camera sits at the origin)."""
+    pose = view.T_world_from_camera
+    return np.zeros(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, 3].copy()
+
+
 def scene_views(scene: SceneState, points: np.ndarray) -> EntryViews | None:
-    """The views the scene object was seen in, with their camera directions (a view without
-    a pose was taken in the scene's frame: its camera sits at the origin); ``None`` for a
-    cloud file, whose views are not known."""
+    """The views the scene object ``points`` were seen in, with their camera directions;
+    ``None`` for a cloud file, whose views are not known."""
     if not scene.views:
         return None
-    centre = (points.min(axis=0) + points.max(axis=0)) / 2.0
-    dirs = []
-    for view in scene.views:
-        pose = view.T_world_from_camera
-        cam = np.zeros(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, 3]
-        dirs.append((centre - cam) / max(float(np.linalg.norm(centre - cam)), 1e-9))
+    dirs = [camera_direction(points, view_camera(v)) for v in scene.views]
     return EntryViews(len(scene.views), np.array(dirs))
 
 
 def scene_camera(scene: SceneState) -> np.ndarray | None:
-    """The camera centre of the scene's (first) view in the scene frame, or ``None``."""
-    if not scene.views:
-        return None
-    pose = scene.views[0].T_world_from_camera
-    return np.zeros(3) if pose is None else np.asarray(pose, dtype=np.float64)[:3, 3].copy()
+    """The camera centre of the scene's (first) view, or ``None`` for a cloud file."""
+    return view_camera(scene.views[0]) if scene.views else None
 
 
 class DemoPanel(Panel):
