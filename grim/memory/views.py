@@ -458,25 +458,9 @@ def merge_view(
     cfg = ViewMergeConfig() if config is None else config
     reg = register_view(entry.cloud, view, cfg) if registration is None else registration
     T = reg.T_entry_from_view
-    entry_pts = entry.cloud.points.astype(np.float64)
     mapped = transform_points(T, view.points.astype(np.float64))
-    dup = cfg.duplicate_distance if cfg.duplicate_distance is not None else 2 * _spacing(entry_pts)
-    new = np.flatnonzero(cKDTree(entry_pts).query(mapped)[0] > dup)
-    if len(new) < cfg.min_new_share * len(mapped):
-        raise InputError(
-            f"the view adds almost no new surface ({len(new):,} of its {len(mapped):,} points "
-            "are new): it shows what the entry already has. Capture the object from another "
-            "side. The entry was not changed."
-        )
-    merged = _merged_cloud(entry.cloud, view, T, new)
-    budget = (
-        cfg.max_points if cfg.max_points is not None else max(DEFAULT_MAX_POINTS, len(entry_pts))
-    )
-    filled = (
-        merged.feature_filled if merged.feature_filled is not None else np.zeros(len(merged), bool)
-    )
-    from_view = np.arange(len(merged)) >= len(entry_pts)
-    merged = merged.subset(thin_to_budget(merged.points, 2 * filled + from_view, budget))
+    new = new_surface(entry.cloud.points.astype(np.float64), mapped, cfg)
+    merged = _thinned(_merged_cloud(entry.cloud, view, T, new), len(entry.cloud), cfg)
     cam = (
         None
         if camera_position is None
@@ -492,3 +476,33 @@ def merge_view(
     provenance = with_views(f"{entry.provenance}\n{line}" if entry.provenance else line, views)
     out = dataclasses.replace(entry, cloud=merged, provenance=provenance)
     return MergedView(out, reg, views, int(len(new)), len(merged))
+
+
+def new_surface(
+    entry_points: np.ndarray, mapped: np.ndarray, config: ViewMergeConfig
+) -> np.ndarray:
+    """Indices of the view's points (``mapped`` into the entry's frame) farther than
+    ``duplicate_distance`` from the entry; refuses a view with too few of them."""
+    dup = config.duplicate_distance
+    if dup is None:
+        dup = 2 * _spacing(entry_points)
+    new = np.flatnonzero(cKDTree(entry_points).query(mapped)[0] > dup)
+    if len(new) < config.min_new_share * len(mapped):
+        raise InputError(
+            f"the view adds almost no new surface ({len(new):,} of its {len(mapped):,} points "
+            "are new): it shows what the entry already has. Capture the object from another "
+            "side. The entry was not changed."
+        )
+    return new
+
+
+def _thinned(merged: FeatureCloud, n_entry: int, config: ViewMergeConfig) -> FeatureCloud:
+    """``merged`` (the entry's ``n_entry`` points first) thinned to the point budget: per voxel
+    a point a camera saw beats a filled one, the entry's beats the view's."""
+    budget = (
+        config.max_points if config.max_points is not None else max(DEFAULT_MAX_POINTS, n_entry)
+    )
+    filled = merged.feature_filled
+    seen_rank = np.zeros(len(merged), int) if filled is None else 2 * filled.astype(int)
+    from_view = (np.arange(len(merged)) >= n_entry).astype(int)
+    return merged.subset(thin_to_budget(merged.points, seen_rank + from_view, budget))
