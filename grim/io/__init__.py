@@ -8,8 +8,8 @@ message names the file and the problem. Writers are atomic (temp file, fsync, re
 from grim.gripper import GRASP_FORMATS, GraspFormat
 from grim.io.clouds import CLOUD_SUFFIXES, load_cloud, load_cloud_bytes, save_cloud
 from grim.io.grasps import grasps_to_format, load_grasps, save_grasps
-from grim.io.rgbd import load_intrinsics, load_rgbd, rgbd_to_cloud
-from grim.io.scenes import SceneFrame, load_scene_folder
+from grim.io.rgbd import image_shape, load_intrinsics, load_rgbd, rgbd_to_cloud
+from grim.io.scenes import SceneFrame, load_scene_folder, view_indices
 from grim.io.taskgrasp import (
     TaskGraspScan,
     TaskGraspView,
@@ -25,6 +25,7 @@ __all__ = [
     "TaskGraspScan",
     "TaskGraspView",
     "grasps_to_format",
+    "image_shape",
     "load_cloud",
     "load_cloud_bytes",
     "load_grasps",
@@ -36,4 +37,5 @@ __all__ = [
     "rgbd_to_cloud",
     "save_cloud",
     "save_grasps",
+    "view_indices",
 ]

@@ -7,6 +7,9 @@
 * intrinsics: a ``(3, 3)`` ``K``, four numbers ``(fx, fy, cx, cy)``, a ``.npy`` holding either,
   or a ``.json`` with keys ``fx fy cx cy`` (or ``K``);
 * pose: ``T_world_from_camera`` as a ``(4, 4)`` array or a ``.npy`` path (OpenCV camera frame).
+
+Images are untrusted: their size is read from the file header (:func:`image_shape`) and checked
+against :data:`MAX_IMAGE_PIXELS` -- and colour against depth -- before anything is decoded.
 """
 
 from __future__ import annotations
@@ -24,6 +27,63 @@ from grim.types import FeatureCloud, RGBDView
 
 COLOR_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 DEPTH_SUFFIXES: tuple[str, ...] = (".npy", ".png")
+MAX_IMAGE_PIXELS = 40_000_000
+"""Largest colour / depth / mask image accepted (pixels; 8K video is 33 M), refused from its
+header before it is decoded."""
+
+
+def _npy_shape(path: Path, label: str) -> tuple[int, ...]:
+    """The array shape in a ``.npy`` header (nothing else is read)."""
+    fmt = np.lib.format
+    try:
+        with path.open("rb") as f:
+            version = fmt.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = fmt.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = fmt.read_array_header_2_0(f)
+            else:
+                raise LoadError(f"{label}: .npy format version {version} is not read here")
+    except (OSError, ValueError, EOFError) as exc:
+        raise LoadError(f"{label}: not a readable NumPy file ({exc})") from exc
+    if dtype.hasobject:
+        raise LoadError(f"{label}: holds a pickled (object) array; pickles are never loaded")
+    return tuple(int(n) for n in shape)
+
+
+def _picture_shape(path: Path, label: str) -> tuple[int, ...]:
+    """``(H, W)`` from a PNG / JPEG header (Pillow opens lazily: nothing is decoded)."""
+    import warnings
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as img:
+                w, h = img.size
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
+        raise LoadError(f"{label}: not a readable image ({exc})") from exc
+    return int(h), int(w)
+
+
+def image_shape(path: PathLike) -> tuple[int, ...]:
+    """The shape of an image file read from its header alone (``.npy``: the array's shape;
+    ``.png`` / ``.jpg``: ``(H, W)``).
+
+    Raises:
+        LoadError: the file is missing or unreadable, or larger than :data:`MAX_IMAGE_PIXELS`.
+    """
+    p = Path(path)
+    label = str(p)
+    check_exists(p, label)
+    shape = _npy_shape(p, label) if p.suffix.lower() == ".npy" else _picture_shape(p, label)
+    pixels = int(np.prod(shape[:2], dtype=np.int64)) if len(shape) >= 2 else 0
+    if pixels > MAX_IMAGE_PIXELS:
+        raise LoadError(
+            f"{label}: {shape[1]}x{shape[0]} pixels is over the {MAX_IMAGE_PIXELS:,} pixel limit"
+        )
+    return shape
 
 
 def _read_color(path: Path) -> np.ndarray:
@@ -143,6 +203,31 @@ def _load_pose(pose: np.ndarray | PathLike | None) -> np.ndarray | None:
     return as_array(pose, "pose", shape=(4, 4))
 
 
+def _size_mismatch(cp: Path, c: tuple[int, ...], dp: Path, d: tuple[int, ...]) -> str:
+    return (
+        f"{dp}: depth is {d[1]}x{d[0]} but colour {cp} is {c[1]}x{c[0]} (W x H); they must be "
+        "registered and equal"
+    )
+
+
+def _check_same_size(cp: Path, dp: Path) -> None:
+    """Refuse a colour / depth pair of other sizes (or too large) from the headers alone."""
+    for path, allowed, what in (
+        (cp, COLOR_SUFFIXES, "colour image"),
+        (dp, DEPTH_SUFFIXES, "depth"),
+    ):
+        if path.suffix.lower() not in allowed:
+            raise LoadError(
+                f"{path}: {what} must be one of {', '.join(allowed)}, got "
+                f"{path.suffix or 'no suffix'!r}"
+            )
+    c, d = image_shape(cp), image_shape(dp)
+    if len(d) != 2:
+        raise LoadError(f"{dp}: depth must be an (H, W) image, got shape {d}")
+    if d != c[:2]:
+        raise LoadError(_size_mismatch(cp, c, dp, d))
+
+
 def load_rgbd(
     color_path: PathLike,
     depth_path: PathLike,
@@ -171,13 +256,11 @@ def load_rgbd(
     if not np.isfinite(scale) or scale <= 0:
         raise InputError(f"depth_scale: must be a positive number, got {depth_scale!r}")
     cp, dp = Path(color_path), Path(depth_path)
+    _check_same_size(cp, dp)
     color = _read_color(cp)
     depth = _read_depth(dp, scale)
     if depth.shape != color.shape[:2]:
-        raise LoadError(
-            f"{dp}: depth is {depth.shape[1]}x{depth.shape[0]} but colour {cp} is "
-            f"{color.shape[1]}x{color.shape[0]} (W x H); they must be registered and equal"
-        )
+        raise LoadError(_size_mismatch(cp, color.shape[:2], dp, depth.shape))
     K = load_intrinsics(intrinsics)
     T = _load_pose(pose)
     label = str(intrinsics) if isinstance(intrinsics, str | Path) else "intrinsics"

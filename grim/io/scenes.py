@@ -1,7 +1,9 @@
-"""Scene folders: one RGB-D frame with an optional ``scene.json`` (as ``examples/render_scenes.py``
-writes them) -- the examples, the studio's Scene tab and the tests read them here.
+"""Scene folders: one RGB-D frame of a scene -- the examples, the studio's Scene tab, the CLI and
+the tests read them here, in one of two layouts.
 
-``scene.json`` (every key optional; a folder without one uses the conventional file names)::
+**Scene layout** (``layout == "scene"``): one frame with an optional ``scene.json`` (as
+``examples/render_scenes.py`` writes them). ``scene.json`` (every key optional; a folder without
+one uses the conventional file names)::
 
     {"name": str, "description": str, "depth_scale": number > 0 (units per metre),
      "files": {"color", "depth", "intrinsics", "camera_pose", "mask": relative paths},
@@ -11,24 +13,38 @@ writes them) -- the examples, the studio's Scene tab and the tests read them her
 
 Without ``files`` the names are ``color.png``/``.jpg``, ``depth.png``/``.npy``,
 ``intrinsics.json``/``.npy`` (or ``K.npy``), optional ``camera_pose.npy`` and ``mask.png``.
-The JSON is untrusted: its size, types and counts are checked and its paths must stay inside the
-folder; every problem is a :class:`~grim.errors.LoadError` naming the file and the key.
+
+**Indexed layout** (``layout == "indexed"``): views ``i`` found by ``{i}_color.png``, each with
+``{i}_depth.npy`` (or ``.png``; uint16 millimetres), intrinsics ``{i}_camerainfo.npy`` (3x3 K, as
+in a TaskGrasp scan folder) or -- a RealSense capture stores none -- the ``intrinsics`` argument
+or an ``intrinsics.json``/``.npy``/``K.npy`` beside them, and an optional ``{i}_camera_pose.npy``
+(camera-to-world). ``view`` picks ``i`` (default: the lowest). Other files (``{i}_pc.npy``,
+``{i}_to_fused.npy``, ...) are not read. No mask, no ``scene.json``.
+
+Without a camera pose the camera frame is the world: the camera sits at the origin
+(:attr:`SceneFrame.viewpoint`). An ``intrinsics`` argument overrides the folder's file.
+
+Everything is untrusted: ``scene.json``'s size, types and counts are checked, every file read
+must lie inside the folder (symbolic links included), image sizes are checked from the file
+headers before decoding; every problem is a :class:`~grim.errors.LoadError` naming the file (and
+the key).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from grim.errors import InputError, LoadError
 from grim.io._files import PathLike, check_exists
-from grim.io.rgbd import load_rgbd, rgbd_to_cloud
+from grim.io.rgbd import image_shape, load_rgbd, rgbd_to_cloud
 from grim.types import FeatureCloud, RGBDView
 
 SCENE_JSON = "scene.json"
@@ -46,6 +62,11 @@ _CONVENTIONAL: Mapping[str, tuple[str, ...]] = {
     "camera_pose": ("camera_pose.npy",),
     "mask": ("mask.png",),
 }
+_VIEW_RE = re.compile(r"^(\d{1,6})_color\.png$")
+MAX_VIEWS = 10_000
+"""An indexed folder with more ``{i}_color.png`` files than this is refused."""
+
+Layout = Literal["scene", "indexed"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,6 +91,8 @@ class SceneFrame:
             no target).
         target: the target object's cloud (``rgbd_to_cloud`` on its mask), or ``None``.
         tasks: the suggested task texts, in ``scene.json``'s order.
+        layout: ``"scene"`` or ``"indexed"`` (module docstring).
+        view_index: the view ``i`` read from an indexed folder (``None`` for a scene folder).
     """
 
     folder: Path
@@ -85,6 +108,15 @@ class SceneFrame:
     target_indices: np.ndarray | None
     target: FeatureCloud | None
     tasks: tuple[str, ...]
+    layout: Layout = "scene"
+    view_index: int | None = None
+
+    @property
+    def viewpoint(self) -> np.ndarray:
+        """``(3,)`` the camera centre in the cloud's (world) frame: the origin when the folder
+        has no camera pose (the camera frame is then the world)."""
+        T = self.view.T_world_from_camera
+        return np.zeros(3) if T is None else np.array(T[:3, 3], dtype=np.float64)
 
 
 def _read_meta(path: Path) -> dict[str, Any]:
@@ -145,6 +177,13 @@ def _target(meta: Mapping[str, Any], objects: list[dict[str, Any]], where: str) 
     return objects[idx]
 
 
+def _inside(root: Path, path: Path, what: str) -> Path:
+    """``path`` when it (links resolved) lies inside the folder ``root``, else a LoadError."""
+    if not path.resolve().is_relative_to(root.resolve()):
+        raise LoadError(f"{what} {str(path)!r} points outside the scene folder {root}")
+    return path
+
+
 def _files(folder: Path, meta: Mapping[str, Any], where: str) -> dict[str, Path | None]:
     raw = meta.get("files", {})
     if not isinstance(raw, dict):
@@ -154,19 +193,16 @@ def _files(folder: Path, meta: Mapping[str, Any], where: str) -> dict[str, Path 
         raise LoadError(
             f"{where}: unknown 'files' keys {unknown} (allowed: {', '.join(FILE_KEYS)})"
         )
-    root = folder.resolve()
     out: dict[str, Path | None] = {}
     for key in FILE_KEYS:
         rel = raw.get(key)
         if rel is None:
             found = [folder / n for n in _CONVENTIONAL[key] if (folder / n).is_file()]
-            out[key] = found[0] if found else None
+            out[key] = _inside(folder, found[0], f"{folder}: {key}") if found else None
             continue
         if not isinstance(rel, str) or not rel or Path(rel).is_absolute():
             raise LoadError(f"{where}: files.{key} must be a relative path, got {rel!r}")
-        path = folder / rel
-        if not path.resolve().is_relative_to(root):
-            raise LoadError(f"{where}: files.{key} {rel!r} points outside the scene folder")
+        path = _inside(folder, folder / rel, f"{where}: files.{key}")
         check_exists(path, f"{where}: files.{key} ({path})")
         out[key] = path
     return out
@@ -184,52 +220,74 @@ def _depth_scale(meta: Mapping[str, Any], where: str) -> float:
 def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     import cv2
 
+    size = image_shape(path)[:2]
+    if size != shape:
+        raise LoadError(f"{path}: mask is {size[::-1]} but the frame is {shape[::-1]} (W x H)")
     mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if mask is None or mask.ndim != 2 or mask.dtype.kind not in "ui":
         raise LoadError(f"{path}: the mask must be a single-channel integer image")
-    if mask.shape != shape:
-        raise LoadError(
-            f"{path}: mask is {mask.shape[::-1]} but the frame is {shape[::-1]} (W x H)"
-        )
     return mask
 
 
-def load_scene_folder(folder: PathLike) -> SceneFrame:
-    """Read a scene folder (module docstring) into a :class:`SceneFrame`.
+IntrinsicsArg = np.ndarray | PathLike | None
 
-    Raises:
-        LoadError: the folder or a file is missing or unreadable, ``scene.json`` is malformed
-            (its message names the key), or a path in it leaves the folder.
-    """
-    root = Path(folder)
-    if not root.is_dir():
-        raise LoadError(f"{root}: not a scene folder")
+
+def _frame(
+    root: Path,
+    color: Path,
+    depth: Path,
+    intrinsics: np.ndarray | PathLike,
+    *,
+    depth_scale: float,
+    pose: Path | None,
+    name: str,
+) -> tuple[RGBDView, FeatureCloud, np.ndarray]:
+    """The view, its back-projected cloud and the pixels of the cloud's points."""
+    try:
+        view = load_rgbd(color, depth, intrinsics, depth_scale=depth_scale, pose=pose, name=name)
+        cloud, pixels = rgbd_to_cloud(view)
+    except InputError as exc:
+        raise LoadError(f"{root}: {exc}") from exc
+    return view, cloud, pixels
+
+
+def _no_intrinsics(root: Path, expected: str) -> LoadError:
+    return LoadError(
+        f"{root}: no camera intrinsics (no {expected}); pass them (a 3x3 K .npy, or a JSON "
+        "with fx, fy, cx, cy or K; the CLI's --intrinsics)"
+    )
+
+
+def _load_scene_layout(root: Path, intrinsics: IntrinsicsArg) -> SceneFrame:
     meta_path = root / SCENE_JSON
     meta = _read_meta(meta_path) if meta_path.is_file() else {}
     where = str(meta_path)
     files = _files(root, meta, where)
-    if files["color"] is None or files["depth"] is None or files["intrinsics"] is None:
+    if files["color"] is None or files["depth"] is None:
         raise LoadError(
             f"{root}: not an RGB-D frame folder (needs scene.json, or color.png + depth.png/.npy "
-            "+ intrinsics.json/.npy)"
+            "+ intrinsics.json/.npy, or {i}_color.png + {i}_depth.npy views)"
         )
+    K = intrinsics if intrinsics is not None else files["intrinsics"]
+    if K is None:
+        raise _no_intrinsics(root, "intrinsics.json / intrinsics.npy / K.npy")
     objects = _records(meta, "objects", MAX_OBJECTS, where)
     _check_objects(objects, where)
     target_object = _target(meta, objects, where)
     tasks = _records(meta, "tasks", MAX_TASKS, where)
     if not all(isinstance(t.get("task"), str) and len(t["task"]) <= MAX_TEXT for t in tasks):
         raise LoadError(f"{where}: every item of 'tasks' needs a 'task' string")
-    try:
-        view = load_rgbd(
-            files["color"],
-            files["depth"],
-            files["intrinsics"],
-            depth_scale=_depth_scale(meta, where),
-            pose=files["camera_pose"],
-        )
-        cloud, pixels = rgbd_to_cloud(view)
-    except InputError as exc:
-        raise LoadError(f"{root}: {exc}") from exc
+    name = _text(meta, "name", where, root.name) or root.name
+    description = _text(meta, "description", where, "")
+    view, cloud, pixels = _frame(
+        root,
+        files["color"],
+        files["depth"],
+        K,
+        depth_scale=_depth_scale(meta, where),
+        pose=files["camera_pose"],
+        name="",
+    )
     mask = None if files["mask"] is None else _read_mask(files["mask"], view.shape)
     target_indices, target = None, None
     target_id = None if target_object is None else target_object.get("mask_id")
@@ -241,8 +299,8 @@ def load_scene_folder(folder: PathLike) -> SceneFrame:
             raise LoadError(f"{root}: the target (mask id {target_id}): {exc}") from exc
     return SceneFrame(
         folder=root,
-        name=_text(meta, "name", where, root.name) or root.name,
-        description=_text(meta, "description", where, ""),
+        name=name,
+        description=description,
         meta=meta,
         view=view,
         cloud=cloud,
@@ -254,3 +312,106 @@ def load_scene_folder(folder: PathLike) -> SceneFrame:
         target=target,
         tasks=tuple(t["task"] for t in tasks),
     )
+
+
+def view_indices(folder: PathLike) -> list[int]:
+    """The views ``i`` of an indexed folder (its ``{i}_color.png`` files), ascending; ``[]``
+    for any other folder."""
+    root = Path(folder)
+    if not root.is_dir():
+        return []
+    found = []
+    for p in root.iterdir():
+        m = _VIEW_RE.match(p.name)
+        if m:
+            found.append(int(m.group(1)))
+            if len(found) > MAX_VIEWS:
+                raise LoadError(f"{root}: more than {MAX_VIEWS} views ({{i}}_color.png files)")
+    return sorted(found)
+
+
+def _pick_view(root: Path, indices: list[int], view: int | None) -> int:
+    if view is None:
+        return indices[0]
+    if isinstance(view, bool) or not isinstance(view, int | np.integer):
+        raise InputError(f"view: expected a view number, got {view!r}")
+    if int(view) not in indices:
+        shown = ", ".join(str(i) for i in indices[:20]) + (" ..." if len(indices) > 20 else "")
+        raise LoadError(f"{root}: no view {view} (it has views {shown})")
+    return int(view)
+
+
+def _indexed_file(root: Path, i: int, names: tuple[str, ...]) -> Path | None:
+    for n in names:
+        path = root / n.format(i=i)
+        if path.is_file():
+            return _inside(root, path, str(root))
+    return None
+
+
+def _load_indexed_layout(
+    root: Path, indices: list[int], view: int | None, intrinsics: IntrinsicsArg
+) -> SceneFrame:
+    i = _pick_view(root, indices, view)
+    color = _inside(root, root / f"{i}_color.png", str(root))
+    depth = _indexed_file(root, i, ("{i}_depth.npy", "{i}_depth.png"))
+    if depth is None:
+        raise LoadError(f"{root}: view {i} has {i}_color.png but no {i}_depth.npy / .png")
+    K = intrinsics
+    if K is None:
+        K = _indexed_file(root, i, ("{i}_camerainfo.npy", *_CONVENTIONAL["intrinsics"]))
+    if K is None:
+        raise _no_intrinsics(root, f"{i}_camerainfo.npy, intrinsics.json / .npy or K.npy")
+    pose = _indexed_file(root, i, ("{i}_camera_pose.npy",))
+    frame_view, cloud, pixels = _frame(
+        root, color, depth, K, depth_scale=1000.0, pose=pose, name=f"{root.name}/{i}"
+    )
+    return SceneFrame(
+        folder=root,
+        name=f"{root.name}/{i}",
+        description="",
+        meta={},
+        view=frame_view,
+        cloud=cloud,
+        pixels=pixels,
+        mask=None,
+        objects=(),
+        target_object=None,
+        target_indices=None,
+        target=None,
+        tasks=(),
+        layout="indexed",
+        view_index=i,
+    )
+
+
+def load_scene_folder(
+    folder: PathLike, *, view: int | None = None, intrinsics: IntrinsicsArg = None
+) -> SceneFrame:
+    """Read a scene folder of either layout (module docstring) into a :class:`SceneFrame`.
+
+    Args:
+        folder: the folder.
+        view: the view ``i`` of an indexed folder (default: the lowest); a scene folder holds
+            one frame, so it takes none.
+        intrinsics: a ``(3, 3)`` K, ``(fx, fy, cx, cy)``, or a ``.npy`` / ``.json`` path
+            (:func:`grim.io.load_intrinsics`); overrides the folder's own.
+
+    Raises:
+        LoadError: the folder or a file is missing or unreadable, no intrinsics are known,
+            ``scene.json`` is malformed (its message names the key), a path leaves the folder,
+            colour, depth and mask differ in size. InputError: ``view`` for a scene folder.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        raise LoadError(f"{root}: not a scene folder")
+    scene_names = (SCENE_JSON, *_CONVENTIONAL["color"])
+    indices = [] if any((root / n).is_file() for n in scene_names) else view_indices(root)
+    if indices:
+        return _load_indexed_layout(root, indices, view, intrinsics)
+    if view is not None:
+        raise InputError(
+            f"view {view}: {root} holds one frame (scene layout); a view number picks among "
+            "the {i}_color.png views of an indexed folder"
+        )
+    return _load_scene_layout(root, intrinsics)
