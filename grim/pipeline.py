@@ -14,6 +14,10 @@
 6. *candidates*: sample them on the scene (:func:`grim.candidates.sample_candidates`) unless given,
 7. *re-rank* them against ``G_S`` (:func:`grim.transfer.rerank`) and choose the best.
 
+:meth:`Grim.predict_frame` is the operating case, one RGB-D frame (:class:`grim.io.SceneFrame`):
+it finds the target object, lifts its features from the frame's image and passes the camera as
+the sampler's viewpoint.
+
 Everything is returned in one :class:`Prediction` with the time of each stage, so a caller (the
 studio, the CLI, the evaluation) can show every intermediate without recomputing.
 
@@ -39,7 +43,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from grim._validate import as_array
+from grim._validate import as_array, readonly
 from grim.align import AlignConfig, AlignmentResult, align
 from grim.errors import FeatureMismatchError, InputError, PipelineError
 from grim.features.backbones import DEFAULT_BACKBONE
@@ -53,7 +57,9 @@ from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry, MemoryIndex
 if TYPE_CHECKING:  # pragma: no cover
     from grim.features.backbones import ImageBackbone
     from grim.features.text import TextEncoder
+    from grim.io.scenes import SceneFrame
     from grim.memory import MemoryStore
+    from grim.segmentation import TargetChoice
 
 __all__ = ["GrimConfig", "Grim", "Prediction", "index_from_entries"]
 
@@ -148,10 +154,16 @@ class Prediction:
         chosen_from: ``"candidate"`` or ``"transferred"``.
         chosen_index: index of the chosen candidate in ``candidates`` (``None`` otherwise).
         notes: plain-language remarks (e.g. why ``G_S`` was chosen).
-        timings_ms: wall time per stage: ``featurize``, ``embed``, ``retrieval``, ``entry``,
+        timings_ms: wall time per stage: (``select_target``, :meth:`Grim.predict_frame` only),
+            ``featurize``, ``embed``, ``retrieval``, ``entry``,
             ``pca``, ``coarse``, ``icp``, ``align``, ``transfer``, ``candidates``, ``rerank``,
             ``total`` (stages that did not run are absent).
         config: the :class:`GrimConfig` used.
+        viewpoint: ``(3,)`` the camera centre the candidate sampler was given (scene frame),
+            or ``None``.
+        target: how :meth:`Grim.predict_frame` found the target object in its frame (its
+            ``indices`` into ``frame.cloud``, the mask or clusters, the rule), or ``None``
+            when :meth:`Grim.predict` was given the object cloud itself.
     """
 
     task: str
@@ -168,9 +180,13 @@ class Prediction:
     notes: tuple[str, ...]
     timings_ms: Mapping[str, float]
     config: GrimConfig
+    viewpoint: np.ndarray | None = None
+    target: TargetChoice | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "timings_ms", MappingProxyType(dict(self.timings_ms)))
+        if self.viewpoint is not None:
+            object.__setattr__(self, "viewpoint", readonly(np.asarray(self.viewpoint, float)))
 
     @property
     def retrieved_id(self) -> str:
@@ -414,6 +430,7 @@ class Grim:
             notes=tuple(notes),
             timings_ms=clock.total(),
             config=cfg,
+            viewpoint=viewpoint,
         )
 
     # -- the steps of predict ------------------------------------------------------------------
@@ -501,6 +518,66 @@ class Grim:
                 cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
                 notes.append(note)
         return cands
+
+    # -- one RGB-D frame -----------------------------------------------------------------------
+
+    def predict_frame(
+        self,
+        frame: SceneFrame,
+        task: str,
+        *,
+        pick: np.ndarray | None = None,
+        **predict_kwargs: Any,
+    ) -> Prediction:
+        """:meth:`predict` on the target object of one RGB-D frame, the operating case.
+
+        The target is chosen by :func:`grim.segmentation.select_target` (the frame's mask, else
+        the cluster nearest ``pick``, else the largest object); its features are lifted from the
+        frame's own image (the memory's come from camera images too; no virtual renders); the
+        camera centre (``frame.viewpoint``) is the sampler's viewpoint. ``predict_kwargs`` go to
+        :meth:`predict`, except ``viewpoint`` (the frame's camera is it). The prediction's
+        ``target`` and ``viewpoint`` say what was used; ``timings_ms`` gains ``select_target``
+        and ``featurize``, and its ``total`` counts them.
+
+        Raises:
+            InputError: ``frame`` is not a :class:`~grim.io.SceneFrame`, a ``viewpoint`` was
+            passed, or the target cannot be found (:func:`~grim.segmentation.select_target`);
+            else what :meth:`predict` raises.
+        """
+        from dataclasses import replace
+
+        from grim.io.scenes import SceneFrame
+        from grim.segmentation import select_target
+
+        if not isinstance(frame, SceneFrame):
+            raise InputError(f"frame: expected a SceneFrame, got {type(frame).__name__}")
+        if "viewpoint" in predict_kwargs:
+            raise InputError(
+                "viewpoint: predict_frame uses the frame's camera (frame.viewpoint); "
+                "call predict to give another"
+            )
+        _checked_query(frame.cloud, task, predict_kwargs.get("candidates"), None)  # before work
+        clock = _Clock()
+        with clock("select_target"):
+            choice = select_target(frame, pick)
+        target = self._frame_features(frame, frame.cloud.subset(choice.indices), clock)
+        pred = self.predict(target, task, viewpoint=frame.viewpoint, **predict_kwargs)
+        timings = {**clock.timings, **pred.timings_ms}
+        timings["total"] = clock.total()["total"]  # from select_target to the answer
+        return replace(pred, target=choice, timings_ms=timings)
+
+    def _frame_features(
+        self, frame: SceneFrame, target: FeatureCloud, clock: _Clock
+    ) -> FeatureCloud:
+        """``target`` with features lifted from ``frame.view`` (when the configuration uses
+        features at all)."""
+        cfg = self.config
+        if not (cfg.align.use_features or cfg.alpha > 0):
+            return target
+        with clock("featurize"):
+            from grim.features import featurize_cloud
+
+            return featurize_cloud(target, self.backbone, views=[frame.view])
 
 
 # ---- helpers of Grim.predict -------------------------------------------------------------------
