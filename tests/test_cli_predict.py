@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 from fixtures.core import grasp_error, pose, synthetic_object
 from fixtures.features import minilm
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from grim.gripper import internal_to_acronym
@@ -242,3 +243,149 @@ def test_predict_is_wired_into_the_main_cli():
     assert "predict" in main.commands
     res = CliRunner().invoke(main, ["predict", "--help"])
     assert res.exit_code == 0 and "--grasp-format" in res.output
+
+
+# ---- RGB-D frame folders (the operating case) --------------------------------------------------
+
+REALSENSE_K = {"fx": 608.2, "fy": 607.8, "cx": 326.2, "cy": 244.8}
+SHIPPED_MEMORY = Path(__file__).resolve().parents[1] / "memory_store"
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "scenes" / "mug_and_bowl"
+
+
+def _invoke(*args: str) -> tuple[int, str]:
+    """Exit code and stdout, or on failure the ``Error`` lines of stderr."""
+    res = CliRunner().invoke(predict, list(args))
+    if res.exit_code == 0:
+        return 0, res.stdout
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith(("Error", "Usage", "Try"))]
+    return res.exit_code, "\n".join(lines)
+
+
+@pytest.fixture()
+def intrinsics_json(tmp_path: Path) -> Path:
+    path = tmp_path / "realsense_K.json"
+    path.write_text(json.dumps(REALSENSE_K))
+    return path
+
+
+def test_a_realsense_folder_is_predicted_from_its_camera(
+    world, shared_data: Path, intrinsics_json: Path, tmp_path: Path
+):
+    """Geometry only (the test memory's features are synthetic): the folder's depth becomes
+    the scene, the largest object the target, the stored camera pose the viewpoint."""
+    folder = shared_data / "realsense" / "mug_1"
+    out = tmp_path / "r.json"
+    code, text = _invoke(
+        "--scene", str(folder), "--intrinsics", str(intrinsics_json), "--task", "pour",
+        "--memory", str(world["memory"]), "--geometry-only", "--alpha", "0",
+        "--n-candidates", "40", "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, text
+    doc = json.loads(out.read_text())
+    si = doc["scene_input"]
+    assert (si["kind"], si["layout"], si["view"]) == ("rgbd_folder", "indexed", 0)
+    pose = np.load(folder / "0_camera_pose.npy")
+    assert si["viewpoint_from"] == "camera" and np.allclose(si["viewpoint"], pose[:3, 3])
+    target = si["target"]
+    assert (target["source"], target["rule"], target["pick"]) == ("segmentation", "largest", None)
+    assert 5000 < target["n_points"] < 20000 and "largest object" in target["description"]
+    # the grasp is on the captured mug (its clean cloud, world frame)
+    mug = np.load(folder / "fused_pc_clean.npy")[:, :3]
+    dist, _ = cKDTree(mug).query(np.asarray(doc["chosen_grasp"])[:3, 3])
+    assert dist < 0.04
+
+
+def test_a_taskgrasp_view_with_a_pick_and_the_real_models(mug_scan: Path, tmp_path: Path):
+    """The shipped memory and its backbone: the view's features are lifted from its image; the
+    camera (no pose: the origin) is the viewpoint; --pick chooses the mug."""
+    from fixtures import load_script
+
+    rv = load_script("benchmarks/real_views.py").taskgrasp_mug(2)
+    T = np.asarray(rv.view.T_world_from_camera)  # camera recovered by registration
+    on_mug = (rv.cloud.points - T[:3, 3]) @ T[:3, :3]  # the mug's points in the camera frame
+    pick = on_mug[np.argmin(np.linalg.norm(on_mug - on_mug.mean(axis=0), axis=1))]
+    out = tmp_path / "r.json"
+    code, text = _invoke(
+        "--scene", str(mug_scan), "--view", "2", "--pick", ",".join(f"{v:.4f}" for v in pick),
+        "--task", "pour", "--memory", str(SHIPPED_MEMORY), "--n-candidates", "40",
+        "--out", str(out),
+    )  # fmt: skip
+    assert code == 0, text
+    doc = json.loads(out.read_text())
+    si = doc["scene_input"]
+    assert si["view"] == 2 and si["viewpoint"] == [0.0, 0.0, 0.0]
+    target = si["target"]
+    assert target["rule"] == "pick" and target["pick_distance_m"] < 0.005
+    assert abs(target["n_points"] - len(rv.cloud)) < 0.15 * len(rv.cloud)
+    assert {"select_target", "featurize", "candidates"} <= set(doc["timings_ms"])
+    dist, _ = cKDTree(on_mug).query(np.asarray(doc["chosen_grasp"])[:3, 3])
+    assert dist < 0.04
+
+
+def test_a_cloud_file_records_the_viewpoint_given(world):
+    code, text = _run(
+        world, "--task", "pour", "--n-candidates", "20", "--viewpoint", "0.3,-0.2,1.2"
+    )
+    assert code == 0, text
+    si = json.loads(text)["scene_input"]
+    assert si["kind"] == "cloud" and si["viewpoint"] == [0.3, -0.2, 1.2]
+    assert si["viewpoint_from"] == "--viewpoint" and si["target"]["source"] == "cloud"
+    code, text = _run(world, "--task", "pour", "--n-candidates", "0")
+    si = json.loads(text)["scene_input"]
+    assert si["viewpoint"] is None and si["viewpoint_from"] is None
+
+
+def _bad_folder(kind: str, shared: Path, tmp_path: Path) -> Path:
+    """A copy of a real folder, spoilt as ``kind`` says."""
+    import shutil
+
+    import cv2
+
+    if kind == "mask-selects-nothing":
+        dest = tmp_path / "scene"
+        shutil.copytree(EXAMPLE, dest)
+        cv2.imwrite(str(dest / "mask.png"), np.zeros((480, 640), np.uint8))
+        return dest
+    src = shared / "realsense" / "mug_1"
+    dest = tmp_path / "mug_1"
+    dest.mkdir()
+    for name in ("0_color.png", "0_depth.npy", "0_camera_pose.npy"):
+        shutil.copyfile(src / name, dest / name)
+    if kind == "depth-size":
+        np.save(dest / "0_depth.npy", np.load(src / "0_depth.npy")[:240, :320])
+    return dest
+
+
+@pytest.mark.parametrize(
+    ("kind", "extra", "message"),
+    [
+        ("no-intrinsics", [], "no camera intrinsics"),
+        ("depth-size", ["--intrinsics", "K"], "depth is 320x240 but colour"),
+        ("mask-selects-nothing", [], "the target (mask id 1)"),
+        ("far-pick", ["--intrinsics", "K", "--pick", "2,2,2"], "the nearest object is"),
+        ("far-pick", ["--intrinsics", "K", "--pick", "1,2"], "expected three numbers x,y,z"),
+        ("far-pick", ["--intrinsics", "K", "--viewpoint", "0,0,0"], "--viewpoint: an RGB-D"),
+        ("far-pick", ["--intrinsics", "K", "--view", "3"], "no view 3 (it has views 0)"),
+    ],
+)
+def test_bad_frame_folders_get_one_error_line_and_nothing_is_written(
+    world, shared_data: Path, intrinsics_json: Path, tmp_path: Path, kind, extra, message
+):
+    folder = _bad_folder(kind, shared_data, tmp_path)
+    out = tmp_path / "r.json"
+    args = [str(intrinsics_json) if a == "K" else a for a in extra]
+    code, text = _invoke(
+        "--scene", str(folder), "--task", "pour", "--memory", str(world["memory"]),
+        "--geometry-only", "--alpha", "0", "--out", str(out), *args,
+    )  # fmt: skip
+    assert code == 1 and text.startswith("Error: ") and text.count("\n") == 0, text
+    assert message in text and "Traceback" not in text
+    assert not out.exists()
+
+
+def test_folder_options_with_a_cloud_file_are_refused(world, tmp_path: Path):
+    out = tmp_path / "r.json"
+    for extra in (["--pick", "0,0,0"], ["--view", "1"], ["--intrinsics", "K.npy"]):
+        code, text = _run(world, "--task", "pour", "--out", str(out), *extra)
+        assert code == 1 and f"{extra[0]}: only for an RGB-D frame folder" in text
+    assert not out.exists()

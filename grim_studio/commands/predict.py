@@ -1,11 +1,23 @@
 """``grim-studio predict``: one GRIM query from the command line, written as JSON.
 
 ``predict --scene PATH --task TEXT [--memory DIR] [--candidates PATH]
-[--grasp-format internal|taskgrasp|graspnet|acronym] [--out result.json]``
+[--grasp-format internal|taskgrasp|graspnet|acronym] [--out result.json]
+[--view I] [--intrinsics PATH] [--pick X,Y,Z] [--viewpoint X,Y,Z]``
 
-The scene cloud (``.ply``/``.pcd``/``.npy``/``.npz``; an ``.npz`` from ``grim-studio featurize``
-carries its features) is featurized with the memory's backbone when it has no features. Without
-``--candidates`` grasp candidates are sampled on the scene. The JSON holds:
+``--scene`` is one of two things:
+
+* an RGB-D frame folder (:func:`grim.io.load_scene_folder`: an example scene, a TaskGrasp scan
+  folder -- ``--view I`` picks the view, default the lowest -- or a RealSense-style capture,
+  which stores no intrinsics: ``--intrinsics`` gives them, a 3x3 K ``.npy`` or a JSON with
+  ``fx, fy, cx, cy`` or ``K``). The target object is the folder's mask, else found by plane
+  removal + clustering (:func:`grim.segmentation.select_target`): the cluster nearest
+  ``--pick`` (world frame), else the largest. Its features are lifted from the frame's image
+  and the camera centre is the sampler's viewpoint (:meth:`grim.pipeline.Grim.predict_frame`);
+* the object's cloud (``.ply``/``.pcd``/``.npy``/``.npz``; an ``.npz`` from ``grim-studio
+  featurize`` carries its features), featurized from rendered views when it has none;
+  ``--viewpoint`` gives the camera centre in its frame when it came from one depth camera.
+
+Without ``--candidates`` grasp candidates are sampled on the scene. The JSON holds:
 
 * ``retrieved_id`` and the ``retrieval`` ranking (top hits with joint / visual / task scores);
 * ``T_scene_from_memory`` (4x4) and the alignment's ``fitness`` / ``rmse``;
@@ -14,7 +26,16 @@ carries its features) is featurized with the memory's backbone when it has no fe
   ``*_graspnet_row``), with their widths and where the chosen grasp came from;
 * ``candidates``: the ranked candidates with every score (``s_final``, ``s_task``,
   ``s_orientation``, ``s_position``, ``s_geo``), best first, each with its input ``index``;
-* ``timings_ms`` per stage, and ``notes`` (e.g. "no grasp candidates ...").
+* ``timings_ms`` per stage, and ``notes`` (e.g. "no grasp candidates ...");
+* ``scene_input``: what ``--scene`` was (``kind`` ``"rgbd_folder"`` with its ``layout`` and
+  ``view``, or ``"cloud"``), ``viewpoint`` (or ``null``) and where it came from
+  (``viewpoint_from``: ``"camera"``, ``"--viewpoint"`` or ``null``), and ``target``: how the
+  object was found (``source`` mask / segmentation / cloud, ``rule``, ``description``,
+  ``n_points``, the ``pick`` and its distance).
+
+Bad input (a folder without intrinsics, a mask that selects nothing, a depth image of another
+size than the colour, a pick far from every object, an option that does not fit the kind of
+``--scene``) is one ``Error:`` line and exit 1, before anything is written.
 
 ``--candidates`` is read in ``--candidates-format`` (default: the ``--grasp-format``). With
 ``--out`` the JSON is written atomically and one summary line is printed; otherwise the JSON
@@ -26,7 +47,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 import numpy as np
@@ -34,8 +55,12 @@ import numpy as np
 from grim.errors import InputError
 from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.io import GRASP_FORMATS
-from grim.types import Grasp, GraspSet
+from grim.types import Grasp, GraspSet, MemoryIndex
 from grim_studio.commands._common import GrimCommand, grasp_format_option, memory_option
+
+if TYPE_CHECKING:  # pragma: no cover
+    from grim.io import SceneFrame
+    from grim.pipeline import GrimConfig, Prediction
 
 
 def _finite(x: float) -> float | None:
@@ -139,16 +164,141 @@ def _write_json_atomic(path: Path, doc: dict) -> None:
     atomic_write(path, (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode())
 
 
+def parse_point(text: str | None, flag: str) -> np.ndarray | None:
+    """``"x,y,z"`` (metres) as a ``(3,)`` array, ``None`` for ``None``; an InputError naming
+    ``flag`` otherwise."""
+    if text is None:
+        return None
+    parts = [p for p in text.replace(",", " ").split() if p]
+    try:
+        vals = np.array([float(p) for p in parts], dtype=np.float64)
+    except ValueError:
+        vals = np.zeros(0)
+    if vals.shape != (3,) or not np.all(np.isfinite(vals)):
+        raise InputError(f"{flag} {text!r}: expected three numbers x,y,z (metres)")
+    return vals
+
+
+def _target_json(pred: Prediction, n_points: int) -> dict[str, Any]:
+    """How the target object was found (``pred.target``), or the given cloud as it is."""
+    t = pred.target
+    if t is None:
+        return {
+            "source": "cloud",
+            "rule": "whole",
+            "description": "the cloud given",
+            "n_points": n_points,
+        }
+    return {
+        "source": t.source,
+        "rule": t.rule,
+        "description": t.description,
+        "n_points": len(t.indices),
+        "n_objects": t.n_objects,
+        "object_id": t.object_id,
+        "pick": None if t.pick is None else np.asarray(t.pick).tolist(),
+        "pick_distance_m": None if t.pick_distance is None else float(t.pick_distance),
+    }
+
+
+def _scene_input_json(
+    scene_path: Path, frame: SceneFrame | None, pred: Prediction
+) -> dict[str, Any]:
+    vp = pred.viewpoint
+    doc: dict[str, Any] = {"path": str(scene_path)}
+    if frame is not None:
+        doc.update(kind="rgbd_folder", layout=frame.layout, view=frame.view_index)
+    else:
+        doc.update(kind="cloud")
+    doc["viewpoint"] = None if vp is None else np.asarray(vp).tolist()
+    doc["viewpoint_from"] = (
+        None if vp is None else ("camera" if frame is not None else "--viewpoint")
+    )
+    doc["target"] = _target_json(pred, len(pred.scene))
+    return doc
+
+
+def _check_scene_options(
+    is_folder: bool,
+    view: int | None,
+    intrinsics: Path | None,
+    pick: str | None,
+    viewpoint: str | None,
+) -> None:
+    """Refuse options that do not fit the kind of ``--scene``."""
+    if is_folder and viewpoint is not None:
+        raise InputError(
+            "--viewpoint: an RGB-D frame folder's camera is the viewpoint; --viewpoint is for "
+            "a cloud file"
+        )
+    if not is_folder:
+        given = [
+            f
+            for f, v in (("--view", view), ("--intrinsics", intrinsics), ("--pick", pick))
+            if v is not None
+        ]
+        if given:
+            raise InputError(
+                f"{', '.join(given)}: only for an RGB-D frame folder; --scene is a cloud file "
+                "(the object as it is)"
+            )
+
+
+def _config(
+    index: MemoryIndex, backbone: str | None, text_model: str | None, **options: Any
+) -> GrimConfig:
+    """The pipeline's configuration: the options, the memory's models unless others are named."""
+    import dataclasses
+
+    from grim.pipeline import GrimConfig
+
+    cfg = GrimConfig(**options)
+    image_model = backbone or index.feature_model
+    if image_model:
+        cfg = dataclasses.replace(cfg, backbone=image_model)
+    task_model = text_model or index.text_model
+    if task_model:
+        cfg = dataclasses.replace(cfg, text_model=task_model)
+    return cfg
+
+
 @click.command("predict", cls=GrimCommand)
 @click.option(
     "--scene",
     "scene_path",
     required=True,
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="Scene object cloud: .ply, .pcd, .npy ((N,3)/(N,6)) or .npz (may carry features).",
+    type=click.Path(path_type=Path),
+    help="An RGB-D frame folder (example scene, TaskGrasp scan, RealSense capture) or the "
+    "object's cloud: .ply, .pcd, .npy ((N,3)/(N,6)) or .npz (may carry features).",
 )
 @click.option("--task", required=True, help='The task, e.g. "pour water".')
 @memory_option
+@click.option(
+    "--view",
+    type=click.IntRange(min=0),
+    default=None,
+    help="Folder with {i}_color.png views: use view I [default: the lowest].",
+)
+@click.option(
+    "--intrinsics",
+    "intrinsics_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Camera intrinsics for a folder without them: 3x3 K .npy, or JSON (fx, fy, cx, cy or K).",
+)
+@click.option(
+    "--pick",
+    default=None,
+    metavar="X,Y,Z",
+    help="Folder without a mask: the object nearest this point (world frame, metres) "
+    "[default: the largest object].",
+)
+@click.option(
+    "--viewpoint",
+    default=None,
+    metavar="X,Y,Z",
+    help="Cloud file: the camera centre in its frame (a folder's camera is used by itself).",
+)
 @click.option(
     "--candidates",
     "candidates_path",
@@ -214,6 +364,10 @@ def predict(
     scene_path: Path,
     task: str,
     memory_dir: Path,
+    view: int | None,
+    intrinsics_path: Path | None,
+    pick: str | None,
+    viewpoint: str | None,
     candidates_path: Path | None,
     grasp_format: str,
     candidates_format: str | None,
@@ -230,47 +384,49 @@ def predict(
     seed: int,
 ) -> None:
     """Predict a task-oriented grasp on a scene object and write it as JSON."""
-    import dataclasses
-
     from grim.align import AlignConfig
-    from grim.io import load_cloud, load_grasps
+    from grim.io import load_cloud, load_grasps, load_scene_folder
     from grim.memory import MemoryStore
-    from grim.pipeline import Grim, GrimConfig
+    from grim.pipeline import Grim
 
     if not task.strip():
         raise InputError("--task: must not be empty")
-    scene = load_cloud(scene_path)
+    is_folder = scene_path.is_dir()
+    _check_scene_options(is_folder, view, intrinsics_path, pick, viewpoint)
+    pick_point, viewpoint_point = parse_point(pick, "--pick"), parse_point(viewpoint, "--viewpoint")
+    frame = (
+        load_scene_folder(scene_path, view=view, intrinsics=intrinsics_path) if is_folder else None
+    )
+    scene = None if is_folder else load_cloud(scene_path)
     candidates = None
     if candidates_path is not None:
         candidates = load_grasps(candidates_path, candidates_format or grasp_format)  # type: ignore[arg-type]
     if not Path(memory_dir).is_dir():
         raise InputError(f"--memory {memory_dir}: no memory store folder there")
     store = MemoryStore(memory_dir, create=False)
-    index = store.index()
-    cfg = GrimConfig(
+    cfg = _config(
+        store.index(),
+        backbone,
+        text_model,
         alpha=alpha,
         n_candidates=n_candidates,
         refine=not no_refine,
         seed=seed,
         align=AlignConfig(use_features=not geometry_only),
     )
-    if backbone is not None:
-        cfg = dataclasses.replace(cfg, backbone=backbone)
-    elif index.feature_model:
-        cfg = dataclasses.replace(cfg, backbone=index.feature_model)
-    if text_model is not None:
-        cfg = dataclasses.replace(cfg, text_model=text_model)
-    elif index.text_model:
-        cfg = dataclasses.replace(cfg, text_model=index.text_model)
     grim = Grim(store, config=cfg)
-    pred = grim.predict(
-        scene,
-        task,
-        candidates=candidates,
-        exclude_objects=exclude_object,
-        exclude_tasks=exclude_task,
-    )
+    query: dict[str, Any] = {
+        "candidates": candidates,
+        "exclude_objects": exclude_object,
+        "exclude_tasks": exclude_task,
+    }
+    if frame is not None:
+        pred = grim.predict_frame(frame, task, pick=pick_point, **query)
+    else:
+        assert scene is not None
+        pred = grim.predict(scene, task, viewpoint=viewpoint_point, **query)
     doc = prediction_to_json(pred, grasp_format, top)
+    doc["scene_input"] = _scene_input_json(scene_path, frame, pred)
     if out_path is None:
         click.echo(json.dumps(doc, indent=2, allow_nan=False))
         return
