@@ -1,6 +1,11 @@
 """Scene panel: load a scene cloud (path, upload, example, RGB-D frame) and pick the target
 object (plane removal + clustering then a click on a cluster, and/or a crop box).
 
+An RGB-D frame folder comes with its target already chosen by the library's one rule
+(:func:`grim.segmentation.select_target`: the folder's mask, else the largest object after plane
+removal); the user can pick another. The camera of the frame is the viewpoint of the
+segmentation and of GRIM's candidate sampler (:func:`~grim_studio.panels.services.scene_viewpoint`).
+
 The scene cloud is drawn at ``/scene/cloud`` in its own frame (the viewer's world frame). Clouds
 over ``max_display_points`` are drawn from a fixed subset; every computation uses all points.
 """
@@ -17,6 +22,7 @@ from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import pick_point, wxyz_position_to_pose
 from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.panels.services import scene_viewpoint
 from grim_studio.state import SceneState
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npz", ".npy")
@@ -146,14 +152,19 @@ class ScenePanel(Panel):
         if not path.exists():
             raise LoadError(f"{path}: no such file or folder")
         if path.is_dir():
+            from grim.segmentation import select_target
+
             frame = load_scene_folder(path)
+            with self.services.busy("Finding the target object", frame.name):
+                choice = select_target(frame)
             self.set_cloud(
                 frame.cloud,
                 frame.name,
                 views=(frame.view,),
-                target=frame.target_indices,
+                target=choice.indices,
                 tasks=frame.tasks,
                 description=frame.description,
+                how=choice.description,
             )
         else:
             self.set_cloud(load_cloud(path), path.name)
@@ -196,9 +207,11 @@ class ScenePanel(Panel):
         target: np.ndarray | None = None,
         tasks: tuple[str, ...] = (),
         description: str = "",
+        how: str = "",
     ) -> None:
         """Make ``cloud`` this tab's scene. The target object is ``target`` (point indices, e.g.
-        from an example's object mask) or, until the user picks one, the whole cloud."""
+        from :func:`grim.segmentation.select_target`, found as ``how`` says) or, until the user
+        picks one, the whole cloud."""
         index = np.arange(len(cloud)) if target is None or len(target) < 10 else np.asarray(target)
         scene = SceneState(
             cloud=cloud,
@@ -209,12 +222,12 @@ class ScenePanel(Panel):
             description=description,
         )
         self.services.set_scene(scene)
-        how = (
+        found = (
             ""
             if len(index) == len(cloud)
-            else f", target object {len(index):,} points (from the example's mask)"
+            else f"; target object: {how or f'{len(index):,} points'}"
         )
-        self.services.notify("Scene loaded", f"{name}: {len(cloud):,} points{how}", seconds=4)
+        self.services.notify("Scene loaded", f"{name}: {len(cloud):,} points{found}", seconds=4)
 
     def on_scene_changed(self, scene: SceneState | None) -> None:
         new_cloud = scene is None or self._shown_cloud is not scene.cloud
@@ -254,8 +267,7 @@ class ScenePanel(Panel):
         from grim.segmentation import segment_objects
 
         scene = self._need_scene()
-        poses = [v.T_world_from_camera for v in scene.views if v.T_world_from_camera is not None]
-        viewpoint = poses[0][:3, 3] if poses else (np.zeros(3) if scene.views else None)
+        viewpoint = scene_viewpoint(scene)
         with self.services.busy("Finding objects", "removing the dominant plane and clustering"):
             seg = segment_objects(scene.cloud, viewpoint=viewpoint)
         labels = np.asarray(seg.labels, dtype=int)

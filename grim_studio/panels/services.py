@@ -4,7 +4,9 @@
   panel needs them first) and the colour mode of the clouds (RGB or the features' joint PCA);
 * :class:`SceneView` -- the scene cloud node at ``/scene/cloud`` and its colours;
 * :class:`SceneClicks` -- which panel hears clicks in the 3D view;
-* :func:`run_grim` -- GRIM's pipeline for a query from a chosen memory entry.
+* :func:`run_grim` -- GRIM's pipeline for a query from a chosen memory entry;
+* :func:`scene_viewpoint` -- the camera centre of the scene's RGB-D view (the sampler's and the
+  segmentation's viewpoint).
 
 None of them knows a panel; the session builds them and hands them to the panels through
 :class:`~grim_studio.panels.base.Services`.
@@ -326,13 +328,29 @@ class SceneClicks:
             list(self._handlers.values())[-1](event)
 
 
+def scene_viewpoint(scene: SceneState | None) -> np.ndarray | None:
+    """``(3,)`` the camera centre of the scene's first RGB-D view in the scene frame (the origin
+    for a view without a pose: its camera frame is the scene frame), or ``None`` for a scene that
+    came from a cloud file (no camera known)."""
+    if scene is None or not scene.views:
+        return None
+    T = scene.views[0].T_world_from_camera
+    return np.zeros(3) if T is None else np.array(T[:3, 3], dtype=np.float64)
+
+
 def run_grim(
-    query: QueryResult, entry_id: str | None, *, memory: SharedMemory, models: Models
+    query: QueryResult,
+    entry_id: str | None,
+    *,
+    memory: SharedMemory,
+    models: Models,
+    viewpoint: np.ndarray | None = None,
 ) -> QueryResult:
     """GRIM's pipeline (:meth:`grim.Grim.predict`, the same code as ``grim-studio predict``) for
     ``query`` from the entry ``entry_id`` (``None``: the retrieval's top hit): align it, transfer
-    its grasp, re-rank the candidates (sampled once per query). Returns the query with its
-    prediction."""
+    its grasp, re-rank the candidates (sampled once per query, with ``viewpoint`` -- the scene's
+    camera, :func:`scene_viewpoint` -- when the scene is an RGB-D view). Returns the query with
+    its prediction."""
     from grim import Grim, GrimConfig
 
     grim = Grim(  # the memory as the pipeline sees it, every read under the server's lock
@@ -349,6 +367,7 @@ def run_grim(
         candidates=query.candidates,
         exclude_objects=query.excluded_objects,
         entry_id=entry_id,
+        viewpoint=viewpoint,
     )
     timings = {**query.timings_ms, **{k: float(v) for k, v in pred.timings_ms.items()}}
     return replace(query, prediction=pred, timings_ms=timings)

@@ -33,7 +33,13 @@ from grim_studio.panels.memory import MemoryPanel
 from grim_studio.panels.memory_view import MemoryView
 from grim_studio.panels.query import QueryPanel
 from grim_studio.panels.scene import ScenePanel
-from grim_studio.panels.services import SceneClicks, SceneFeatures, SceneView, run_grim
+from grim_studio.panels.services import (
+    SceneClicks,
+    SceneFeatures,
+    SceneView,
+    run_grim,
+    scene_viewpoint,
+)
 from grim_studio.state import QueryResult, SceneState
 
 if TYPE_CHECKING:
@@ -260,7 +266,13 @@ class ClientSession:
             raise InputError("run a query first")
         what = "the top hit" if entry_id is None else entry_id
         with self.busy("Aligning and transferring", f"from {what}"):
-            result = run_grim(self._query, entry_id, memory=self.app.memory, models=self.app.models)
+            result = run_grim(
+                self._query,
+                entry_id,
+                memory=self.app.memory,
+                models=self.app.models,
+                viewpoint=scene_viewpoint(self._scene),
+            )
         self.set_query(result)
         return result
 
