@@ -68,7 +68,7 @@ def demonstrate(scene: SceneFrame, cloud: FeatureCloud, part: str) -> Grasp:
     # approach along the inward normal, the normal turned to face the camera first
     normals = estimate_normals(pts)
     n = normals[np.flatnonzero(on_part)[np.argmin(np.linalg.norm(part_pts - middle, axis=1))]]
-    eye = scene.view.T_world_from_camera[:3, 3]
+    eye = scene.viewpoint
     if n @ (eye - p) < 0:
         n = -n
     approach = -n
@@ -119,7 +119,7 @@ def main() -> None:
         cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
         grim = Grim(store, backbone=backbone, text_encoder=text_encoder)
 
-        report("before", scene, grim.predict(cloud, TASK))
+        report("before", scene, grim.predict(cloud, TASK, viewpoint=scene.viewpoint))
 
         grasp = demonstrate(scene, cloud, "handle")
         entry = MemoryEntry(
@@ -136,7 +136,7 @@ def main() -> None:
         store.add(entry)
         print(f"added   {entry.id!r} to {args.memory} ({len(store)} entries)")
 
-        report("after", scene, grim.predict(cloud, TASK))
+        report("after", scene, grim.predict(cloud, TASK, viewpoint=scene.viewpoint))
     finally:
         if workdir is not None:
             shutil.rmtree(workdir, ignore_errors=True)

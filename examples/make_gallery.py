@@ -3,11 +3,11 @@
     python examples/make_gallery.py [--out docs]
 
 For each scene of ``examples/scenes/`` and each of its suggested tasks, the target object is cut
-out of the RGB-D frame with the scene's mask, featurized from that frame, and passed to
-:class:`grim.pipeline.Grim` with the shipped memory. The part of the object the chosen grasp
-lands on comes from :mod:`grim.parts`: the grasp centre is mapped into the object's mesh frame
-with the scene's known object pose (``scene.json``). It is right when ``scene.json`` lists that
-part for the task.
+out of the RGB-D frame with the scene's mask, featurized from that frame (once per scene), and
+passed to :class:`grim.pipeline.Grim` with the shipped memory and the camera as the sampler's
+viewpoint. The part of the object the chosen grasp lands on comes from :mod:`grim.parts`: the
+grasp centre is mapped into the object's mesh frame with the scene's known object pose
+(``scene.json``). It is right when ``scene.json`` lists that part for the task.
 
 Writes ``<out>/gallery/<scene>__<task>.jpg`` (left: the camera image with the chosen grasp in
 green and the transferred memory grasp ``G_S`` in orange; right: the retrieved memory entry's
@@ -171,7 +171,7 @@ def run(out: Path, memory: Path, log=print) -> list[dict]:
         cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
         target = scene.target_object
         for task in scene.meta["tasks"]:
-            pred = grim.predict(cloud, task["task"])
+            pred = grim.predict(cloud, task["task"], viewpoint=scene.viewpoint)
             part = object_part(scene, pred.chosen)
             part_gs = object_part(scene, pred.transferred)
             right = part in task["correct_parts"]

@@ -2,12 +2,13 @@
 
     python examples/quickstart.py [--scene examples/scenes/mug_and_bowl] [--task drink]
 
-Steps (one library call each): read the scene folder -- the RGB-D frame, and the target object
-cut out of it with the scene's instance mask (:func:`grim.io.load_scene_folder`) --, lift image
-features onto it from the same frame (:func:`grim.features.featurize_cloud`), and ask GRIM
-(:class:`grim.pipeline.Grim`) for a grasp. The grasp is printed in the scene's world frame
-(``z`` up, the table at ``z = 0``) in GRIM's gripper convention (:mod:`grim.gripper`: origin
-between the finger pads, ``+x`` approach, ``+y`` closing).
+Steps (one library call each): read the scene folder, one RGB-D frame
+(:func:`grim.io.load_scene_folder`), and ask GRIM for a grasp on it
+(:meth:`grim.pipeline.Grim.predict_frame`): the target object is cut out with the scene's
+instance mask, its image features are lifted from the same frame, and the camera is the
+viewpoint of the candidate sampler. The grasp is printed in the scene's world frame (``z`` up,
+the table at ``z = 0``) in GRIM's gripper convention (:mod:`grim.gripper`: origin between the
+finger pads, ``+x`` approach, ``+y`` closing).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ from pathlib import Path
 
 from grim.features import DEFAULT_BACKBONE
 from grim.features.backbones import get_backbone
-from grim.features.lifting import featurize_cloud
 from grim.io import load_scene_folder
 from grim.memory import MemoryStore
 from grim.pipeline import Grim
@@ -37,19 +37,15 @@ def main() -> None:
     task = args.task or scene.tasks[0]
     store = MemoryStore(args.memory, create=False)
     backbone = get_backbone(DEFAULT_BACKBONE)  # the backbone the shipped memory was built with
-    # features from the real frame the object was seen in (no virtual renders needed)
-    cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
-
     grim = Grim(store, backbone=backbone)
-    pred = grim.predict(cloud, task)
+    # the target from the mask, features from the frame it was seen in, the camera as viewpoint
+    pred = grim.predict_frame(scene, task)
 
     grasp = pred.chosen
     R, t = grasp.pose[:3, :3], grasp.pose[:3, 3]
     hit = pred.retrieval.best
     print(f"scene   {scene.name}: {scene.description}")
-    print(
-        f"object  {scene.target_object['name']} ({len(scene.target)} points from the depth frame)"
-    )
+    print(f"object  {scene.target_object['name']} ({len(pred.scene)} points from the depth frame)")
     print(f"task    {task!r}")
     print(
         f"memory  {len(store)} entries; retrieved {pred.retrieved_id!r} ({pred.entry.task!r} on a {pred.entry.object_name}), similarity {hit.joint:.3f} (visual {hit.visual:.3f}, task {hit.task_score:.3f})"

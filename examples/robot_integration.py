@@ -28,7 +28,6 @@ from scipy.spatial.transform import Rotation
 
 from grim.features import DEFAULT_BACKBONE
 from grim.features.backbones import get_backbone
-from grim.features.lifting import featurize_cloud
 from grim.gripper import internal_to_acronym
 from grim.io import load_scene_folder
 from grim.memory import MemoryStore
@@ -78,9 +77,8 @@ def main() -> None:
 
     scene = load_scene_folder(args.scene)
     task = args.task or scene.tasks[0]
-    backbone = get_backbone(DEFAULT_BACKBONE)
-    cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
-    pred = Grim(MemoryStore(args.memory, create=False), backbone=backbone).predict(cloud, task)
+    grim = Grim(MemoryStore(args.memory, create=False), backbone=get_backbone(DEFAULT_BACKBONE))
+    pred = grim.predict_frame(scene, task)  # the camera is the sampler's viewpoint
 
     T_base_from_world = np.linalg.inv(franka_base_in_world())
     T_base_from_gripper = T_base_from_world @ pred.chosen.pose
