@@ -16,9 +16,11 @@ HypothesisKind = Literal["contact_pair", "normal_approach", "single_contact"]
 """Grasp hypotheses :func:`grim.candidates.sample_candidates` can make."""
 HYPOTHESIS_KINDS: tuple[str, ...] = get_args(HypothesisKind)
 
-GRASP_KINDS: tuple[str, ...] = (*HYPOTHESIS_KINDS, "transferred")
+GRASP_KINDS: tuple[str, ...] = (*HYPOTHESIS_KINDS, "transferred", "local")
 """Names of the ``kind`` field's codes: ``GRASP_KINDS[int(kind)]``. ``"transferred"`` marks the
-transferred grasp ``G_S`` that :class:`grim.pipeline.Grim` may add to sampled candidates."""
+transferred grasp ``G_S`` that :class:`grim.pipeline.Grim` may add to sampled candidates;
+``"local"`` a perturbation of ``G_S`` fitted to the scene
+(:func:`grim.candidates.local_candidates`)."""
 
 SCORE_FIELDS: tuple[str, ...] = (
     "s_geo",
