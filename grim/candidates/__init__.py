@@ -42,6 +42,7 @@ from grim.candidates.formats import (
     candidates_from_poses,
     candidates_from_set,
 )
+from grim.candidates.local import LocalCandidates, LocalConfig, local_candidates
 from grim.candidates.sampler import sample_candidates
 from grim.candidates.scoring import symmetric_rotation_angle
 from grim.geometry import estimate_normals
@@ -55,6 +56,8 @@ __all__ = [
     "SAMPLER_FIELDS",
     "SCORE_FIELDS",
     "HypothesisKind",
+    "LocalCandidates",
+    "LocalConfig",
     "PoseFormat",
     "SamplerConfig",
     "candidates_from_graspnet_rows",
@@ -63,6 +66,7 @@ __all__ = [
     "estimate_normals",
     "evaluate_grasps",
     "fit_grasps",
+    "local_candidates",
     "sample_candidates",
     "symmetric_rotation_angle",
 ]
