@@ -12,6 +12,8 @@
 4. *align* its cloud to the scene (:func:`grim.align.align`),
 5. *transfer* its grasp, ``G_S = T_scene_from_memory · G_M`` (:func:`grim.transfer.transfer_grasp`),
 6. *candidates*: sample them on the scene (:func:`grim.candidates.sample_candidates`) unless given,
+   and add local candidates around ``G_S`` (:func:`grim.candidates.local_candidates`; beyond the
+   paper, ``GrimConfig(local_candidates=False)`` is the paper's behaviour),
 7. *re-rank* them against ``G_S`` (:func:`grim.transfer.rerank`) and choose the best.
 
 Everything is returned in one :class:`Prediction` with the time of each stage, so a caller (the
@@ -83,7 +85,16 @@ class GrimConfig:
             collision-free, holds at least ``min_points_between`` points and (with a
             viewpoint) stays in seen space. Off by default: the paper has no such step, and on
             the example scenes it mostly replaces the refinement instead of helping it
-            (``docs/benchmarks/gallery.md``).
+            (``docs/benchmarks/gallery.md``). With ``local_candidates`` on, the local set
+            holds ``G_S`` fitted to the scene too (its unperturbed member), so this option
+            adds little there.
+        local_candidates: when the pipeline samples the candidates itself, also add grasps
+            around ``G_S`` -- perturbations of it fitted to the scene, collision-checked and
+            scored like the sampled ones (:func:`grim.candidates.local_candidates`, ``kind``
+            ``"local"``) -- so that when ``G_S`` lies on a graspable surface the chosen grasp
+            is near it even where the global sampler found little there. Beyond the paper;
+            ``False`` gives the paper's candidates, exactly as before
+            (``docs/benchmarks/local_candidates.md``).
     """
 
     alpha: float = 0.5
@@ -98,6 +109,7 @@ class GrimConfig:
     text_model: str = DEFAULT_TEXT_ENCODER
     n_virtual_views: int = 6
     include_transferred: bool = False
+    local_candidates: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -118,11 +130,10 @@ class GrimConfig:
             val = getattr(self, name)
             if not isinstance(val, str) or not val.strip():
                 raise InputError(f"GrimConfig.{name}: must be a non-empty model id, got {val!r}")
-        if not isinstance(self.include_transferred, bool):
-            raise InputError(
-                f"GrimConfig.include_transferred: must be True or False, got "
-                f"{self.include_transferred!r}"
-            )
+        for name in ("include_transferred", "local_candidates"):
+            val = getattr(self, name)
+            if not isinstance(val, bool):
+                raise InputError(f"GrimConfig.{name}: must be True or False, got {val!r}")
 
 
 ChosenFrom = Literal["candidate", "transferred"]
@@ -149,8 +160,9 @@ class Prediction:
         chosen_index: index of the chosen candidate in ``candidates`` (``None`` otherwise).
         notes: plain-language remarks (e.g. why ``G_S`` was chosen).
         timings_ms: wall time per stage: ``featurize``, ``embed``, ``retrieval``, ``entry``,
-            ``pca``, ``coarse``, ``icp``, ``align``, ``transfer``, ``candidates``, ``rerank``,
-            ``total`` (stages that did not run are absent).
+            ``pca``, ``coarse``, ``icp``, ``align``, ``transfer``, ``candidates``, ``local``
+            (the local candidates around ``G_S``), ``rerank``, ``total`` (stages that did not
+            run are absent).
         config: the :class:`GrimConfig` used.
     """
 
@@ -229,14 +241,37 @@ def _with_transferred(
         return sampled, "the transferred grasp was not added: " + "; ".join(bad)
     row = {k: f[k] for k in SAMPLER_FIELDS if k in f}
     row["kind"] = np.array([float(GRASP_KINDS.index("transferred"))])
-    fields = {k: np.concatenate([sampled.fields[k], row[k]]) for k in SAMPLER_FIELDS}
-    merged = GraspSet(
-        np.concatenate([sampled.rotations, scored.rotations]),
-        np.concatenate([sampled.translations, scored.translations]),
-        np.concatenate([sampled.widths, scored.widths]),
-        fields,
+    fitted = GraspSet(scored.rotations, scored.translations, scored.widths, row)
+    return _joined(sampled, fitted), (
+        "the transferred grasp, fitted to the scene, was added to the candidates"
     )
-    return merged, "the transferred grasp, fitted to the scene, was added to the candidates"
+
+
+def _with_local(
+    scene: FeatureCloud,
+    sampled: GraspSet,
+    transferred: Grasp,
+    gripper: GripperModel,
+    viewpoint: np.ndarray | None,
+) -> tuple[GraspSet, str]:
+    """``sampled`` plus the local candidates around ``G_S``
+    (:attr:`GrimConfig.local_candidates`), after them; and a note saying what was found."""
+    from grim.candidates import local_candidates
+
+    found = local_candidates(scene, transferred, gripper=gripper, viewpoint=viewpoint)
+    return _joined(sampled, found.grasps), found.summary()
+
+
+def _joined(first: GraspSet, then: GraspSet) -> GraspSet:
+    """``first`` followed by ``then``, with the sampler's fields (:data:`SAMPLER_FIELDS`)."""
+    from grim.candidates import SAMPLER_FIELDS
+
+    return GraspSet(
+        np.concatenate([first.rotations, then.rotations]),
+        np.concatenate([first.translations, then.translations]),
+        np.concatenate([first.widths, then.widths]),
+        {k: np.concatenate([first.fields[k], then.fields[k]]) for k in SAMPLER_FIELDS},
+    )
 
 
 # ---- the pipeline ----------------------------------------------------------------------------
@@ -483,7 +518,8 @@ class Grim:
         clock: _Clock,
     ) -> GraspSet | None:
         """The given candidates, or (with refinement on) candidates sampled on the scene,
-        plus the fitted ``G_S`` when ``include_transferred`` is set."""
+        plus the fitted ``G_S`` when ``include_transferred`` is set and the local candidates
+        around ``G_S`` when ``local_candidates`` is (timed as the stage ``local``)."""
         cfg = self.config
         if candidates is not None or not cfg.refine:
             return candidates
@@ -500,6 +536,10 @@ class Grim:
             if cfg.include_transferred:
                 cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
                 notes.append(note)
+        if cfg.local_candidates:
+            with clock("local"):
+                cands, note = _with_local(scene, cands, transferred, self.gripper, viewpoint)
+            notes.append(note)
         return cands
 
 
@@ -563,4 +603,6 @@ def _choose(
 
         if kind[index] == GRASP_KINDS.index("transferred"):
             notes.append("the chosen candidate is the transferred grasp, fitted to the scene")
+        elif kind[index] == GRASP_KINDS.index("local"):
+            notes.append("the chosen candidate is a local candidate around the transferred grasp")
     return ranked.best, "candidate", index

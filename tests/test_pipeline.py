@@ -322,7 +322,7 @@ def test_include_transferred_adds_the_fitted_transferred_grasp_to_sampled_candid
 
     memory = _graspable_memory()
     scene = memory[0].cloud.transformed(T_SCENE)
-    cfg = dataclasses.replace(CFG, n_candidates=60)
+    cfg = dataclasses.replace(CFG, n_candidates=60, local_candidates=False)
     plain = Grim(memory, config=cfg).predict(scene, "pour", task_embedding=POUR)
     withg = Grim(memory, config=dataclasses.replace(cfg, include_transferred=True)).predict(
         scene, "pour", task_embedding=POUR
@@ -351,7 +351,9 @@ def test_include_transferred_adds_the_fitted_transferred_grasp_to_sampled_candid
 def test_include_transferred_leaves_given_candidates_alone_and_skips_a_colliding_grasp():
     from grim.candidates import GRASP_KINDS
 
-    cfg = dataclasses.replace(CFG, include_transferred=True, n_candidates=40)
+    cfg = dataclasses.replace(
+        CFG, include_transferred=True, n_candidates=40, local_candidates=False
+    )
     cands = _candidates_around(T_SCENE)
     given = Grim(_memory(), config=cfg).predict(
         _scene(), "pour", task_embedding=POUR, candidates=cands
@@ -370,7 +372,7 @@ def test_include_transferred_must_be_a_bool():
 
 
 def test_a_viewpoint_reaches_the_sampler_and_a_bad_one_is_refused():
-    cfg = dataclasses.replace(CFG, n_candidates=30)
+    cfg = dataclasses.replace(CFG, n_candidates=30, local_candidates=False)
     grim = Grim(_memory(), config=cfg)
     camera = _scene().points.mean(axis=0) + [0.0, 0.0, 0.6]
     pred = grim.predict(_scene(), "pour", task_embedding=POUR, viewpoint=camera)
