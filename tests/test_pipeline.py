@@ -14,7 +14,7 @@ from grim.align import AlignConfig
 from grim.errors import FeatureMismatchError, InputError, PipelineError
 from grim.memory import MemoryStore
 from grim.pipeline import Grim, GrimConfig, index_from_entries
-from grim.transfer import transfer_grasp
+from grim.transfer import rerank, transfer_grasp
 from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry
 
 # Model ids that name no real model: a test passing with them proves nothing was loaded.
@@ -366,9 +366,51 @@ def test_include_transferred_leaves_given_candidates_alone_and_skips_a_colliding
     assert any("not added" in n for n in sampled.notes)
 
 
-def test_include_transferred_must_be_a_bool():
-    with pytest.raises(InputError, match="include_transferred"):
-        GrimConfig(include_transferred=1)  # type: ignore[arg-type]
+@pytest.mark.parametrize("name", ["include_transferred", "local_candidates"])
+def test_the_switches_must_be_bools(name):
+    with pytest.raises(InputError, match=f"GrimConfig.{name}: must be True or False"):
+        GrimConfig(**{name: 1})
+
+
+# ---- local candidates around G_S -------------------------------------------------------------
+
+
+def test_local_candidates_off_is_the_paper_exactly_and_on_only_adds_local_ones_after():
+    from grim.candidates import GRASP_KINDS, SAMPLER_FIELDS, local_candidates, sample_candidates
+
+    memory = _graspable_memory()
+    scene = memory[0].cloud.transformed(T_SCENE)
+    cfg = dataclasses.replace(CFG, n_candidates=60)
+    paper = Grim(memory, config=dataclasses.replace(cfg, local_candidates=False)).predict(
+        scene, "pour", task_embedding=POUR
+    )
+    local = Grim(memory, config=cfg).predict(scene, "pour", task_embedding=POUR)
+    assert paper.candidates is not None and local.candidates is not None
+    # off: the sampler's candidates and the re-ranking of them, nothing else
+    sampled = sample_candidates(scene, n_candidates=60, seed=cfg.seed)
+    n = len(sampled)
+    for got in (paper.candidates, local.candidates.take(np.arange(n))):
+        np.testing.assert_array_equal(got.rotations, sampled.rotations)
+        np.testing.assert_array_equal(got.translations, sampled.translations)
+        for name in SAMPLER_FIELDS:
+            np.testing.assert_array_equal(got.fields[name], sampled.fields[name])
+    ranked = rerank(paper.transferred, sampled)
+    assert paper.ranked is not None
+    np.testing.assert_array_equal(paper.ranked.order, ranked.order)
+    np.testing.assert_array_equal(paper.chosen.pose, ranked.candidates.poses()[0])
+    assert "local" not in paper.timings_ms and not any("local" in n for n in paper.notes)
+    # on: the same G_S, the local candidates after the sampled ones, timed and noted
+    np.testing.assert_array_equal(local.transferred.pose, paper.transferred.pose)
+    extra = local.candidates.take(np.arange(n, len(local.candidates)))
+    direct = local_candidates(scene, local.transferred).grasps
+    assert len(extra) == len(direct) > 0
+    np.testing.assert_array_equal(extra.translations, direct.translations)
+    assert np.all(extra.fields["kind"] == GRASP_KINDS.index("local"))
+    assert local.timings_ms["local"] > 0
+    assert any(f"{len(direct)} local candidates" in n for n in local.notes)
+    assert local.chosen_index is not None
+    kind = GRASP_KINDS[int(local.candidates.fields["kind"][local.chosen_index])]
+    assert (kind == "local") == any("is a local candidate" in n for n in local.notes)
 
 
 def test_a_viewpoint_reaches_the_sampler_and_a_bad_one_is_refused():
