@@ -4,6 +4,7 @@ input, and the real-data claim of issue 4 (transfer within 2 cm / 20 deg on the 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,8 @@ from grim.memory import MemoryStore
 from grim.pipeline import Grim, GrimConfig, index_from_entries
 from grim.transfer import rerank, transfer_grasp
 from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # Model ids that name no real model: a test passing with them proves nothing was loaded.
 CFG = GrimConfig(backbone="no-such-backbone", text_model="test-text")
@@ -513,3 +516,37 @@ def test_on_the_real_mug_a_full_query_with_real_models_picks_a_sampled_candidate
     assert pred.ranked.w_geo == pytest.approx(0.05)
     dt, da = grasp_error(pred.transferred.pose, T @ entry.grasp.pose)
     assert dt < 0.02 and da < 20.0
+
+
+@pytest.mark.slow
+def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candidates():
+    """The example scene's hammer, task "hammer", as the gallery asks it (shipped memory, real
+    models, features from the scene's own image, no viewpoint): G_S lands on the handle, but
+    the paper's candidates near it are few and the re-ranking picks one on the head, 25 cm
+    away. With the local candidates the chosen grasp is within 2 cm of G_S, on the handle."""
+    from fixtures.features import efficientnet, minilm
+
+    from grim.features import featurize_cloud
+    from grim.io import load_scene_folder
+    from grim.parts import part_of_point
+
+    scene = load_scene_folder(ROOT / "examples" / "scenes" / "hammer_and_wrench")
+    cloud = featurize_cloud(scene.target, efficientnet(), views=[scene.view])
+    T_object_from_world = np.linalg.inv(np.asarray(scene.target_object["T_world_from_object"]))
+
+    def part(grasp: Grasp) -> str:
+        centre = T_object_from_world[:3, :3] @ grasp.pose[:3, 3] + T_object_from_world[:3, 3]
+        return str(part_of_point("048_hammer", centre)[0])
+
+    store = MemoryStore(ROOT / "memory_store", create=False)
+    preds = {}
+    for on in (False, True):
+        grim = Grim(store, efficientnet(), minilm(), GrimConfig(local_candidates=on))
+        preds[on] = grim.predict(cloud, "hammer")
+    paper, local = preds[False], preds[True]
+    np.testing.assert_array_equal(paper.transferred.pose, local.transferred.pose)
+    assert part(local.transferred) == "handle"
+    dist = {on: grasp_error(p.chosen.pose, p.transferred.pose)[0] for on, p in preds.items()}
+    assert dist[False] > 0.02, "the paper's candidates should miss G_S here"
+    assert dist[True] < 0.02 and part(local.chosen) == "handle"
+    assert any("is a local candidate" in n for n in local.notes)
