@@ -12,11 +12,19 @@ the same candidates plus :func:`grim.candidates.local_candidates` around ``G_S``
   with :func:`grim.io.load_scene_folder`). The part under a grasp centre comes from
   ``examples/make_gallery.py``'s :func:`object_part` (the part labels of :mod:`grim.parts`,
   the object's pose from ``scene.json``); *right* means ``scene.json`` lists it for the task.
+* ``gallery`` -- the same, asked as ``examples/make_gallery.py`` asks (no viewpoint: the
+  sampler makes contact pairs only and nothing is held to seen space).
 * ``real`` -- the real single views of ``benchmarks/real_views.py`` (TaskGrasp 018_mug views
   0-2, RealSense mug_1 / pan_1 / spat_1 with their cameras; the TaskGrasp demo pan, spatula
   and tongs are fused scans without a camera: no viewpoint, features from rendered views),
   two tasks each. No part labels there: the table says how far the chosen grasp lies from
   ``G_S`` and whether ``G_S`` itself is graspable.
+
+* ``grids`` -- the perturbation grids that were tried, on the cases of ``scenes`` and
+  ``real``: for each, ``G_S`` alone (``refine=False``, no sampling) and the local candidates
+  of each grid around it; a grid *reaches* ``G_S`` when the local candidate the re-ranking
+  puts first lies within 2 cm of it (what decides the local mode's answer whenever a local
+  candidate exists, as the re-ranking's position and orientation terms favour them).
 
 Per case: ``d`` = distance between the chosen grasp's centre and ``G_S``'s (mm); *G_S
 graspable* = ``G_S`` fitted to the scene (:func:`grim.candidates.fit_grasps`) is collision-free
@@ -49,6 +57,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,12 +83,29 @@ from grim.features.lifting import featurize_cloud  # noqa: E402
 from grim.io import SceneFrame, load_scene_folder  # noqa: E402
 from grim.memory import MemoryStore  # noqa: E402
 from grim.pipeline import Grim, GrimConfig, Prediction  # noqa: E402
+from grim.transfer import rerank  # noqa: E402
 from grim.types import FeatureCloud, Grasp, GraspSet  # noqa: E402
 
-SECTIONS = ("scenes", "real")
+SECTIONS = ("scenes", "gallery", "real", "grids")
 MODES = {"paper": GrimConfig(local_candidates=False), "local": GrimConfig()}
 NEAR = 0.02
 """A chosen grasp within this of ``G_S`` (centres, metres) is "at G_S"."""
+ROLLS_WIDE = (-60.0, -30.0, 0.0, 30.0, 60.0, 90.0)
+GRIDS = {
+    "default": LocalConfig(),
+    "+ closing shifts ±1 cm": LocalConfig(closing_shifts=(-0.01, 0.0, 0.01)),
+    "3 depths, closing shifts ±1 cm": LocalConfig(
+        depths=(-0.01, 0.0, 0.01), closing_shifts=(-0.01, 0.0, 0.01)
+    ),
+    "turns within ±30° (15° steps), closing shifts": LocalConfig(
+        closing_shifts=(-0.01, 0.0, 0.01),
+        rolls_deg=(-30.0, -15.0, 0.0, 15.0, 30.0),
+        pitches_deg=(-30.0, -15.0, 0.0, 15.0, 30.0),
+    ),
+    "rolls in 15° steps": LocalConfig(rolls_deg=tuple(float(a) for a in range(-75, 91, 15))),
+    "no pitch": LocalConfig(pitches_deg=(0.0,)),
+}
+"""The grids of the ``grids`` section (the first is the default)."""
 REAL_TASKS = {
     "mug": ("drink from the mug", "hand the mug over to a person"),
     "pan": ("cook with the pan", "hand the pan over to a person"),
@@ -101,18 +127,20 @@ class Case:
     correct_parts: tuple[str, ...] = ()
 
 
-def scene_cases(backbone, only: str) -> list[Case]:
-    """Every example scene x task whose name contains ``only``."""
+def scene_cases(backbone, only: str, *, camera: bool = True) -> list[Case]:
+    """Every example scene x task whose name contains ``only`` (with the camera centre as the
+    viewpoint, or none)."""
     out = []
     for folder in sorted((ROOT / "examples" / "scenes").iterdir()):
         if only not in folder.name or not (folder / "scene.json").is_file():
             continue
         scene = load_scene_folder(folder)
         cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
-        camera = np.asarray(scene.view.T_world_from_camera)[:3, 3]
+        viewpoint = np.asarray(scene.view.T_world_from_camera)[:3, 3] if camera else None
+        section = "scenes" if camera else "gallery"
         for task in scene.meta["tasks"]:
             parts = tuple(task["correct_parts"])
-            out.append(Case("scenes", folder.name, task["task"], cloud, camera, scene, parts))
+            out.append(Case(section, folder.name, task["task"], cloud, viewpoint, scene, parts))
     return out
 
 
@@ -137,11 +165,11 @@ def graspable(cloud: FeatureCloud, grasp: Grasp) -> bool:
     return bool(f["fitted"][0] == 1 and f["collision_free"][0] == 1 and held)
 
 
-def _ms_cpu(fn) -> tuple[float, float]:
-    """``(wall ms, process CPU ms)`` of ``fn()``."""
+def _timed(fn, *args, **kwargs) -> tuple[Any, float, float]:
+    """``(fn(*args, **kwargs), wall ms, process CPU ms)``."""
     w, c = time.perf_counter(), time.process_time()
-    fn()
-    return (time.perf_counter() - w) * 1e3, (time.process_time() - c) * 1e3
+    out = fn(*args, **kwargs)
+    return out, (time.perf_counter() - w) * 1e3, (time.process_time() - c) * 1e3
 
 
 def fit_and_evaluate_ms(case: Case, transferred: Grasp) -> float:
@@ -149,11 +177,9 @@ def fit_and_evaluate_ms(case: Case, transferred: Grasp) -> float:
     :func:`fit_grasps` and :func:`evaluate_grasps` (each preparing the scene itself)."""
     R, t = perturbations(transferred, LocalConfig())
     frames = GraspSet(R, t, np.full(len(R), transferred.width))
-    return _ms_cpu(
-        lambda: evaluate_grasps(
-            case.cloud, fit_grasps(case.cloud, frames), viewpoint=case.viewpoint
-        )
-    )[0]
+    fitted, wall_fit, _ = _timed(fit_grasps, case.cloud, frames)
+    _, wall_evaluate, _ = _timed(evaluate_grasps, case.cloud, fitted, viewpoint=case.viewpoint)
+    return wall_fit + wall_evaluate
 
 
 def _mode_row(case: Case, pred: Prediction) -> dict:
@@ -178,9 +204,8 @@ def run_case(case: Case, grims: dict[str, Grim]) -> dict:
     }
     local = preds["local"]
     same = np.array_equal(preds["paper"].transferred.pose, local.transferred.pose)
-    found = local_candidates(local.scene, local.transferred, viewpoint=case.viewpoint)
-    _, cpu = _ms_cpu(
-        lambda: local_candidates(local.scene, local.transferred, viewpoint=case.viewpoint)
+    found, _, cpu = _timed(
+        local_candidates, local.scene, local.transferred, viewpoint=case.viewpoint
     )
     row = {
         "section": case.section,
@@ -202,6 +227,43 @@ def run_case(case: Case, grims: dict[str, Grim]) -> dict:
     return row
 
 
+def grid_row(case: Case, grim: Grim) -> dict:
+    """``G_S`` on one case and, for each grid, where its best local candidate lies."""
+    pred = grim.predict(case.cloud, case.task, viewpoint=case.viewpoint)
+    g_s = pred.transferred
+    row: dict = {"case": case.name, "task": case.task, "gs_graspable": graspable(pred.scene, g_s)}
+    for name, grid in GRIDS.items():
+        found, _, cpu = _timed(
+            local_candidates, pred.scene, g_s, viewpoint=case.viewpoint, config=grid
+        )
+        grasps = found.grasps
+        d = None
+        if len(grasps):
+            best = rerank(g_s, grasps).best
+            assert best is not None
+            d = float(np.linalg.norm(best.pose[:3, 3] - g_s.pose[:3, 3]))
+        row[name] = {"d_mm": None if d is None else round(d * 1e3, 1), "cpu_ms": round(cpu, 1)}
+    return row
+
+
+def grids_table(rows: list[dict]) -> str:
+    n_g = sum(r["gs_graspable"] for r in rows)
+    lines = [
+        "| grid | frames | cases with a local candidate | best local within 2 cm of G_S | "
+        f"... where G_S is graspable ({n_g}) | median CPU ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, grid in GRIDS.items():
+        got = [r for r in rows if r[name]["d_mm"] is not None]
+        near = [r for r in got if r[name]["d_mm"] < NEAR * 1e3]
+        cpu = statistics.median(r[name]["cpu_ms"] for r in rows)
+        lines.append(
+            f"| {name} | {grid.n_frames} | {len(got)}/{len(rows)} | {len(near)}/{len(rows)} | "
+            f"{sum(r['gs_graspable'] for r in near)}/{n_g} | {cpu:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 # ---- tables ---------------------------------------------------------------------------------
 
 
@@ -210,7 +272,7 @@ def _yes(flag: bool) -> str:
 
 
 def case_table(rows: list[dict]) -> str:
-    scenes = rows[0]["section"] == "scenes"
+    scenes = rows[0]["section"] != "real"
     head = "| case | task | G_S graspable | paper: d (mm) | local: d (mm) | local kept | chosen |"
     sep = "|---|---|---|---|---|---|---|"
     if scenes:
@@ -234,7 +296,7 @@ def case_table(rows: list[dict]) -> str:
 
 
 def totals_table(rows: list[dict]) -> str:
-    scenes = rows[0]["section"] == "scenes"
+    scenes = rows[0]["section"] != "real"
     graspable_rows = [r for r in rows if r["gs_graspable"]]
     head = "| mode | chosen within 2 cm of G_S | ... where G_S is graspable | median d (mm) |"
     sep = "|---|---|---|---|"
@@ -320,6 +382,17 @@ def write_doc(path: Path, sections: dict[str, str], argv: list[str]) -> None:
     path.write_text(page, encoding="utf-8")
 
 
+def run_grids(backbone, store: MemoryStore, text, only: str) -> str:
+    """The ``grids`` section's table, over the cases of ``scenes`` and ``real``."""
+    grim = Grim(store, backbone=backbone, text_encoder=text, config=GrimConfig(refine=False))
+    cases = scene_cases(backbone, only) + (
+        real_cases(backbone, only) if real_views.available() else []
+    )
+    rows = [grid_row(case, grim) for case in cases]
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    return f"{grids_table(rows)}\n\nLoad average when the run ended: {load} (on {os.cpu_count()} CPUs)."
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -338,8 +411,16 @@ def main(argv: list[str] | None = None) -> int:
     grims = {
         m: Grim(store, backbone=backbone, text_encoder=text, config=c) for m, c in MODES.items()
     }
-    makers = {"scenes": scene_cases, "real": real_cases}
+    makers = {
+        "scenes": scene_cases,
+        "gallery": lambda bb, only: scene_cases(bb, only, camera=False),
+        "real": real_cases,
+    }
     results: dict[str, str] = {}
+    if "grids" in chosen:
+        chosen.remove("grids")
+        results["grids"] = run_grids(backbone, store, text, args.cases)
+        print(f"\n## grids\n\n{results['grids']}\n", flush=True)
     for section in chosen:
         rows = []
         for case in makers[section](backbone, args.cases):
