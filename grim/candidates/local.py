@@ -10,10 +10,11 @@ and keeps the distinct grasps (the sampler's NMS). This goes beyond the paper, w
 re-ranks the global candidates; :class:`grim.pipeline.GrimConfig` switches it
 (``local_candidates``).
 
-Only the collision points within reach of the perturbations are looked at, so the step costs
-a fraction of a global sampling; the collision cloud, its normals, the centroid, the pad
-density and the seen space are those :func:`evaluate_grasps` builds, so a local grasp's
-``s_geo`` is the one :func:`evaluate_grasps` gives it. Measurements:
+The collision cloud, the centroid, the pad density and the seen space are those
+:func:`evaluate_grasps` builds, but only the collision points within reach of the
+perturbations are tested and normals are estimated only where a contact can be (the costly
+parts of preparing a scene), so the step costs a fraction of a global sampling while a local
+grasp's ``s_geo`` is exactly the one :func:`evaluate_grasps` gives it. Measurements:
 ``docs/benchmarks/local_candidates.md``.
 """
 
@@ -66,8 +67,8 @@ class LocalConfig:
         depths: shifts of the centre along ``G_S``'s approach (positive: deeper).
         closing_shifts: shifts along its closing axis before the jaw fit (which then centres
             the jaws on the run of points around the shifted centre).
-        rolls_deg: turns about the approach axis.
-        pitches_deg: turns about the (rolled) closing axis, tilting the approach.
+        rolls_deg: turns about the approach axis (after the pitch: about the tilted one).
+        pitches_deg: turns about ``G_S``'s closing axis, tilting the approach.
     """
 
     depths: tuple[float, ...] = (-0.01, -0.005, 0.0, 0.005, 0.01)
@@ -188,8 +189,9 @@ def local_candidates(
 
 
 def perturbations(grasp: Grasp, config: LocalConfig) -> tuple[np.ndarray, np.ndarray]:
-    """``(R (K, 3, 3), t (K, 3))``: ``grasp`` rolled about its approach, pitched about its
-    (rolled) closing axis, its centre then moved along the new approach and closing axes."""
+    """``(R (K, 3, 3), t (K, 3))``: ``grasp`` pitched about its closing axis, then rolled
+    about its (tilted) approach, its centre then moved along the new approach and closing
+    axes."""
     rolls, pitches = np.meshgrid(config.rolls_deg, config.pitches_deg, indexing="ij")
     turns = Rotation.from_euler("xy", np.c_[rolls.ravel(), pitches.ravel()], degrees=True)
     R_turned = grasp.pose[:3, :3] @ turns.as_matrix()  # (T, 3, 3)
