@@ -4,6 +4,7 @@ input, and the real-data claim of issue 4 (transfer within 2 cm / 20 deg on the 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +15,10 @@ from grim.align import AlignConfig
 from grim.errors import FeatureMismatchError, InputError, PipelineError
 from grim.memory import MemoryStore
 from grim.pipeline import Grim, GrimConfig, index_from_entries
-from grim.transfer import transfer_grasp
+from grim.transfer import rerank, transfer_grasp
 from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # Model ids that name no real model: a test passing with them proves nothing was loaded.
 CFG = GrimConfig(backbone="no-such-backbone", text_model="test-text")
@@ -322,7 +325,7 @@ def test_include_transferred_adds_the_fitted_transferred_grasp_to_sampled_candid
 
     memory = _graspable_memory()
     scene = memory[0].cloud.transformed(T_SCENE)
-    cfg = dataclasses.replace(CFG, n_candidates=60)
+    cfg = dataclasses.replace(CFG, n_candidates=60, local_candidates=False)
     plain = Grim(memory, config=cfg).predict(scene, "pour", task_embedding=POUR)
     withg = Grim(memory, config=dataclasses.replace(cfg, include_transferred=True)).predict(
         scene, "pour", task_embedding=POUR
@@ -351,7 +354,9 @@ def test_include_transferred_adds_the_fitted_transferred_grasp_to_sampled_candid
 def test_include_transferred_leaves_given_candidates_alone_and_skips_a_colliding_grasp():
     from grim.candidates import GRASP_KINDS
 
-    cfg = dataclasses.replace(CFG, include_transferred=True, n_candidates=40)
+    cfg = dataclasses.replace(
+        CFG, include_transferred=True, n_candidates=40, local_candidates=False
+    )
     cands = _candidates_around(T_SCENE)
     given = Grim(_memory(), config=cfg).predict(
         _scene(), "pour", task_embedding=POUR, candidates=cands
@@ -364,13 +369,55 @@ def test_include_transferred_leaves_given_candidates_alone_and_skips_a_colliding
     assert any("not added" in n for n in sampled.notes)
 
 
-def test_include_transferred_must_be_a_bool():
-    with pytest.raises(InputError, match="include_transferred"):
-        GrimConfig(include_transferred=1)  # type: ignore[arg-type]
+@pytest.mark.parametrize("name", ["include_transferred", "local_candidates"])
+def test_the_switches_must_be_bools(name):
+    with pytest.raises(InputError, match=f"GrimConfig.{name}: must be True or False"):
+        GrimConfig(**{name: 1})
+
+
+# ---- local candidates around G_S -------------------------------------------------------------
+
+
+def test_local_candidates_off_is_the_paper_exactly_and_on_only_adds_local_ones_after():
+    from grim.candidates import GRASP_KINDS, SAMPLER_FIELDS, local_candidates, sample_candidates
+
+    memory = _graspable_memory()
+    scene = memory[0].cloud.transformed(T_SCENE)
+    cfg = dataclasses.replace(CFG, n_candidates=60)
+    paper = Grim(memory, config=dataclasses.replace(cfg, local_candidates=False)).predict(
+        scene, "pour", task_embedding=POUR
+    )
+    local = Grim(memory, config=cfg).predict(scene, "pour", task_embedding=POUR)
+    assert paper.candidates is not None and local.candidates is not None
+    # off: the sampler's candidates and the re-ranking of them, nothing else
+    sampled = sample_candidates(scene, n_candidates=60, seed=cfg.seed)
+    n = len(sampled)
+    for got in (paper.candidates, local.candidates.take(np.arange(n))):
+        np.testing.assert_array_equal(got.rotations, sampled.rotations)
+        np.testing.assert_array_equal(got.translations, sampled.translations)
+        for name in SAMPLER_FIELDS:
+            np.testing.assert_array_equal(got.fields[name], sampled.fields[name])
+    ranked = rerank(paper.transferred, sampled)
+    assert paper.ranked is not None
+    np.testing.assert_array_equal(paper.ranked.order, ranked.order)
+    np.testing.assert_array_equal(paper.chosen.pose, ranked.candidates.poses()[0])
+    assert "local" not in paper.timings_ms and not any("local" in n for n in paper.notes)
+    # on: the same G_S, the local candidates after the sampled ones, timed and noted
+    np.testing.assert_array_equal(local.transferred.pose, paper.transferred.pose)
+    extra = local.candidates.take(np.arange(n, len(local.candidates)))
+    direct = local_candidates(scene, local.transferred).grasps
+    assert len(extra) == len(direct) > 0
+    np.testing.assert_array_equal(extra.translations, direct.translations)
+    assert np.all(extra.fields["kind"] == GRASP_KINDS.index("local"))
+    assert local.timings_ms["local"] > 0
+    assert any(f"{len(direct)} local candidates" in n for n in local.notes)
+    assert local.chosen_index is not None
+    kind = GRASP_KINDS[int(local.candidates.fields["kind"][local.chosen_index])]
+    assert (kind == "local") == any("is a local candidate" in n for n in local.notes)
 
 
 def test_a_viewpoint_reaches_the_sampler_and_a_bad_one_is_refused():
-    cfg = dataclasses.replace(CFG, n_candidates=30)
+    cfg = dataclasses.replace(CFG, n_candidates=30, local_candidates=False)
     grim = Grim(_memory(), config=cfg)
     camera = _scene().points.mean(axis=0) + [0.0, 0.0, 0.6]
     pred = grim.predict(_scene(), "pour", task_embedding=POUR, viewpoint=camera)
@@ -469,3 +516,37 @@ def test_on_the_real_mug_a_full_query_with_real_models_picks_a_sampled_candidate
     assert pred.ranked.w_geo == pytest.approx(0.05)
     dt, da = grasp_error(pred.transferred.pose, T @ entry.grasp.pose)
     assert dt < 0.02 and da < 20.0
+
+
+@pytest.mark.slow
+def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candidates():
+    """The example scene's hammer, task "hammer", as the gallery asks it (shipped memory, real
+    models, features from the scene's own image, no viewpoint): G_S lands on the handle, but
+    the paper's candidates near it are few and the re-ranking picks one on the head, 25 cm
+    away. With the local candidates the chosen grasp is within 2 cm of G_S, on the handle."""
+    from fixtures.features import efficientnet, minilm
+
+    from grim.features import featurize_cloud
+    from grim.io import load_scene_folder
+    from grim.parts import part_of_point
+
+    scene = load_scene_folder(ROOT / "examples" / "scenes" / "hammer_and_wrench")
+    cloud = featurize_cloud(scene.target, efficientnet(), views=[scene.view])
+    T_object_from_world = np.linalg.inv(np.asarray(scene.target_object["T_world_from_object"]))
+
+    def part(grasp: Grasp) -> str:
+        centre = T_object_from_world[:3, :3] @ grasp.pose[:3, 3] + T_object_from_world[:3, 3]
+        return str(part_of_point("048_hammer", centre)[0])
+
+    store = MemoryStore(ROOT / "memory_store", create=False)
+    preds = {}
+    for on in (False, True):
+        grim = Grim(store, efficientnet(), minilm(), GrimConfig(local_candidates=on))
+        preds[on] = grim.predict(cloud, "hammer")
+    paper, local = preds[False], preds[True]
+    np.testing.assert_array_equal(paper.transferred.pose, local.transferred.pose)
+    assert part(local.transferred) == "handle"
+    dist = {on: grasp_error(p.chosen.pose, p.transferred.pose)[0] for on, p in preds.items()}
+    assert dist[False] > 0.02, "the paper's candidates should miss G_S here"
+    assert dist[True] < 0.02 and part(local.chosen) == "handle"
+    assert any("is a local candidate" in n for n in local.notes)
