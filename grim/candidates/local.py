@@ -59,9 +59,10 @@ class LocalConfig:
 
     Every combination is tried: ``len(depths) · len(closing_shifts) · len(rolls_deg) ·
     len(pitches_deg)`` frames, 90 by default. Turns about the approach go wide (to 90°): they
-    find a closing direction whose two contacts the camera saw. No closing shifts by default:
-    the jaw fit centres the jaws along the closing axis anyway, and shifts found grasps only
-    2-4 cm off ``G_S``, at three times the cost (``docs/benchmarks/local_candidates.md``).
+    find a closing direction whose two contacts the camera saw, where turns within ±30° do
+    not. No closing shifts by default: the jaw fit centres the jaws along the closing axis
+    anyway; ±1 cm shifts reached ``G_S`` in 2 more of 34 cases at 1.2-1.5x the time
+    (``docs/benchmarks/local_candidates.md``).
 
     Attributes:
         depths: shifts of the centre along ``G_S``'s approach (positive: deeper).
