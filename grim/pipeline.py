@@ -70,7 +70,8 @@ class GrimConfig:
         sigma: re-ranking position bandwidth, metres (paper: 0.02).
         w_task: re-ranking weight of ``S_task`` (paper: 0.95).
         w_geo: re-ranking weight of ``S_geo`` (paper: 0.05; 0 when candidates have no quality).
-        n_candidates: candidates sampled on the scene when none are given.
+        n_candidates: candidates sampled on the scene when none are given (0: none, and no
+            local candidates either, so ``G_S`` is the answer).
         refine: ``False`` is the "w/o grasp refinement" ablation (module docstring).
         seed: seed of the candidate sampler (the alignment has its own, ``align.seed``).
         backbone: image backbone id, used when the scene must be featurized (and to build the
@@ -536,7 +537,7 @@ class Grim:
             if cfg.include_transferred:
                 cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
                 notes.append(note)
-        if cfg.local_candidates:
+        if cfg.local_candidates and cfg.n_candidates > 0:
             with clock("local"):
                 cands, note = _with_local(scene, cands, transferred, self.gripper, viewpoint)
             notes.append(note)

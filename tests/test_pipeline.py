@@ -518,6 +518,16 @@ def test_on_the_real_mug_a_full_query_with_real_models_picks_a_sampled_candidate
     assert dt < 0.02 and da < 20.0
 
 
+def test_asking_for_zero_candidates_adds_no_local_ones_either():
+    memory = _graspable_memory()
+    scene = memory[0].cloud.transformed(T_SCENE)
+    pred = Grim(memory, config=dataclasses.replace(CFG, n_candidates=0)).predict(
+        scene, "pour", task_embedding=POUR
+    )
+    assert pred.candidates is not None and len(pred.candidates) == 0
+    assert pred.chosen is pred.transferred and "local" not in pred.timings_ms
+
+
 @pytest.mark.slow
 def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candidates():
     """The example scene's hammer, task "hammer", as the gallery asks it (shipped memory, real
