@@ -170,8 +170,9 @@ def test_sampled_candidates_and_zero_candidates(world):
     code, text = _run(world, "--task", "pour", "--n-candidates", "30")
     assert code == 0, text
     doc = json.loads(text)
-    assert 0 < doc["n_candidates"] <= 30 and doc["candidates"][0]["s_geo"] is not None
-    assert "candidates" in doc["timings_ms"]
+    # at most 30 sampled, then the local candidates around G_S (GrimConfig.local_candidates)
+    assert 0 < doc["n_candidates"] and doc["candidates"][0]["s_geo"] is not None
+    assert "candidates" in doc["timings_ms"] and "local" in doc["timings_ms"]
     code, text = _run(world, "--task", "pour", "--n-candidates", "0")
     assert code == 0, text
     doc = json.loads(text)
