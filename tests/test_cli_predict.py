@@ -183,6 +183,16 @@ def test_sampled_candidates_and_zero_candidates(world):
     assert any("no grasp candidates" in n for n in doc["notes"])
 
 
+def test_paper_rerank_samples_no_local_candidates(world):
+    code, text = _run(world, "--task", "pour", "--n-candidates", "30", "--paper-rerank")
+    assert code == 0, text
+    doc = json.loads(text)
+    assert doc["local_candidates"] is False and "local" not in doc["timings_ms"]
+    assert 0 < doc["n_candidates"] <= 30  # the sampled ones only
+    code, text = _run(world, "--task", "pour", "--n-candidates", "30")
+    assert json.loads(text)["local_candidates"] is True
+
+
 def test_ablation_flags(world):
     code, text = _run(world, "--task", "pour", "--no-refine", "--geometry-only")
     assert code == 0, text

@@ -26,6 +26,8 @@ Without ``--candidates`` grasp candidates are sampled on the scene. The JSON hol
   ``*_graspnet_row``), with their widths and where the chosen grasp came from;
 * ``candidates``: the ranked candidates with every score (``s_final``, ``s_task``,
   ``s_orientation``, ``s_position``, ``s_geo``), best first, each with its input ``index``;
+* ``refine`` and ``local_candidates`` (off with ``--paper-rerank``: the paper's re-ranking of the
+  sampled candidates only);
 * ``timings_ms`` per stage, and ``notes`` (e.g. "no grasp candidates ...");
 * ``scene_input``: what ``--scene`` was (``kind`` ``"rgbd_folder"`` with its ``layout`` and
   ``view``, or ``"cloud"``), ``viewpoint`` (or ``null``) and where it came from
@@ -150,6 +152,7 @@ def prediction_to_json(pred: Any, grasp_format: str = "internal", top: int | Non
         else {"w_task": ranked.w_task, "w_geo": ranked.w_geo, "sigma": ranked.sigma}
     )
     doc["refine"] = bool(pred.config.refine)
+    doc["local_candidates"] = bool(pred.config.local_candidates)
     doc["notes"] = list(pred.notes)
     doc["timings_ms"] = {k: round(float(v), 3) for k, v in pred.timings_ms.items()}
     return doc
@@ -351,6 +354,11 @@ def _config(
 @click.option("--exclude-task", multiple=True, help="Leave out memory entries of this task.")
 @click.option("--no-refine", is_flag=True, help="Ablation: answer with the transferred grasp.")
 @click.option(
+    "--paper-rerank",
+    is_flag=True,
+    help="The paper's re-ranking: no local candidates around the transferred grasp.",
+)
+@click.option(
     "--geometry-only", is_flag=True, help="Ablation: align by geometry only (no features)."
 )
 @click.option(
@@ -379,6 +387,7 @@ def predict(
     exclude_object: tuple[str, ...],
     exclude_task: tuple[str, ...],
     no_refine: bool,
+    paper_rerank: bool,
     geometry_only: bool,
     top: int | None,
     seed: int,
@@ -411,6 +420,7 @@ def predict(
         alpha=alpha,
         n_candidates=n_candidates,
         refine=not no_refine,
+        local_candidates=not paper_rerank,
         seed=seed,
         align=AlignConfig(use_features=not geometry_only),
     )

@@ -145,7 +145,7 @@ class QueryPanel(Panel):
             f"(α = {r.alpha:.2f}{f', {r.excluded} left out' if r.excluded else ''}). "
             f"joint = α·visual + (1−α)·task."
         )
-        keys = ("featurize", "embed", "retrieval", "align", "candidates", "rerank")
+        keys = ("featurize", "embed", "retrieval", "align", "candidates", "local", "rerank")
         stages = " · ".join(f"{k} {q.timings_ms[k]:.0f} ms" for k in keys if k in q.timings_ms)
         note = " ".join(pred.notes)
         transfer = f"Transferred from **{pred.entry.id}** · {stages}" + (
