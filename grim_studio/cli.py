@@ -12,10 +12,46 @@ import sys
 import click
 
 from grim_studio import __version__
-from grim_studio.commands._common import GrimGroup
+from grim_studio.commands._common import GrimGroup, LazyGroup
+
+__all__ = ["GrimGroup", "LazyGroup", "main"]
 
 
-@click.group(cls=GrimGroup, context_settings={"help_option_names": ["-h", "--help"]})
+_COMMANDS: dict[str, tuple[str, str, str]] = {
+    "eval": (
+        "grim_studio.commands.eval",
+        "eval_group",
+        "Evaluate on the TaskGrasp protocol (metrics of saved scores, or a full run).",
+    ),
+    "featurize": (
+        "grim_studio.commands.featurize",
+        "featurize",
+        "Lift per-point image features onto a point cloud and save them.",
+    ),
+    "memory": (
+        "grim_studio.cli",
+        "_memory_group",
+        "Inspect and edit the memory store; export and import bundles.",
+    ),
+    "predict": (
+        "grim_studio.commands.predict",
+        "predict",
+        "Predict a task-oriented grasp on a scene object and write it as JSON.",
+    ),
+    "serve": (
+        "grim_studio.commands.serve",
+        "serve",
+        "Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking.",
+    ),
+}
+"""Each command: where it lives and its short help (imported only when it runs)."""
+
+
+@click.group(
+    cls=LazyGroup,
+    lazy=_COMMANDS,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
 @click.version_option(__version__, prog_name="grim-studio")
 @click.option("-v", "--verbose", is_flag=True, help="Log progress to stderr.")
 def main(verbose: bool) -> None:
@@ -27,22 +63,15 @@ def main(verbose: bool) -> None:
     )
 
 
-def _register() -> None:
-    from grim_studio.commands.eval import eval_group
-    from grim_studio.commands.featurize import featurize, refeaturize
+def _memory_group() -> click.Command:
+    """``memory``, with ``refeaturize`` (defined beside ``featurize``) among its commands."""
+    from grim_studio.commands.featurize import refeaturize
     from grim_studio.commands.memory import memory
-    from grim_studio.commands.predict import predict
-    from grim_studio.commands.serve import serve
 
-    memory.add_command(refeaturize)
-    main.add_command(memory)
-    main.add_command(featurize)
-    main.add_command(predict)
-    main.add_command(serve)
-    main.add_command(eval_group)
+    if "refeaturize" not in memory.commands:
+        memory.add_command(refeaturize)
+    return memory
 
-
-_register()
 
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import click
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -251,7 +252,7 @@ def test_an_unknown_grasp_format_is_a_usage_error(world):
 def test_predict_is_wired_into_the_main_cli():
     from grim_studio.cli import main
 
-    assert "predict" in main.commands
+    assert "predict" in main.list_commands(click.Context(main))
     res = CliRunner().invoke(main, ["predict", "--help"])
     assert res.exit_code == 0 and "--grasp-format" in res.output
 

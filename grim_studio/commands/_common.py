@@ -10,7 +10,6 @@ from typing import Any
 import click
 
 from grim.errors import GrimError
-from grim.io import GRASP_FORMATS
 
 DEFAULT_MEMORY = "memory_store"
 
@@ -39,6 +38,45 @@ class GrimGroup(click.Group):
     def group(self, *args: Any, **kwargs: Any) -> Any:
         kwargs.setdefault("cls", GrimGroup)
         return super().group(*args, **kwargs)
+
+
+class LazyGroup(GrimGroup):
+    """A :class:`GrimGroup` whose commands are imported on first use: ``lazy`` maps each name
+    to ``(module, attribute, short help)`` -- the attribute a command, or a function that
+    returns one --, so ``--help`` lists them without importing grim's numerical stack.
+    ``tests/test_cli_lazy.py`` keeps the short helps equal to the commands' own."""
+
+    def __init__(self, *args: Any, lazy: dict[str, tuple[str, str, str]], **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.lazy = dict(lazy)
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy))
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name in self.lazy and cmd_name not in self.commands:
+            import importlib
+
+            module, attr, _ = self.lazy[cmd_name]
+            found = getattr(importlib.import_module(module), attr)
+            self.add_command(found if isinstance(found, click.Command) else found(), cmd_name)
+        return super().get_command(ctx, cmd_name)
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = []
+        for name in self.list_commands(ctx):
+            if name in self.commands:
+                cmd = self.commands[name]
+                if cmd.hidden:
+                    continue
+                rows.append((name, cmd.get_short_help_str(formatter.width - 6 - len(name))))
+            else:
+                limit = formatter.width - 6 - len(name)
+                stand_in = click.Command(name, help=self.lazy[name][2])  # click's own shortening
+                rows.append((name, stand_in.get_short_help_str(limit)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
 
 
 def memory_option_with(help: str) -> Any:
@@ -71,6 +109,8 @@ def input_file_option(flag: str, dest: str, help: str, *, required: bool = False
 
 def grasp_format_option(flag: str, help: str, default: str | None = "internal") -> Any:
     """An option choosing one of :data:`grim.io.GRASP_FORMATS`."""
+    from grim.io import GRASP_FORMATS  # here: importing a command module stays cheap
+
     return click.option(
         flag,
         type=click.Choice(GRASP_FORMATS),
