@@ -3,7 +3,6 @@ and killed writer processes."""
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import signal
@@ -13,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import filelock
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -355,12 +355,26 @@ def test_a_pickled_array_in_an_entry_is_reported_not_loaded(tmp_path):
 
 def test_a_held_lock_times_out_with_a_clear_error(tmp_path):
     store = MemoryStore(tmp_path, lock_timeout=0.3)
-    fd = os.open(tmp_path / ".lock", os.O_RDWR)
-    fcntl.flock(fd, fcntl.LOCK_EX)
+    holder = filelock.FileLock(tmp_path / ".lock", thread_local=False)
+    holder.acquire()  # another writer, as any platform's filelock takes it
     try:
         with pytest.raises(MemoryStoreError, match=r"locked by another writer.*waited 0\.3 s"):
             store.add(make_entry(0))
         assert store.ids() == []
+    finally:
+        holder.release()
+    store.add(make_entry(0))
+    assert store.ids() == ["mug-00000000"]
+
+
+def test_a_raw_flock_of_an_older_writer_still_excludes_us(tmp_path):
+    fcntl = pytest.importorskip("fcntl")  # POSIX: writers before filelock used flock directly
+    store = MemoryStore(tmp_path, lock_timeout=0.3)
+    fd = os.open(tmp_path / ".lock", os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        with pytest.raises(MemoryStoreError, match="locked by another writer"):
+            store.add(make_entry(0))
     finally:
         os.close(fd)
     store.add(make_entry(0))

@@ -6,7 +6,7 @@ On-disk layout
 
     <root>/
       store.json                 {"schema": "grim-memory", "version": 1, "generation": G, ...}
-      .lock                      fcntl.flock target; every write holds it exclusively
+      .lock                      the inter-process lock file (filelock); every write holds it exclusively
       entries/<id>/
         rev-<n>.json             metadata of revision n (schema "grim-memory-entry" v1): id,
                                  object_name, task, source, created, provenance, revision,
@@ -62,7 +62,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import errno
-import fcntl
 import io
 import logging
 import os
@@ -75,6 +74,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import filelock
 import numpy as np
 
 from grim._atomic import TMP_PREFIX as _TMP_PREFIX
@@ -335,7 +335,7 @@ class MemoryStore:
         self._staging = self.root / "staging"
         self.lock_timeout = float(lock_timeout)
         self._rlock = threading.RLock()
-        self._lock_fd: int | None = None
+        self._lock_file: filelock.BaseFileLock | None = None
         self._lock_depth = 0
         self._index_cache: tuple[int, MemoryIndex, dict[str, np.ndarray]] | None = None
         self._open(create)
@@ -419,21 +419,17 @@ class MemoryStore:
         """Hold the thread lock and the exclusive inter-process lock (re-entrant)."""
         with self._rlock:
             if self._lock_depth == 0:
-                fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-                deadline = time.monotonic() + self.lock_timeout
-                while True:
-                    try:
-                        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                        break
-                    except BlockingIOError:
-                        if time.monotonic() >= deadline:
-                            os.close(fd)
-                            raise MemoryStoreError(
-                                f"memory store {self.root} is locked by another writer "
-                                f"(waited {self.lock_timeout:g} s)"
-                            ) from None
-                        time.sleep(0.005)
-                self._lock_fd = fd
+                # filelock: flock on POSIX (as before, so older writers still exclude us),
+                # msvcrt on Windows; thread_local=False because _rlock already orders threads.
+                lock = filelock.FileLock(self.root / ".lock", thread_local=False)
+                try:
+                    lock.acquire(timeout=self.lock_timeout, poll_interval=0.005)
+                except filelock.Timeout:
+                    raise MemoryStoreError(
+                        f"memory store {self.root} is locked by another writer "
+                        f"(waited {self.lock_timeout:g} s)"
+                    ) from None
+                self._lock_file = lock
             self._lock_depth += 1
             try:
                 if recover and self._lock_depth == 1:
@@ -441,10 +437,9 @@ class MemoryStore:
                 yield
             finally:
                 self._lock_depth -= 1
-                if self._lock_depth == 0 and self._lock_fd is not None:
-                    fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-                    os.close(self._lock_fd)
-                    self._lock_fd = None
+                if self._lock_depth == 0 and self._lock_file is not None:
+                    self._lock_file.release()
+                    self._lock_file = None
 
     # -- recovery ------------------------------------------------------------------------------
 
