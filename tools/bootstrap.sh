@@ -39,10 +39,22 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PIP="$VENV/bin/python -m pip"
 
-# Torch first, from the CPU wheel: an unpinned torch would pull a multi-GB CUDA build.
+# Torch first, and a CPU build: an unpinned torch from PyPI is a multi-GB CUDA build.
+#   TORCH_VERSION    the version to install (default 2.13.0; any release grim supports works)
+#   TORCH_INDEX_URL  where to get it; unset: a wheel of that version in pip's find-links folder
+#                    if there is one (these machines), else PyTorch's CPU index. For a GPU build
+#                    set it to a CUDA index, e.g. https://download.pytorch.org/whl/cu128, or ""
+#                    for whatever pip's own configuration resolves.
+TORCH_VERSION="${TORCH_VERSION:-2.13.0}"
+if [ -z "${TORCH_INDEX_URL+set}" ]; then
+  TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+  for dir in ${PIP_FIND_LINKS:-} $("$VENV/bin/python" -m pip config get global.find-links 2>/dev/null || true); do
+    if compgen -G "$dir/torch-${TORCH_VERSION}[+-]*.whl" >/dev/null; then TORCH_INDEX_URL=""; fi
+  done
+fi
 if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
-  echo "bootstrap: installing torch==2.13.0 (CPU)"
-  $PIP install -q --disable-pip-version-check torch==2.13.0
+  echo "bootstrap: installing torch==$TORCH_VERSION${TORCH_INDEX_URL:+ from $TORCH_INDEX_URL}"
+  $PIP install -q --disable-pip-version-check ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} "torch==$TORCH_VERSION"
 fi
 
 extras="examples"
