@@ -34,3 +34,17 @@ def test_ci_runs_exactly_make_test():
     lines = (ROOT / ".ci" / "run").read_text().splitlines()
     steps = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
     assert steps[-1] == "make test"
+
+
+def test_every_runtime_dependency_is_in_the_readme_table_and_nothing_else():
+    import tomllib
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    names = {re.split(r"[<>=!~;\[ ]", d, maxsplit=1)[0].strip().lower() for d in deps}
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("### Runtime dependencies", 1)[1].split("\n#", 1)[0]
+    rows = re.findall(r"^\| (`[^|]+`) \|", table, re.M)
+    listed = {n.strip("` ").lower() for row in rows for n in row.split(" / ")}
+    assert listed == names, (
+        f"README lists {sorted(listed - names)} extra, {sorted(names - listed)} missing"
+    )
