@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import unicodedata
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -27,6 +28,45 @@ from grim.gripper import APPROACH_AXIS, CLOSING_AXIS
 Source = Literal["generated_video", "web_image", "human_demo", "expert_demo", "import"]
 """Where a memory entry came from."""
 SOURCES: tuple[str, ...] = get_args(Source)
+
+
+TEXT_LIMITS: Mapping[str, int] = MappingProxyType(
+    {"object_name": 200, "task": 500, "provenance": 20_000, "text_model": 300}
+)
+"""Longest value (characters) of each text field of a memory entry: long enough for any real
+name, task sentence or provenance note, short enough that no field can bloat the store."""
+
+MIN_ENTRY_POINTS = 3
+"""Fewest points of a memory entry's cloud: alignment needs its K = 3 nearest neighbours and
+a rigid fit three points."""
+
+
+def check_text(value: object, name: str, *, multiline: bool = False) -> str:
+    """``value`` (stripped, unless ``multiline``), or :class:`InputError` unless it is a non-empty string of valid
+    Unicode (no lone surrogates, as undecodable command-line bytes become), without NUL or other
+    control characters (newlines and tabs allowed where ``multiline``), within
+    :data:`TEXT_LIMITS`. One rule for every text a memory entry stores."""
+    if not isinstance(value, str):
+        raise InputError(f"{name}: must be a string, got {type(value).__name__}")
+    limit = TEXT_LIMITS.get(name, 500)
+    if len(value) > limit:
+        raise InputError(f"{name}: {len(value):,} characters, more than the {limit:,} allowed")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise InputError(
+            f"{name}: not valid text (undecodable bytes or a lone surrogate at character "
+            f"{exc.start})"
+        ) from None
+    allowed = "\n\t" if multiline else ""
+    for i, ch in enumerate(value):
+        if ch not in allowed and unicodedata.category(ch) in ("Cc", "Zl", "Zp"):
+            raise InputError(f"{name}: control character {ch!r} at character {i}")
+    if multiline:
+        return value
+    if not value.strip():
+        raise InputError(f"{name}: must be a non-empty string")
+    return value.strip()
 
 
 def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
@@ -325,14 +365,19 @@ class MemoryEntry:
     def __post_init__(self) -> None:
         check_entry_id(self.id)
         for name in ("object_name", "task"):
-            val = getattr(self, name)
-            if not isinstance(val, str) or not val.strip():
-                raise InputError(f"{name}: must be a non-empty string, got {val!r}")
-            object.__setattr__(self, name, val.strip())
+            object.__setattr__(self, name, check_text(getattr(self, name), name))
+        object.__setattr__(
+            self, "provenance", check_text(self.provenance, "provenance", multiline=True)
+        )
         if self.source not in SOURCES:
             raise InputError(f"source: {self.source!r} is not one of {', '.join(SOURCES)}")
         if not isinstance(self.cloud, FeatureCloud):
             raise InputError("cloud: must be a FeatureCloud")
+        if len(self.cloud) < MIN_ENTRY_POINTS:
+            raise InputError(
+                f"cloud: {len(self.cloud)} points; a memory entry needs at least "
+                f"{MIN_ENTRY_POINTS} (alignment matches each point to 3 neighbours)"
+            )
         if not isinstance(self.grasp, Grasp):
             raise InputError("grasp: must be a Grasp")
         if not isinstance(self.revision, int) or self.revision < 1:
@@ -345,6 +390,7 @@ class MemoryEntry:
             emb = as_array(self.task_embedding, "task_embedding", shape=(None,), dtype=np.float32)
             if not self.text_model:
                 raise InputError("task_embedding given without text_model")
+            check_text(self.text_model, "text_model")
             object.__setattr__(self, "task_embedding", readonly(emb))
 
     @property

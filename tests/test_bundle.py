@@ -184,11 +184,13 @@ def test_conflicting_ids_get_new_ids_or_are_skipped_or_refuse_the_import(
     shutil.copytree(source_store.root, tmp_path / "copy")
     source_store = MemoryStore(tmp_path / "copy", create=False)
     before = tree_hash(source_store.root)
+    # the same entries again: on_duplicate="new-id" lets the id rules below decide
+    again = {"on_duplicate": "new-id"}
     with pytest.raises(BundleError, match="already in"):
-        import_bundle(source_store, good_bundle, on_conflict="error")
+        import_bundle(source_store, good_bundle, on_conflict="error", **again)
     assert tree_hash(source_store.root) == before
-    assert import_bundle(source_store, good_bundle, on_conflict="skip") == []
-    new = import_bundle(source_store, good_bundle)
+    assert import_bundle(source_store, good_bundle, on_conflict="skip", **again) == []
+    new = import_bundle(source_store, good_bundle, **again)
     assert len(new) == 2 and not set(new) & {"mug-00000000", "mug-00000004"}
     assert all(i.startswith("mug-") for i in new)
     assert same_entry(
@@ -197,6 +199,39 @@ def test_conflicting_ids_get_new_ids_or_are_skipped_or_refuse_the_import(
         provenance=False,
     )
     assert source_store.verify() == []
+
+
+def test_a_bundle_imported_twice_is_refused_or_skipped_not_duplicated(tmp_path, good_bundle):
+    store = MemoryStore(tmp_path / "m")
+    first = import_bundle(store, good_bundle)
+    before = tree_hash(store.root)
+    with pytest.raises(BundleError, match=r"2 of its 2 entries are already in the memory"):
+        import_bundle(store, good_bundle)
+    assert tree_hash(store.root) == before
+    assert import_bundle(store, good_bundle, on_duplicate="skip") == []
+    assert tree_hash(store.root) == before
+    assert len(import_bundle(store, good_bundle, on_duplicate="new-id")) == 2
+    assert len(store) == 2 * len(first)
+
+
+def test_a_bundle_of_another_backbone_is_refused_unless_allowed(tmp_path):
+    store = MemoryStore(tmp_path / "m")
+    for i in range(2):
+        store.add(make_entry(i, feature_model="efficientnet-lite0"))
+    other = MemoryStore(tmp_path / "other")
+    for i in range(3):  # the majority, were it imported: it would switch the index
+        other.add(make_entry(10 + i, feature_model="dinov2-s"))
+    export_bundle(other, tmp_path / "dino.zip")
+    before = tree_hash(store.root)
+    with pytest.raises(
+        BundleError,
+        match=r"3 of its 3 entries carry features of 'dinov2-s'.*"
+        r"index uses 'efficientnet-lite0'",
+    ):
+        import_bundle(store, tmp_path / "dino.zip")
+    assert tree_hash(store.root) == before and store.index().feature_model == "efficientnet-lite0"
+    import_bundle(store, tmp_path / "dino.zip", allow_backbone_change=True)
+    assert len(store) == 5 and store.index().feature_model == "dinov2-s"
 
 
 def test_read_bundle_validates_without_writing(good_bundle):

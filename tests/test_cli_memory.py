@@ -181,6 +181,48 @@ def test_add_with_a_bad_grasp_file_is_refused_and_writes_nothing(tmp_path, cloud
     assert r.exit_code == 1 and not (tmp_path / "fresh").exists()
 
 
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("--task", "pour \udcff", "task: not valid text"),  # undecodable argv bytes
+        ("--task", "pour\x00", "task: control character"),
+        ("--object", "m" * 201, "object_name: 201 characters"),
+    ],
+    ids=["non-utf8", "nul", "too-long"],
+)
+def test_add_with_bad_text_is_one_error_line_and_changes_nothing(
+    tmp_path, cloud_file, store, field, value, message
+):
+    before = tree_hash(store.root)
+    good = {"--task": "pour", "--object": "mug"}
+    good[field] = value
+    grasp = tmp_path / "g.npy"
+    np.save(grasp, _pose())
+    r = run(
+        "add",
+        *("--cloud", str(cloud_file), "--grasp", str(grasp), "--no-features"),
+        *(x for kv in good.items() for x in kv),
+        *("--memory", str(store.root)),
+    )
+    assert_one_line_error(r, message)
+    assert tree_hash(store.root) == before
+
+
+def test_a_cloud_of_two_points_is_refused(tmp_path, store):
+    two = tmp_path / "two.npy"
+    np.save(two, np.array([[0.0, 0, 0], [0.01, 0, 0]]))
+    grasp = tmp_path / "g.npy"
+    np.save(grasp, _pose())
+    before = tree_hash(store.root)
+    r = run(
+        "add",
+        *("--cloud", str(two), "--grasp", str(grasp), "--task", "pour", "--object", "mug"),
+        *("--no-features", "--memory", str(store.root)),
+    )
+    assert_one_line_error(r, "2 points", "at least 3")
+    assert tree_hash(store.root) == before
+
+
 # ---- export / import ---------------------------------------------------------------------------
 
 
@@ -200,8 +242,13 @@ def test_export_then_import_round_trips_a_selection(tmp_path, store):
     got = MemoryStore(target, create=False)
     for eid in got.ids():
         assert same_entry(got.get(eid), store.get(eid), provenance=False)
-    r = run("import", str(out), "--memory", str(target), "--on-conflict", "skip")
+    before = tree_hash(target)
+    r = run("import", str(out), "--memory", str(target))  # the same bundle again
+    assert_one_line_error(r, "3 of its 3 entries are already in the memory")
+    assert tree_hash(target) == before
+    r = run("import", str(out), "--memory", str(target), "--on-duplicate", "skip")
     assert r.exit_code == 0 and "3 skipped" in r.stdout
+    assert tree_hash(target) == before
 
 
 def test_export_of_nothing_is_a_clear_error(tmp_path, store):

@@ -3,6 +3,7 @@ and killed writer processes."""
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -21,6 +22,7 @@ from fixtures.memory import make_entry, same_entry, tree_hash
 
 from grim.errors import InputError, MemoryStoreError
 from grim.memory import MemoryStore
+from grim.memory import store as store_module
 from grim.memory.store import PAUSE_ENV
 from grim.types import Grasp
 from grim_studio.cli import main as cli_main
@@ -653,3 +655,25 @@ def test_a_reader_never_sees_a_half_written_entry(tmp_path):
 
     run_threads([read_loop, write_all])
     assert writer.verify() == [] and len(writer) == 6
+
+
+def test_a_write_failing_before_its_commit_leaves_no_staging_and_no_entry(tmp_path, monkeypatch):
+    store = MemoryStore(tmp_path)
+    store.add(make_entry(0))
+    real = store_module._write_synced
+    calls = [0]
+
+    def disk_full_on_the_fourth_file(path, data):  # type: ignore[no-untyped-def]
+        calls[0] += 1
+        if calls[0] == 4:  # inside the second entry of the batch
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, data)
+
+    monkeypatch.setattr(store_module, "_write_synced", disk_full_on_the_fourth_file)
+    with pytest.raises(OSError, match="No space left"):
+        store.add_many([make_entry(1), make_entry(2)])
+    monkeypatch.undo()
+    assert store.ids() == [make_entry(0).id]
+    staging = tmp_path / "staging"
+    assert not staging.exists() or not any(staging.iterdir())
+    assert store.verify(recover=False) == []

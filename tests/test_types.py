@@ -219,6 +219,12 @@ def test_memory_entry_strips_text_and_defaults_to_revision_one() -> None:
     assert e.task == "pour" and e.revision == 1 and e.source == "import"
 
 
+def test_memory_entry_keeps_multiline_provenance_and_any_script() -> None:
+    e = _entry(task="verter el agua — 注ぐ", provenance="line one\n\tline two\n")
+    assert e.task == "verter el agua — 注ぐ" and e.provenance == "line one\n\tline two\n"
+    assert _entry(task="x" * 500).task == "x" * 500  # the limit itself is allowed
+
+
 @pytest.mark.parametrize(
     ("over", "pattern"),
     [
@@ -230,8 +236,35 @@ def test_memory_entry_strips_text_and_defaults_to_revision_one() -> None:
         ({"created": "yesterday"}, "created: not an ISO-8601 time"),
         ({"task_embedding": np.ones(4)}, "task_embedding given without text_model"),
         ({"cloud": np.zeros((3, 3))}, "cloud: must be a FeatureCloud"),
+        ({"task": "pour\x00"}, r"task: control character '\\x00' at character 4"),
+        ({"task": "pour\nwater"}, "task: control character"),
+        ({"object_name": "mug\u2028"}, "object_name: control character"),
+        ({"task": "pour \udcff"}, "task: not valid text .* character 5"),
+        ({"task": "x" * 501}, "task: 501 characters, more than the 500 allowed"),
+        ({"provenance": "ok\n\tfine\x1b[31m"}, r"provenance: control character '\\x1b'"),
+        ({"provenance": 7}, "provenance: must be a string"),
+        ({"text_model": "m\x00", "task_embedding": np.ones(4)}, "text_model: control character"),
+        ({"cloud": FeatureCloud(np.zeros((2, 3)))}, "cloud: 2 points; .* at least 3"),
     ],
-    ids=["traversal", "dash-first", "blank-task", "source", "revision", "created", "emb", "cloud"],
+    ids=[
+        "traversal",
+        "dash-first",
+        "blank-task",
+        "source",
+        "revision",
+        "created",
+        "emb",
+        "cloud",
+        "nul",
+        "newline-in-task",
+        "line-separator",
+        "lone-surrogate",
+        "too-long",
+        "escape-in-provenance",
+        "provenance-type",
+        "text-model",
+        "two-points",
+    ],
 )
 def test_memory_entry_refuses_bad_values_listing_choices(over, pattern) -> None:
     with pytest.raises(InputError, match=pattern):

@@ -5,6 +5,7 @@ partial entries grown by more views of their object (:func:`merge_view`, :class:
 
 from grim.memory._codec import EntrySummary
 from grim.memory.bundle import (
+    ON_DUPLICATE,
     Bundle,
     BundleEntryInfo,
     BundleFile,
@@ -30,6 +31,7 @@ from grim.memory.views import (
 
 __all__ = [
     "ON_CONFLICT",
+    "ON_DUPLICATE",
     "Bundle",
     "BundleEntryInfo",
     "BundleFile",

@@ -50,6 +50,10 @@ from grim.memory._codec import decode_entry, dumps_meta, encode_entry, loads_jso
 from grim.memory.store import ON_CONFLICT, MemoryStore, OnConflict
 from grim.types import SOURCES, MemoryEntry, check_entry_id, utc_now
 
+ON_DUPLICATE = ("refuse", "skip", "new-id")
+"""What :func:`import_bundle` does with an entry identical to one the store holds (same object,
+task, grasp and cloud): refuse the bundle (default), leave it out, or add it again."""
+
 BUNDLE_SCHEMA = "grim-memory-bundle"
 BUNDLE_VERSION = 1
 MANIFEST = "manifest.json"
@@ -540,6 +544,8 @@ def import_bundle(
     max_member_bytes: int = DEFAULT_MAX_MEMBER_BYTES,
     max_total_bytes: int = DEFAULT_MAX_TOTAL_BYTES,
     on_conflict: OnConflict = "new-id",
+    on_duplicate: str = "refuse",
+    allow_backbone_change: bool = False,
     name: str | None = None,
 ) -> list[str]:
     """Validate a bundle completely, then add its entries to ``store`` all-or-nothing.
@@ -547,10 +553,16 @@ def import_bundle(
     ``source`` is a path, the bundle's bytes, or a :class:`Bundle` from :func:`read_bundle`.
     ``on_conflict`` handles ids the store already uses (live or trash): ``"new-id"`` (default)
     gives the entry a fresh id, ``"skip"`` leaves it out, ``"error"`` refuses the whole bundle.
+    ``on_duplicate`` (:data:`ON_DUPLICATE`) handles entries identical to live ones (importing a
+    bundle twice). Entries whose features or task embeddings come from another model than the
+    store's index are refused unless ``allow_backbone_change``: they could not be retrieved,
+    or, as the majority, would switch the index so that the existing entries could not.
     Returns the ids the entries got in ``store``, in bundle order.
     """
     if on_conflict not in ON_CONFLICT:
         raise InputError(f"on_conflict: {on_conflict!r} is not one of {', '.join(ON_CONFLICT)}")
+    if on_duplicate not in ON_DUPLICATE:
+        raise InputError(f"on_duplicate: {on_duplicate!r} is not one of {', '.join(ON_DUPLICATE)}")
     bundle = (
         source
         if isinstance(source, Bundle)
@@ -562,9 +574,23 @@ def import_bundle(
         )
     )
     bundle_name = Path(bundle.name).name if bundle.name != "<bytes>" else "an uploaded bundle"
+    entries = list(bundle.entries)
+    if not allow_backbone_change:
+        _check_models(store, entries, bundle.name)
+    duplicates = _duplicates(store, entries)
+    if duplicates and on_duplicate == "refuse":
+        pairs = ", ".join(f"{b} = {s}" for b, s in list(duplicates.items())[:5])
+        more = f" and {len(duplicates) - 5} more" if len(duplicates) > 5 else ""
+        raise BundleError(
+            f"bundle {bundle.name} not imported: {len(duplicates)} of its {len(entries)} "
+            f"entries are already in the memory ({pairs}{more}; bundle id = memory id); "
+            "import with on_duplicate 'skip' to leave them out, or 'new-id' to add them again"
+        )
+    if on_duplicate == "skip":
+        entries = [e for e in entries if e.id not in duplicates]
     now = utc_now()
     staged = []
-    for e in bundle.entries:
+    for e in entries:
         note = (
             f"[imported from {bundle_name} on {now}: bundle created {bundle.manifest.created}, "
             f"original id {e.id}, revision {e.revision}]"
@@ -576,3 +602,52 @@ def import_bundle(
     except MemoryStoreError as exc:
         raise BundleError(f"bundle {bundle.name} not imported: {exc}") from exc
     return [e.id for e in added]
+
+
+def _check_models(store: MemoryStore, entries: Sequence[MemoryEntry], name: str) -> None:
+    """Refuse entries of another backbone or text model than the store's index uses."""
+    if not store.ids():
+        return
+    idx = store.index()
+    for what, index_model, of in (
+        ("features", idx.feature_model, lambda e: e.feature_model),
+        ("task embeddings", idx.text_model, lambda e: e.text_model),
+    ):
+        other = Counter(of(e) for e in entries if of(e) and of(e) != index_model)
+        if index_model and other:
+            model, n = other.most_common(1)[0]
+            raise BundleError(
+                f"bundle {name} not imported: {n} of its {len(entries)} entries carry {what} "
+                f"of {model!r}, this memory's index uses {index_model!r}; imported, they could "
+                "not be retrieved (or, as the majority, the index would switch and the existing "
+                "entries could not). Re-featurize the bundle's entries for this memory first, or "
+                "allow the backbone change"
+            )
+
+
+def _content_key(e: MemoryEntry) -> str:
+    """A digest of what makes two entries the same demonstration."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    h.update(f"{e.object_name}\0{e.task}\0".encode())
+    h.update(np.round(np.asarray(e.grasp.pose, np.float64), 6).tobytes())
+    h.update(f"{e.grasp.width:.6f}".encode())
+    h.update(np.asarray(e.cloud.points, np.float32).tobytes())
+    return h.hexdigest()
+
+
+def _duplicates(store: MemoryStore, entries: Sequence[MemoryEntry]) -> dict[str, str]:
+    """Bundle id -> the id of an identical live entry. Only entries with the same object and
+    task (from the index) are read."""
+    idx = store.index() if store.ids() else None
+    if idx is None:
+        return {}
+    wanted = {(e.object_name, e.task) for e in entries}
+    keys: dict[str, str] = {}
+    for eid, obj, task in zip(idx.ids, idx.object_names, idx.tasks, strict=True):
+        if (obj, task) in wanted:
+            keys.setdefault(_content_key(store.get(eid)), eid)
+    return {e.id: keys[k] for e in entries if (k := _content_key(e)) in keys}

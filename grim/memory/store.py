@@ -711,6 +711,7 @@ class MemoryStore:
                 )
             if not plan:
                 return []
+            encoded = [encode_entry(e, "rev-1.npz") for e in plan]  # fails before any change
             old_gen = self.generation()
             new_gen = self._bump_generation()
             _pause_point("after-generation")
@@ -718,27 +719,33 @@ class MemoryStore:
             self._entries.mkdir(exist_ok=True)
             stage = self._staging / f"{time.time_ns()}-{os.getpid()}-{secrets.token_hex(4)}"
             stage.mkdir()
-            for e in plan:
-                d = stage / e.id
-                d.mkdir()
-                meta, data = encode_entry(e, "rev-1.npz")
-                _write_synced(d / "rev-1.npz", data)
-                _pause_point("after-arrays")
-                _write_synced(d / "rev-1.json", dumps_meta(meta))
-                _pause_point("after-metadata")
-                _write_synced(d / "HEAD", b"1\n")
-                _fsync_dir(d)
-            _pause_point("before-commit")
-            if len(plan) > 1:  # several renames: a marker makes them one commit
-                _fsync_dir(stage)
-                _write_synced(stage / _COMMITTED, b"")
-                _fsync_dir(stage)
-            for i, e in enumerate(plan):
-                os.rename(stage / e.id, self._entries / e.id)
-                if i == 0:
-                    _pause_point("mid-commit")
-            _fsync_dir(self._entries)
-            shutil.rmtree(stage)
+            committed = False
+            try:
+                for e, (meta, data) in zip(plan, encoded, strict=True):
+                    d = stage / e.id
+                    d.mkdir()
+                    _write_synced(d / "rev-1.npz", data)
+                    _pause_point("after-arrays")
+                    _write_synced(d / "rev-1.json", dumps_meta(meta))
+                    _pause_point("after-metadata")
+                    _write_synced(d / "HEAD", b"1\n")
+                    _fsync_dir(d)
+                _pause_point("before-commit")
+                if len(plan) > 1:  # several renames: a marker makes them one commit
+                    _fsync_dir(stage)
+                    _write_synced(stage / _COMMITTED, b"")
+                    _fsync_dir(stage)
+                committed = True
+                for i, e in enumerate(plan):
+                    os.rename(stage / e.id, self._entries / e.id)
+                    if i == 0:
+                        _pause_point("mid-commit")
+                _fsync_dir(self._entries)
+                shutil.rmtree(stage)
+            except BaseException:
+                if not committed:  # an error (disk full, ...) before the commit: leave nothing
+                    shutil.rmtree(stage, ignore_errors=True)
+                raise
             _pause_point("after-commit")
             self._refresh_index(old_gen, new_gen, changed=[e.id for e in plan], removed=[])
         return plan
@@ -1099,11 +1106,31 @@ class MemoryStore:
         With ``recover`` (default) leftovers of killed writers are cleaned first (see
         :meth:`recover`); without it, a committed but unfinished write is reported.
         """
-        problems: list[str] = []
         try:
             self._read_store_json()
         except MemoryStoreError as exc:
             return [str(exc)]
+        with self._lock_unless_read_only():  # a writer mid-commit is not a problem
+            return self._verify(recover)
+
+    @contextlib.contextmanager
+    def _lock_unless_read_only(self) -> Iterator[None]:
+        """The write lock, or nothing where the store cannot be written (no writer either)."""
+        cm = self._write_lock(recover=False)
+        try:
+            cm.__enter__()
+        except OSError as exc:
+            if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise
+            yield
+            return
+        try:
+            yield
+        finally:
+            cm.__exit__(None, None, None)
+
+    def _verify(self, recover: bool) -> list[str]:
+        problems: list[str] = []
         if recover:
             try:
                 self.recover()

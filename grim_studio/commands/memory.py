@@ -22,6 +22,7 @@ import numpy as np
 from grim.errors import InputError
 from grim.memory import (
     ON_CONFLICT,
+    ON_DUPLICATE,
     MemoryStore,
     ViewMergeConfig,
     entry_views,
@@ -351,16 +352,41 @@ def export_cmd(
     show_default=True,
     help="What to do with ids the memory already uses.",
 )
+@click.option(
+    "--on-duplicate",
+    type=click.Choice(ON_DUPLICATE),
+    default="refuse",
+    show_default=True,
+    help="What to do with entries identical to ones in the memory (a bundle imported twice).",
+)
+@click.option(
+    "--allow-backbone-change",
+    is_flag=True,
+    help="Import entries whose features or task embeddings come from other models than the "
+    "memory's index (they are not retrievable until re-featurized).",
+)
 @memory_option
-def import_cmd(bundle_path: Path, on_conflict: str, memory_dir: Path) -> None:
+def import_cmd(
+    bundle_path: Path,
+    on_conflict: str,
+    on_duplicate: str,
+    allow_backbone_change: bool,
+    memory_dir: Path,
+) -> None:
     """Import a bundle: everything is checked first, then written all-or-nothing."""
     bundle = read_bundle(bundle_path)  # validate before the store is even created
     store = _open(memory_dir, create=True)
-    ids = import_bundle(store, bundle, on_conflict=on_conflict)  # type: ignore[arg-type]
+    ids = import_bundle(
+        store,
+        bundle,
+        on_conflict=on_conflict,  # type: ignore[arg-type]
+        on_duplicate=on_duplicate,
+        allow_backbone_change=allow_backbone_change,
+    )
     skipped = len(bundle.entries) - len(ids)
     click.echo(
         f"imported {len(ids)} entries into {memory_dir}"
-        + (f" ({skipped} skipped: ids already present)" if skipped else "")
+        + (f" ({skipped} skipped: already present)" if skipped else "")
     )
     for eid in ids:
         click.echo(eid)
