@@ -258,6 +258,16 @@ def _tamper(members: Members) -> Members:
     return out
 
 
+def _task_of_first_entry(members: Members, task_json: bytes) -> Members:
+    """The first entry's task replaced by ``task_json`` (a JSON string), checksums resealed."""
+    out, done = [], False
+    for name, data in members:
+        if name.endswith("entry.json") and not done:
+            data, done = data.replace(b'"pour"', task_json, 1), True
+        out.append((name, data))
+    return _resealed(out)
+
+
 def _bomb(members: Members) -> Members:
     return _resealed(
         [*members, ("entries/mug-00000000/padding.bin", bytes(20 * 1024 * 1024))],
@@ -303,6 +313,26 @@ BAD: dict[str, tuple[Callable[[Members, bytes], bytes], str, dict]] = {
         {},
     ),
     "no manifest": (lambda m, z: _zip(m[1:]), "no manifest.json", {}),
+    "manifest nested 100k deep": (
+        lambda m, z: _zip([("manifest.json", b"[" * 100_000 + b"]" * 100_000), *m[1:]]),
+        "nested too deeply",
+        {},
+    ),
+    "task with a NUL": (
+        lambda m, z: _zip(_task_of_first_entry(m, b'"pour\\u0000"')),
+        "task: control character",
+        {},
+    ),
+    "task with a lone surrogate": (
+        lambda m, z: _zip(_task_of_first_entry(m, b'"pour\\ud800"')),
+        "task: not valid text",
+        {},
+    ),
+    "task of 4M characters": (
+        lambda m, z: _zip(_task_of_first_entry(m, b'"' + b"x" * 4_000_000 + b'"')),
+        "task: 4,000,000 characters",
+        {},
+    ),
     "unlisted member": (
         lambda m, z: _zip([*m, ("entries/extra.txt", b"hi")]),
         "not listed in the manifest",

@@ -161,6 +161,8 @@ def loads_json(data: bytes, where: str) -> Any:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MemoryStoreError(f"{where}: not valid UTF-8 JSON ({exc})") from exc
+    except RecursionError:
+        raise MemoryStoreError(f"{where}: JSON nested too deeply to be a grim document") from None
 
 
 def _get(meta: Mapping[str, Any], key: str, types: tuple[type, ...], where: str) -> Any:

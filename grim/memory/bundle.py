@@ -535,6 +535,8 @@ def loads_json_bundle(data: bytes) -> Any:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"{MANIFEST} is not valid UTF-8 JSON ({exc})") from exc
+    except RecursionError:
+        raise BundleError(f"{MANIFEST} is nested too deeply to be a bundle manifest") from None
 
 
 def import_bundle(

@@ -19,6 +19,13 @@ def _one_line(invoke: Any, self: Any, ctx: click.Context) -> Any:
         return invoke(self, ctx)
     except (GrimError, OSError) as exc:
         raise click.ClickException(str(exc)) from exc
+    except MemoryError as exc:  # an input that asks for more memory than there is
+        raise click.ClickException(
+            "out of memory: the input needs more memory than this machine has"
+            + (f" ({exc})" if str(exc) else "")
+        ) from exc
+    except RecursionError as exc:
+        raise click.ClickException("input nested too deeply to process") from exc
 
 
 class GrimCommand(click.Command):
