@@ -588,10 +588,13 @@ def test_a_writer_killed_mid_write_leaves_a_store_that_verifies(tmp_path, forker
     assert int(marker.read_text()) == pid
     os.kill(pid, signal.SIGKILL)
     assert forker.wait(pid) == -signal.SIGKILL
-    # readers see only committed entries, intact, while the leftovers are still there
+    # readers see exactly the committed entries, intact, while the leftovers are still there:
+    # a batch killed mid-commit is whole for them already (all-or-nothing for readers too)
     reader = MemoryStore(root, create=False)
-    if point != "mid-commit":
-        assert reader.ids() == _BASE
+    assert reader.ids() == ids_after
+    for eid in ids_after:
+        assert reader.get(eid).id == eid
+    assert [s.id for s in reader.summaries()] == ids_after
     if point in ("after-arrays", "after-metadata", "before-commit", "mid-commit"):
         assert any("interrupted write" in p for p in reader.problems())
     for e in base:

@@ -543,10 +543,21 @@ class MemoryStore:
             raise MemoryStoreError(f"{where}: file missing ({exc.filename})") from exc
         return decode_entry(meta, data, where)
 
+    def _committed_stages(self) -> list[Path]:
+        """Batches committed (marker written) whose renames into ``entries/`` are not all done:
+        a writer is finishing them, or was killed and the next writer will."""
+        if not self._staging.is_dir():
+            return []
+        return [st for st in sorted(self._staging.iterdir()) if (st / _COMMITTED).is_file()]
+
     def _live_dir(self, entry_id: str) -> Path:
         check_entry_id(entry_id)
         d = self._entries / entry_id
+        if not d.is_dir():  # a committed batch not yet (or never, if killed) moved in
+            pending = [st / entry_id for st in self._committed_stages()]
+            d = next((p for p in pending if (p / "HEAD").is_file()), d)
         if not d.is_dir():
+            d = self._entries / entry_id  # it was moved in between the two looks
             hint = (
                 " (it is in the trash; restore it first)"
                 if (self._trash / entry_id).is_dir()
@@ -578,8 +589,12 @@ class MemoryStore:
         return sorted(out)
 
     def ids(self) -> list[str]:
-        """Ids of the live (committed, not deleted) entries, sorted."""
-        return self._list(self._entries)
+        """Ids of the live (committed, not deleted) entries, sorted. A batch is all-or-nothing
+        for readers too: the entries of a committed batch count from its commit marker on, also
+        while (or after a killed writer left) some are still in staging. The staging is listed
+        first: entries only ever move from it into ``entries/``, so none is missed."""
+        pending = [name for st in self._committed_stages() for name in self._list(st)]
+        return sorted(set(self._list(self._entries)) | set(pending))
 
     def deleted_ids(self) -> list[str]:
         """Ids of the entries in the trash, sorted."""
@@ -609,7 +624,7 @@ class MemoryStore:
         out = []
         for eid in self.ids():
             try:
-                s = self._summary(self._entries / eid)
+                s = self._summary(self._live_dir(eid))
             except (MemoryStoreError, OSError) as exc:
                 log.warning("skipping entry %s: %s", eid, exc)
                 continue
