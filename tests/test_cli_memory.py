@@ -361,9 +361,11 @@ def test_add_view_merges_a_real_second_view_and_show_reports_two_views(tmp_path,
     scene = write_scene_folder(
         view1.view, view1.mask, tmp_path / "view1", name="018_mug view 1", object_name="mug"
     )
-    r = run("add-view", entry.id, "--scene", str(scene), "--memory", str(store.root))
+    r = run("add-view", entry.id, "--scene", str(scene), "--memory", str(store.root), "--json")
     assert r.exit_code == 0, r.output
-    assert f"added view 2 to {entry.id} (revision 2)" in r.output
+    added = json.loads(r.stdout)
+    assert added["id"] == entry.id and added["revision"] == 2 and added["views"]["count"] == 2
+    assert 0.5 < added["fitness"] <= 1 and added["new_points"] > 0
     doc = json.loads(run("show", entry.id, "--memory", str(store.root), "--json").output)
     assert doc["revision"] == 2 and doc["views"]["count"] == 2
     assert doc["n_points"] > len(cloud0) and doc["grasp"]["pose"] == entry.grasp.pose.tolist()
@@ -391,3 +393,32 @@ def test_add_view_to_an_entry_without_features_or_a_missing_entry_is_refused(tmp
     assert_one_line_error(r, "the entry has no features", "memory refeaturize")
     r = run("add-view", "ghost", "--scene", str(cloud_file), "--memory", str(store.root))
     assert_one_line_error(r, "no entry 'ghost'")
+
+
+def test_every_reporting_command_speaks_json(tmp_path, cloud_file, store):
+    mem = ["--memory", str(store.root)]
+    grasp = tmp_path / "g.npy"
+    np.save(grasp, _pose())
+    r = run("add", "--cloud", str(cloud_file), "--grasp", str(grasp), "--task", "pour",
+            "--object", "cup", "--no-features", "--json", *mem)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    added = json.loads(r.stdout)
+    assert added["object_name"] == "cup" and added["revision"] == 1 and added["n_points"] == 200
+    assert added["id"] in MemoryStore(store.root).ids()
+    out = tmp_path / "b.zip"
+    r = run("export", "--out", str(out), "--object", "cup", "--json", *mem)
+    assert json.loads(r.stdout)["ids"] == [added["id"]] and json.loads(r.stdout)["entries"] == 1
+    r = run("import", str(out), "--memory", str(tmp_path / "other"), "--json")
+    assert json.loads(r.stdout)["imported"] == [added["id"]]
+    r = run("delete", added["id"], "--json", *mem)
+    assert json.loads(r.stdout) == {"deleted": added["id"]}
+    r = run("restore", added["id"], "--json", *mem)
+    assert json.loads(r.stdout) == {"restored": added["id"]}
+    r = run("verify", "--json", *mem)
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["ok"] is True and doc["problems"] == [] and doc["entries"] == len(store.ids())
+    (store.root / "entries" / added["id"] / "HEAD").write_text("7\n")  # a broken entry
+    r = run("verify", "--json", *mem)
+    doc = json.loads(r.stdout)
+    assert r.exit_code == 1 and doc["ok"] is False and doc["problems"]

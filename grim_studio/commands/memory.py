@@ -92,6 +92,9 @@ def memory() -> None:
     """Inspect and edit the memory store; export and import bundles."""
 
 
+json_option = click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+
+
 @memory.command("list")
 @memory_option
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
@@ -185,6 +188,7 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
     "with --no-features the entry is stored as loaded: run `memory refeaturize` later).",
 )
 @memory_option
+@json_option
 def add_cmd(
     cloud_path: Path,
     grasp_path: Path | None,
@@ -196,6 +200,7 @@ def add_cmd(
     provenance: str | None,
     featurize: bool,
     memory_dir: Path,
+    as_json: bool,
 ) -> None:
     """Add an entry from a cloud file and a grasp (or hand keypoints) file; prints the new id."""
     from grim.io import load_cloud, load_grasps  # open3d is slow to import: only when needed
@@ -239,7 +244,11 @@ def add_cmd(
         task_embedding=task_embedding,
         text_model=text_model,
     )
-    click.echo(store.add(entry).id)
+    added = store.add(entry)
+    if as_json:
+        echo_json(_entry_json(added, 1))
+        return
+    click.echo(added.id)
 
 
 def _view_from_scene(path: Path, feature_model: str | None) -> tuple[FeatureCloud, Any, str]:
@@ -286,7 +295,10 @@ def _view_from_scene(path: Path, feature_model: str | None) -> tuple[FeatureClou
     help="Refuse the view when a smaller share of its points registers to the entry.",
 )
 @memory_option
-def add_view_cmd(entry_id: str, scene_path: Path, min_fitness: float, memory_dir: Path) -> None:
+@json_option
+def add_view_cmd(
+    entry_id: str, scene_path: Path, min_fitness: float, memory_dir: Path, as_json: bool
+) -> None:
     """Register another view of an entry's object to it and merge it in (a new revision; the
     grasp is kept). A view that does not register is refused and nothing is written."""
     store = _open(memory_dir, create=False)
@@ -299,6 +311,17 @@ def add_view_cmd(entry_id: str, scene_path: Path, min_fitness: float, memory_dir
         config=ViewMergeConfig(min_fitness=min_fitness),
     )
     reg = merged.registration
+    if as_json:
+        echo_json(
+            {
+                **_entry_json(merged.entry, merged.entry.revision),
+                "fitness": reg.fitness,
+                "inlier_distance_m": reg.inlier_distance,
+                "rmse_m": reg.rmse,
+                "new_points": merged.new_points,
+            }
+        )
+        return
     click.echo(
         f"added view {merged.views.count} to {entry_id} (revision {merged.entry.revision}): "
         f"registration fitness {reg.fitness:.2f} at {1e3 * reg.inlier_distance:.0f} mm, "
@@ -323,6 +346,7 @@ def add_view_cmd(entry_id: str, scene_path: Path, min_fitness: float, memory_dir
 @click.option("--object", "object_name", default=None, help="Only entries of this object.")
 @click.option("--source", type=click.Choice(SOURCES), default=None, help="Only this source.")
 @memory_option
+@json_option
 def export_cmd(
     out_path: Path,
     ids: tuple[str, ...],
@@ -330,6 +354,7 @@ def export_cmd(
     object_name: str | None,
     source: str | None,
     memory_dir: Path,
+    as_json: bool,
 ) -> None:
     """Export a selection of entries to one bundle (.zip)."""
     store = _open(memory_dir, create=False)
@@ -337,6 +362,9 @@ def export_cmd(
         store, out_path, ids=_split_ids(ids), object_name=object_name, task=task, source=source
     )
     c = manifest.counts
+    if as_json:
+        echo_json({"out": str(out_path), "ids": list(manifest.ids), **c})
+        return
     click.echo(
         f"exported {c['entries']} entries ({c['objects']} objects, {c['tasks']} tasks, "
         f"{c['bytes']} bytes) to {out_path}"
@@ -366,12 +394,14 @@ def export_cmd(
     "memory's index (they are not retrievable until re-featurized).",
 )
 @memory_option
+@json_option
 def import_cmd(
     bundle_path: Path,
     on_conflict: str,
     on_duplicate: str,
     allow_backbone_change: bool,
     memory_dir: Path,
+    as_json: bool,
 ) -> None:
     """Import a bundle: everything is checked first, then written all-or-nothing."""
     bundle = read_bundle(bundle_path)  # validate before the store is even created
@@ -384,6 +414,9 @@ def import_cmd(
         allow_backbone_change=allow_backbone_change,
     )
     skipped = len(bundle.entries) - len(ids)
+    if as_json:
+        echo_json({"imported": ids, "skipped": skipped, "memory": str(memory_dir)})
+        return
     click.echo(
         f"imported {len(ids)} entries into {memory_dir}"
         + (f" ({skipped} skipped: already present)" if skipped else "")
@@ -394,7 +427,8 @@ def import_cmd(
 
 @memory.command("verify")
 @memory_option
-def verify_cmd(memory_dir: Path) -> None:
+@json_option
+def verify_cmd(memory_dir: Path, as_json: bool) -> None:
     """Check every entry, revision and the index; exit 0 only when all are consistent."""
     store = _open(memory_dir, create=False)
     try:
@@ -406,6 +440,22 @@ def verify_cmd(memory_dir: Path) -> None:
     for note in notes:
         click.echo(f"note: {note}", err=True)
     problems = store.verify(recover=False)
+    if as_json:
+        summaries = [] if problems else store.summaries()
+        echo_json(
+            {
+                "ok": not problems,
+                "problems": problems,
+                "notes": notes,
+                "entries": len(summaries) if not problems else len(store.ids()),
+                "revisions": sum(s.revision for s in summaries) if not problems else None,
+                "trash": len(store.deleted_ids()),
+                "generation": store.generation(),
+            }
+        )
+        if problems:
+            raise click.ClickException(f"{memory_dir}: {len(problems)} problem(s) found")
+        return
     if problems:
         for p in problems:
             click.echo(f"problem: {p}")
@@ -435,16 +485,24 @@ def revisions_cmd(entry_id: str, memory_dir: Path, as_json: bool) -> None:
 @memory.command("delete")
 @click.argument("entry_id", metavar="ID")
 @memory_option
-def delete_cmd(entry_id: str, memory_dir: Path) -> None:
+@json_option
+def delete_cmd(entry_id: str, memory_dir: Path, as_json: bool) -> None:
     """Move an entry to the trash (`memory restore ID` brings it back)."""
     _open(memory_dir, create=False).delete(entry_id)
+    if as_json:
+        echo_json({"deleted": entry_id})
+        return
     click.echo(f"deleted {entry_id} (moved to the trash)")
 
 
 @memory.command("restore")
 @click.argument("entry_id", metavar="ID")
 @memory_option
-def restore_cmd(entry_id: str, memory_dir: Path) -> None:
+@json_option
+def restore_cmd(entry_id: str, memory_dir: Path, as_json: bool) -> None:
     """Bring a deleted entry back from the trash."""
     _open(memory_dir, create=False).restore(entry_id)
+    if as_json:
+        echo_json({"restored": entry_id})
+        return
     click.echo(f"restored {entry_id}")
