@@ -223,3 +223,19 @@ def test_a_cuda_device_that_is_absent_is_refused(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # also on a CUDA machine
     with pytest.raises(ModelUnavailableError, match="CUDA is not available"):
         get_backbone("efficientnet-lite0", device="cuda")
+
+
+def test_the_shipped_weights_match_their_known_hash_and_a_changed_copy_is_refused(tmp_path):
+    from grim.features.backbones import (
+        EFFICIENTNET_LITE0_SHA256,
+        _default_efficientnet_weights,
+        check_known_weights,
+    )
+
+    shipped = _default_efficientnet_weights()  # checks the real file
+    copy = tmp_path / shipped.name
+    data = bytearray(shipped.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit of one weight
+    copy.write_bytes(bytes(data))
+    with pytest.raises(ModelUnavailableError, match="is not the expected one"):
+        check_known_weights(copy, EFFICIENTNET_LITE0_SHA256, "efficientnet-lite0")
