@@ -1,6 +1,10 @@
 """Grasps panel: the candidate grasps drawn as gripper meshes coloured by a score (S_final,
 S_task or S_geo, with a colour bar), the transferred grasp (magenta) and the chosen grasp (red)
-drawn distinctly, a click on a gripper shows its score components, and a top-k table."""
+drawn distinctly, a click on a gripper shows its score components, and a top-k table.
+
+When the chosen grasp lies far from G_S (:data:`DISAGREE_DISTANCE`, :data:`DISAGREE_ANGLE_DEG`)
+the re-ranking and the memory disagree, and one of them is wrong: a notice says so and offers to
+answer with G_S (fitted to the surface) or with the candidate the user clicked instead."""
 
 from __future__ import annotations
 
@@ -9,8 +13,10 @@ from typing import Any
 import numpy as np
 import viser
 
+from grim.candidates import fit_grasps, symmetric_rotation_angle
 from grim.errors import InputError
 from grim.gripper import DEFAULT_GRIPPER
+from grim.types import Grasp
 from grim_studio.draw import (
     CHOSEN_COLOR,
     TRANSFERRED_COLOR,
@@ -29,6 +35,10 @@ CANDIDATES_NODE = "/grasps/candidates"
 TRANSFERRED_NODE = "/grasps/transferred"
 CHOSEN_NODE = "/grasps/chosen"
 TOP_K = 10
+DISAGREE_DISTANCE = 0.03
+"""Metres between the chosen grasp's centre and G_S's beyond which the notice shows."""
+DISAGREE_ANGLE_DEG = 30.0
+"""Degrees (jaw symmetry counted) between their rotations beyond which the notice shows."""
 WIDTH_BIN = 0.005
 """Candidates are drawn at their opening rounded to this (one batched mesh per bin)."""
 
@@ -54,8 +64,17 @@ class GraspsPanel(Panel):
         self.show_transferred = gui.add_checkbox("Transferred (magenta)", True)
         self.show_chosen = gui.add_checkbox("Chosen (red)", True)
         self.show_memory = gui.add_checkbox("Memory cloud", True)
+        self.disagreement = gui.add_markdown("", visible=False)
+        self.use_transferred = gui.add_button("Answer with G_S", visible=False)
+        self.use_clicked = gui.add_button(
+            "Answer with the clicked candidate", visible=False, disabled=True
+        )
+        self.answer_info = gui.add_markdown("")
+        self.answer: tuple[str, Grasp] | None = None
         self.clicked_info = gui.add_markdown("")
         self.table = gui.add_html("")
+        self.use_transferred.on_click(cb(lambda _: self.answer_with_transferred()))
+        self.use_clicked.on_click(cb(lambda _: self.answer_with_clicked()))
         self.score.on_update(cb(lambda _: self._draw_candidates()))
         self.count.on_update(cb(lambda _: self._draw_candidates()))
         self.show_candidates.on_update(cb(lambda _: self._visibility()))
@@ -97,9 +116,12 @@ class GraspsPanel(Panel):
                 f"(S_task = approach·approach_S + exp(−‖t−t_S‖²/(2σ²))). "
                 "Magenta: the transferred grasp G_S; red: the chosen grasp. Click a gripper for its scores."
             )
+        self.answer = None
+        self.answer_info.content = ""
         self._draw_special()
         self._draw_candidates()
         self._table()
+        self._show_disagreement()
 
     def ranked_grasps(self) -> Any:
         """The candidates best first (a :class:`~grim.types.GraspSet` with score fields)."""
@@ -107,8 +129,70 @@ class GraspsPanel(Panel):
             raise InputError("run a query first")
         return self.ranked.candidates
 
+    def disagreement_of_best(self) -> tuple[float, float]:
+        """Metres and degrees between the best candidate and G_S."""
+        best = self.ranked_grasps().take(0)
+        gs = self.ranked.transferred.pose
+        d = float(np.linalg.norm(best.translations[0] - gs[:3, 3]))
+        ang = float(np.degrees(symmetric_rotation_angle(best.rotations[0], gs[:3, :3])))
+        return d, ang
+
+    def disagrees(self) -> bool:
+        d, ang = self.disagreement_of_best()
+        return d > DISAGREE_DISTANCE or ang > DISAGREE_ANGLE_DEG
+
+    def _show_disagreement(self) -> None:
+        far = self.ranked is not None and len(self.ranked_grasps()) > 0 and self.disagrees()
+        with self.services.client.atomic():
+            self.disagreement.visible = far
+            self.use_transferred.visible = far
+            self.use_clicked.visible = far
+            self.use_clicked.disabled = self.clicked is None
+            if far:
+                d, ang = self.disagreement_of_best()
+                self.disagreement.content = (
+                    f"**⚠ The chosen grasp (red) is {1e3 * d:.0f} mm and {ang:.0f}° from the "
+                    "transferred grasp G_S (magenta).** The re-ranking and the memory "
+                    f"disagree (more than {1e3 * DISAGREE_DISTANCE:.0f} mm or "
+                    f"{DISAGREE_ANGLE_DEG:.0f}°): look at both, then answer with G_S or click "
+                    "the candidate you prefer and answer with it."
+                )
+
+    def answer_with_transferred(self) -> Grasp:
+        """Make G_S, its jaws fitted to the scene surface, the answer (drawn red)."""
+        if self.ranked is None:
+            raise InputError("run a query first")
+        gs = self.ranked.transferred
+        grasp = gs
+        scene = self.services.query.scene_object if self.services.query is not None else None
+        if scene is not None:
+            fitted = fit_grasps(scene, gs.as_set(), gripper=DEFAULT_GRIPPER)
+            if float(fitted.fields["fitted"][0]) > 0:
+                grasp = Grasp(fitted.poses()[0], float(fitted.widths[0]))
+        self._set_answer("the transferred grasp G_S", grasp)
+        return grasp
+
+    def answer_with_clicked(self) -> Grasp:
+        """Make the clicked candidate the answer (drawn red)."""
+        if self.clicked is None:
+            raise InputError("click a candidate gripper first")
+        c = self.ranked_grasps().take(self.clicked)
+        grasp = Grasp(c.poses()[0], float(c.widths[0]))
+        self._set_answer(f"candidate #{self.clicked + 1}", grasp)
+        return grasp
+
+    def _set_answer(self, what: str, grasp: Grasp) -> None:
+        self.answer = (what, grasp)
+        self._draw_special()
+        self.answer_info.content = f"**Answer: {what}** (your choice; red)."
+
     def clear(self) -> None:
         self.ranked = None
+        self.answer = None
+        self.answer_info.content = ""
+        self.disagreement.visible = False
+        self.use_transferred.visible = False
+        self.use_clicked.visible = False
         self._remove_all()
         self.info.content = "Run a query (Query tab) to see the candidate grasps."
         self.table.content = ""
@@ -184,6 +268,9 @@ class GraspsPanel(Panel):
         it shows around a candidate at the same pose)."""
         transferred = self.ranked.transferred
         best = self.ranked_grasps().take(0)
+        chosen_pose, chosen_width = best.poses()[0], float(best.widths[0])
+        if self.answer is not None:
+            chosen_pose, chosen_width = self.answer[1].pose, self.answer[1].width
         for key, node, pose, width, color, box, opacity, scale in (
             (
                 "transferred",
@@ -198,8 +285,8 @@ class GraspsPanel(Panel):
             (
                 "chosen",
                 CHOSEN_NODE,
-                best.poses()[0],
-                float(best.widths[0]),
+                chosen_pose,
+                chosen_width,
                 CHOSEN_COLOR,
                 self.show_chosen,
                 None,
@@ -250,6 +337,7 @@ class GraspsPanel(Panel):
         if not 0 <= i < len(grasps):
             raise InputError(f"candidate {i} is outside 0..{len(grasps) - 1}")
         self.clicked = i
+        self.use_clicked.disabled = False
         comps = {k: float(v[i]) for k, v in grasps.fields.items()}
         t = grasps.translations[i]
         d = float(np.linalg.norm(t - self.ranked.transferred.pose[:3, 3]))
