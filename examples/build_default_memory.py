@@ -53,6 +53,7 @@ from grim.features.text import get_text_encoder
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
 from grim.memory import MemoryStore
 from grim.parts import object_parts
+from grim.retrieve import entry_task_embedding
 from grim.types import FeatureCloud, Grasp, MemoryEntry
 
 N_POINTS = 1200
@@ -314,7 +315,7 @@ def build_entry(spec: EntrySpec, backbone, text_encoder) -> tuple[MemoryEntry, A
         cloud.points.astype(np.float64), g.pose, g.width, DEFAULT_GRIPPER, 0.0
     ).any():
         raise GrimError(f"{entry_id(spec)}: the gripper collides with the captured cloud")
-    embedding = text_encoder.encode([spec.task])[0]
+    embedding = entry_task_embedding(spec.task, spec.object_name, text_encoder)
     entry = MemoryEntry(
         id=entry_id(spec),
         object_name=spec.object_name,

@@ -10,13 +10,27 @@ where ``f_i`` / ``e_i`` are the entry's cached, L2-normalised descriptors in the
 loop over entries). Entries can be excluded by object name or by task text -- the paper's
 held-out-object and held-out-task settings. An entry whose cloud or task was never embedded has a
 zero row in the index, so that component scores 0 for it (it can still be retrieved on the other).
+
+What an entry's task embedding ``e_i`` is
+-----------------------------------------
+A memory entry's task is a bare verb ("handover", "pour") while a query names the object ("hand
+the mug over to a person"). Embedded as the bare verb, every entry with that verb gets the same
+task score, so the task half of ``S_joint`` cannot tell a mug's hand-over from a clamp's and the
+choice falls to the visual half alone -- which on real scans is weak (features lifted from a
+real image against features of rendered frames). :func:`entry_task_embedding` therefore embeds
+an entry's task as the normalised mean of the embeddings of the task alone and of "<task> the
+<object>": the verb keeps its weight, and the object the entry was taught on breaks the tie
+(``docs/benchmarks/retrieval.md`` measures it). Every writer of an entry -- the build script of
+the shipped memory, ``grim-studio memory add``, the studio's panels -- calls this one function,
+so that user-added and shipped entries are comparable.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -24,7 +38,47 @@ from grim._validate import as_array
 from grim.errors import FeatureMismatchError, InputError, PipelineError
 from grim.types import MemoryIndex
 
-__all__ = ["RetrievalHit", "RetrievalResult", "retrieve"]
+__all__ = [
+    "RetrievalHit",
+    "RetrievalResult",
+    "entry_task_embedding",
+    "entry_task_texts",
+    "retrieve",
+]
+
+
+class _Encoder(Protocol):
+    def encode(self, texts: Sequence[str]) -> np.ndarray: ...
+
+
+def entry_task_texts(task: str, object_name: str | None) -> tuple[str, ...]:
+    """The texts whose embeddings :func:`entry_task_embedding` averages: the task alone and
+    "<task> the <object>" (only the task when there is no object name, or when the task
+    already names the object)."""
+    if not isinstance(task, str) or not task.strip():
+        raise InputError(f"task: must be a non-empty string, got {task!r}")
+    t = " ".join(task.split())
+    obj = "" if object_name is None else " ".join(str(object_name).replace("_", " ").split())
+    if not obj or _norm_key(obj) in _norm_key(t):
+        return (t,)
+    return (t, f"{t} the {obj}")
+
+
+def entry_task_embedding(task: str, object_name: str | None, encoder: _Encoder) -> np.ndarray:
+    """The task embedding a memory entry stores: ``(E,)`` float32 unit vector.
+
+    The normalised mean of ``encoder``'s embeddings of :func:`entry_task_texts` -- the task
+    alone and "<task> the <object>" (module docstring: why). ``object_name=None`` gives the
+    plain embedding of the task.
+    """
+    texts = entry_task_texts(task, object_name)
+    rows = np.asarray(encoder.encode(list(texts)), dtype=np.float64)
+    if rows.ndim != 2 or len(rows) != len(texts) or not np.isfinite(rows).all():
+        raise InputError(
+            f"encoder: expected {len(texts)} finite embedding rows, got shape {rows.shape}"
+        )
+    mean = rows.mean(axis=0)
+    return _unit(mean, "entry task embedding").astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -130,6 +184,21 @@ def _unit(vec: np.ndarray, name: str) -> np.ndarray:
     return vec / norm
 
 
+def _centred(rows: np.ndarray, desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rows and unit descriptor after subtracting the mean of the non-zero rows (zero
+    rows -- entries without features -- stay zero)."""
+    has = np.linalg.norm(rows, axis=1) > 0
+    if has.sum() < 2:
+        return rows, desc
+    mu = rows[has].mean(axis=0)
+    out = np.where(has[:, None], rows - mu, 0.0)
+    norms = np.linalg.norm(out, axis=1, keepdims=True)
+    out = np.where(norms > 0, out / np.where(norms > 0, norms, 1.0), 0.0)
+    d = desc - mu
+    n = float(np.linalg.norm(d))
+    return out, (d / n if n > 0 else d)
+
+
 def retrieve(
     index: MemoryIndex,
     scene_descriptor: np.ndarray | None,
@@ -141,6 +210,7 @@ def retrieve(
     feature_model: str | None = None,
     text_model: str | None = None,
     top_k: int | None = None,
+    centre_visual: bool = False,
 ) -> RetrievalResult:
     """Rank the memory for a scene descriptor and a task embedding.
 
@@ -157,6 +227,10 @@ def retrieve(
         text_model: the text model id of ``task_embedding``; when given it must equal the
             index's ``text_model``.
         top_k: keep only the ``top_k`` best hits (``None``: all).
+        centre_visual: compare the visual descriptors after subtracting the mean of the
+            memory's featurized rows from both sides (and re-normalising), so that the
+            direction every descriptor shares does not make all entries look alike. Off by
+            default: measured in ``docs/benchmarks/retrieval.md``, it is an option, not a fix.
 
     Raises:
         InputError: bad shapes, non-finite values, zero vectors, ``alpha`` outside ``[0, 1]``.
@@ -221,7 +295,10 @@ def retrieve(
         visual = np.zeros(m)
     else:
         desc = _unit(desc, "scene_descriptor")
-        visual = np.clip(index.visual.astype(np.float64) @ desc, -1.0, 1.0)
+        rows_v = index.visual.astype(np.float64)
+        if centre_visual:
+            rows_v, desc = _centred(rows_v, desc)
+        visual = np.clip(rows_v @ desc, -1.0, 1.0)
     if index.task_embeddings.shape[1] == 0:
         task = np.zeros(m)
     else:

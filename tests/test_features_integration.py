@@ -70,6 +70,22 @@ def test_featurize_for_memory_gives_backbone_features_and_the_task_embedding():
         featurize_for_memory(out, " ", backbone=efficientnet(), text_encoder=minilm())
 
 
+def test_the_entry_hooks_embed_the_task_with_its_object_as_every_entry_writer_does():
+    from grim.retrieve import entry_task_embedding
+
+    cloud = make_entry(7, n_points=300).cloud
+    _, emb = featurize_for_memory(
+        cloud, " handover ", backbone=efficientnet(), text_encoder=minilm(), object_name="mug"
+    )
+    want = entry_task_embedding("handover", "mug", minilm())
+    np.testing.assert_allclose(emb, want, atol=1e-6)
+    assert float(emb @ minilm().encode(["handover"])[0]) < 0.999  # the object changed it
+    _, emb2, _ = featurize_entry_inputs(
+        cloud, "handover", backbone=efficientnet(), text_encoder=minilm(), object_name="mug"
+    )
+    np.testing.assert_allclose(emb2, want, atol=1e-6)
+
+
 def test_memory_add_hook_returns_the_text_model_id():
     cloud, emb, text_model = featurize_entry_inputs(
         make_entry(6, n_points=300).cloud, "cut", backbone=efficientnet(), text_encoder=minilm()

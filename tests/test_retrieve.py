@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from grim.errors import FeatureMismatchError, InputError, PipelineError
-from grim.retrieve import retrieve
+from grim.retrieve import entry_task_embedding, entry_task_texts, retrieve
 from grim.types import MemoryIndex
 
 
@@ -188,3 +188,87 @@ def test_bad_queries_are_refused(desc, emb, kwargs, match):
 def test_retrieve_needs_an_index():
     with pytest.raises(InputError, match="MemoryIndex"):
         retrieve({"ids": []}, np.ones(2), np.ones(2))  # type: ignore[arg-type]
+
+
+# ---- the entries' task embedding --------------------------------------------------------------
+
+
+class _BagOfWords:
+    """A deterministic toy encoder: unit counts of a small vocabulary."""
+
+    VOCAB = ("handover", "the", "mug", "bowl", "pour")
+
+    def encode(self, texts):
+        rows = np.array([[t.split().count(w) for w in self.VOCAB] for t in texts], float)
+        return rows / np.linalg.norm(rows, axis=1, keepdims=True)
+
+
+def test_entry_task_texts_are_the_task_and_the_task_on_the_object():
+    assert entry_task_texts("handover", "mug") == ("handover", "handover the mug")
+    assert entry_task_texts("  pick   up ", "extra_large clamp") == (
+        "pick up",
+        "pick up the extra large clamp",
+    )
+    assert entry_task_texts("pour", None) == ("pour",)
+    assert entry_task_texts("pour", " ") == ("pour",)
+    # a task that already names its object is embedded as it is
+    assert entry_task_texts("drink from the Mug", "mug") == ("drink from the Mug",)
+
+
+def test_entry_task_embedding_is_the_unit_mean_of_the_two_embeddings():
+    enc = _BagOfWords()
+    got = entry_task_embedding("handover", "mug", enc)
+    a, b = enc.encode(["handover", "handover the mug"])
+    want = (a + b) / np.linalg.norm(a + b)
+    assert got.dtype == np.float32 and got.shape == (5,)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_allclose(entry_task_embedding("pour", None, enc), enc.encode(["pour"])[0])
+
+
+def test_entry_task_embedding_refuses_an_empty_task():
+    with pytest.raises(InputError, match="task"):
+        entry_task_embedding("  ", "mug", _BagOfWords())
+
+
+@pytest.fixture(scope="module")
+def minilm():
+    from fixtures.features import minilm
+
+    return minilm()
+
+
+@pytest.mark.parametrize(
+    ("query", "right"),
+    [
+        ("hand the mug over to a person", "mug"),
+        ("hand over the pan", "frying pan"),
+        ("hand over the spatula", "spatula"),
+        ("pour water out of the bowl", "bowl"),
+    ],
+)
+def test_the_entry_embedding_lets_the_task_score_name_the_object(minilm, query, right):
+    # Entries that share a verb but not an object: embedded as the bare verb (the old way)
+    # they all tie on the task score, so only the (weak, on real scans) visual half decides;
+    # with entry_task_embedding the entry taught on the query's object scores highest.
+    objects = ["medium spring clamp", "bowl", "hammer", "mug", "frying pan", "spatula", "knife"]
+    verb = "pour" if "pour" in query else "handover"
+    q = minilm.encode([query])[0]
+    plain = minilm.encode([verb])[0] @ q
+    scores = {o: float(entry_task_embedding(verb, o, minilm) @ q) for o in objects}
+    best = max(scores, key=scores.__getitem__)
+    assert best == right, scores
+    others = max(v for o, v in scores.items() if o != right)
+    assert scores[right] > others + 0.01, scores
+    assert scores[right] > plain  # naming the object brings the entry closer to the query
+
+
+def test_centring_the_visual_descriptors_removes_what_every_entry_shares():
+    shared = np.array([10.0, 0.0, 0.0])
+    visual = shared + np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, -1.0]])
+    idx = _index(visual, np.ones((3, 2)))
+    desc = shared + np.array([0.0, -0.2, 1.0])  # the second entry's direction, off the mean
+    raw = retrieve(idx, desc, np.ones(2), alpha=1.0)
+    centred = retrieve(idx, desc, np.ones(2), alpha=1.0, centre_visual=True)
+    assert centred.best.entry_id == "e1"
+    # raw cosines are all near 1 (the shared part dominates); centred ones spread out
+    assert np.ptp(raw.visual) < 0.05 < np.ptp(centred.visual)

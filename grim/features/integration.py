@@ -12,6 +12,7 @@ from grim.errors import FeatureMismatchError, InputError
 from grim.features.backbones import ImageBackbone
 from grim.features.lifting import featurize_cloud
 from grim.features.text import TextEncoder
+from grim.retrieve import entry_task_embedding
 from grim.types import FeatureCloud, MemoryEntry
 
 __all__ = [
@@ -64,19 +65,22 @@ def featurize_for_memory(
     backbone: ImageBackbone,
     text_encoder: TextEncoder,
     n_virtual_views: int = 6,
+    object_name: str | None = None,
 ) -> tuple[FeatureCloud, np.ndarray]:
     """Everything a new memory entry needs: per-point features and the task embedding.
 
     The cloud is featurized from ``n_virtual_views`` rendered views (a memory cloud comes
-    without posed images) unless it already carries features of ``backbone``. Returns
-    ``(cloud with features, task_embedding (E,) float32 unit vector)``; record
-    ``text_encoder.id`` as the entry's ``text_model``.
+    without posed images) unless it already carries features of ``backbone``. The task is
+    embedded with :func:`grim.retrieve.entry_task_embedding` (the task and "<task> the
+    <object_name>"), as every writer of a memory entry does. Returns ``(cloud with features,
+    task_embedding (E,) float32 unit vector)``; record ``text_encoder.id`` as the entry's
+    ``text_model``.
     """
     if not isinstance(task, str) or not task.strip():
         raise InputError(f"task: must be a non-empty string, got {task!r}")
     if cloud.features is None or cloud.feature_model != backbone.id:
         cloud = featurize_cloud(strip_features(cloud), backbone, n_virtual_views=n_virtual_views)
-    emb = text_encoder.encode([task.strip()])[0]
+    emb = entry_task_embedding(task.strip(), object_name, text_encoder)
     return cloud, emb
 
 
@@ -137,17 +141,22 @@ def featurize_entry_inputs(
     *,
     backbone: ImageBackbone | None = None,
     text_encoder: TextEncoder | None = None,
+    object_name: str | None = None,
 ) -> tuple[FeatureCloud, np.ndarray, str]:
     """``memory add``'s hook: features and task embedding with the default models.
 
     Builds the default backbone (``efficientnet-lite0``) and text encoder (``minilm``) when not
     given -- a few seconds per call; a long-running caller should build them once and pass
-    them. Returns ``(cloud with features, task_embedding, text_model id)``.
+    them. ``object_name`` is the entry's object: the task embedding is
+    :func:`grim.retrieve.entry_task_embedding` of the two. Returns ``(cloud with features,
+    task_embedding, text_model id)``.
     """
     from grim.features.backbones import get_backbone
     from grim.features.text import get_text_encoder
 
     bb = backbone if backbone is not None else get_backbone()
     te = text_encoder if text_encoder is not None else get_text_encoder()
-    out_cloud, emb = featurize_for_memory(cloud, task, backbone=bb, text_encoder=te)
+    out_cloud, emb = featurize_for_memory(
+        cloud, task, backbone=bb, text_encoder=te, object_name=object_name
+    )
     return out_cloud, emb, str(te.id)

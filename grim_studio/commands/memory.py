@@ -223,7 +223,9 @@ def add_cmd(
     if featurize:
         from grim.features.integration import featurize_entry_inputs
 
-        cloud, task_embedding, text_model = featurize_entry_inputs(cloud, task)
+        cloud, task_embedding, text_model = featurize_entry_inputs(
+            cloud, task, object_name=object_name
+        )
     store = _open(memory_dir, create=True)
     entry = MemoryEntry(
         id=store.new_id(object_name),

@@ -339,7 +339,9 @@ class DemoPanel(Panel):
         cloud = services.features.ensure()
         enc = services.models.text_encoder()
         with services.models.lock:
-            emb = enc.encode([task])[0]
+            from grim.retrieve import entry_task_embedding
+
+            emb = entry_task_embedding(task, obj, enc)
 
         views = scene_views(scene, cloud.points)
         note = f"expert demonstration in GRIM Studio on scene {scene.name!r} ({utc_now()})"
@@ -399,7 +401,9 @@ class DemoPanel(Panel):
         if task != entry.task:
             enc = services.models.text_encoder()
             with services.models.lock:
-                changes["task_embedding"] = enc.encode([task])[0]
+                from grim.retrieve import entry_task_embedding
+
+                changes["task_embedding"] = entry_task_embedding(task, obj, enc)
             changes["task"] = task
             changes["text_model"] = enc.id
         saved = services.memory.write(lambda s: s.correct(entry.id, **changes))

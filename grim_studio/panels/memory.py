@@ -189,7 +189,9 @@ class MemoryPanel(Panel):
             changes["task"] = task
             enc = self.services.models.text_encoder()
             with self.services.models.lock:
-                changes["task_embedding"] = enc.encode([task])[0]
+                from grim.retrieve import entry_task_embedding
+
+                changes["task_embedding"] = entry_task_embedding(task, obj, enc)
             changes["text_model"] = enc.id
         if not changes:
             raise InputError("nothing changed: edit the object name or the task first")
