@@ -22,6 +22,8 @@ of surface samples, circle fits for mugs, bowls and lids) and checked by renderi
 coloured by part (``examples/render_part_labels.py``, pictures in ``docs/parts/``).
 
 The YCB object models are by Calli et al., "The YCB Object and Model Set" (2015), CC BY 4.0.
+Two kitchen objects YCB lacks are built from primitives by ``examples/scene_renderer.py``
+(``frying_pan``, ``spatula``); their labels below follow the dimensions written there.
 """
 
 from __future__ import annotations
@@ -367,6 +369,31 @@ _OBJECTS: tuple[ObjectParts, ...] = (
             PartRule("body", t=_iv(0.045)),
         ),
         default="handle",
+    ),
+    # ---- procedural (examples/scene_renderer.py) ---------------------------------------------
+    ObjectParts(
+        "frying_pan",
+        "frying pan",
+        "pan",
+        origin=(0.0, 0.0),
+        angle=0.0,
+        # a round body of outer radius 0.12 centred on the origin; the handle leaves it along +x
+        rules=(PartRule("handle", s=_iv(0.121), t=_iv(hi=0.02), abs_t=True),),
+        default="body",
+    ),
+    ObjectParts(
+        "spatula",
+        "spatula",
+        "spatula",
+        origin=(0.0, 0.0),
+        angle=0.0,
+        # s = x: the handle lies along -x up to x = -0.02, the neck rises to the blade's heel
+        # at x = 0.012, the blade runs on to its tip at x = 0.109
+        rules=(
+            PartRule("handle", s=_iv(hi=-0.02)),
+            PartRule("neck", s=_iv(-0.02, 0.012)),
+        ),
+        default="blade",
     ),
 )
 
