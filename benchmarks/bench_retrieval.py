@@ -15,7 +15,9 @@ are; only the entries' task embeddings are recomputed from their task and object
 * ``new+centre`` / ``old+centre``: the same with ``retrieve(..., centre_visual=True)``;
 * ``new/renders`` / ``old/renders``: the scene descriptor from rendered views of the cloud
   instead of the real image (views without an image always use renders);
-* ``task only``: ``alpha = 0`` with the new embedding (what the text alone decides).
+* ``task only``: ``alpha = 0`` with the new embedding (what the text alone decides);
+* ``visual only`` / ``visual only/renders``: ``alpha = 1`` (what the descriptor alone decides,
+  from the real image or from renders).
 
 Each view's cloud is subsampled to 10,000 points (seeded, as ``bench_real.py`` does) and
 featurized with EfficientNet-Lite0. ``--memory NAME=DIR`` adds a further memory (e.g. a partial
@@ -66,6 +68,18 @@ TASKS: dict[str, tuple[str, ...]] = {
 }
 
 
+EXPECTED = {
+    # the entry a person would pick for each task (category AND task right), for the second
+    # total; entry ids of examples/build_default_memory.py
+    "drink from the mug": "mug-drink",
+    "hand the mug over to a person": "mug-handover",
+    "cook with the pan": "frying-pan-saute",
+    "hand over the pan": "frying-pan-handover",
+    "flip the pancake with the spatula": "spatula-flip",
+    "hand over the spatula": "spatula-handover",
+}
+
+
 @dataclass(frozen=True)
 class Method:
     name: str
@@ -83,6 +97,8 @@ METHODS = (
     Method("old/renders", "old", "renders"),
     Method("new/renders", "new", "renders"),
     Method("task only", "new", "image", alpha=0.0),
+    Method("visual only", "new", "image", alpha=1.0),
+    Method("visual only/renders", "new", "renders", alpha=1.0),
 )
 
 
@@ -161,6 +177,7 @@ def run(
                             "method": col,
                             "entry": best.entry_id,
                             "ok": category_of(best.object_name) == s.group,
+                            "exact": best.entry_id == EXPECTED[task],
                         }
                     )
         first = False
@@ -180,14 +197,16 @@ def case_table(columns: list[str], records: list[dict[str, Any]]) -> tuple[list[
     return ["view", "task", *columns], rows
 
 
-def totals_table(columns: list[str], records: list[dict[str, Any]]) -> tuple[list[str], list]:
+def totals_table(
+    columns: list[str], records: list[dict[str, Any]], key: str = "ok"
+) -> tuple[list[str], list]:
     groups = list(dict.fromkeys(r["group"] for r in records)) + ["all"]
     rows = []
     for c in columns:
         cells = []
         for g in groups:
             rs = [r for r in records if r["method"] == c and (g == "all" or r["group"] == g)]
-            k = sum(r["ok"] for r in rs)
+            k = sum(r[key] for r in rs)
             cells.append(f"{k}/{len(rs)} ({k / len(rs):.0%})")
         rows.append([c, *cells])
     return ["method", *groups], rows
@@ -231,6 +250,10 @@ Memories: {memories}. {n_pairs} (view, task) pairs: every real mug, pan and spat
 
 {totals}
 
+## Totals (entry right: category and task, e.g. `mug-handover` for the mug's hand-over)
+
+{exact}
+
 ## Every pair (the retrieved entry per method)
 
 {cases}
@@ -268,9 +291,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     columns, records = run(scenes, memories, encoder)
     cases = case_table(columns, records)
     totals = totals_table(columns, records)
+    exact = totals_table(columns, records, "exact")
     print(text_table(*cases))
-    print()
+    print("\ncategory right:")
     print(text_table(*totals))
+    print("\nentry right (category and task, the ids of EXPECTED):")
+    print(text_table(*exact))
     wall = time.perf_counter() - t0
     print(f"\nwall time {wall:.0f} s")
     if args.write_doc:
@@ -290,6 +316,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n_pairs=len(cases[1]),
                 wall=wall,
                 totals=md_table(*totals),
+                exact=md_table(*exact),
                 cases=md_table(*cases),
             ),
             encoding="utf-8",

@@ -1,19 +1,25 @@
 """Build the default memory shipped in ``memory_store/`` (deterministic).
 
     python examples/build_default_memory.py [--out memory_store] [--only ID ...]
+                                            [--views 10] [--partial]
 
 For every demonstration in :data:`ycb_catalog.MEMORY` (object, task, the part to hold, how to
 approach it):
 
-1. **What a camera sees.** The YCB object rests on a table; three depth-camera frames from
-   seeded viewpoints around it go through the sensor model of :mod:`scene_renderer` (noise,
-   grazing-angle holes, dropout); the object's valid depth pixels are back-projected and fused
-   into one partial cloud, voxel-thinned and subsampled to :data:`N_POINTS` points, in the
+1. **What a camera sees.** The object (YCB, or a procedural frying pan / spatula of
+   :mod:`scene_renderer`) rests on a table; :data:`VIEWS` (10) depth-camera frames from seeded
+   viewpoints all around it, low and high, go through the sensor model of :mod:`scene_renderer`
+   (noise, grazing-angle holes, dropout); the object's valid depth pixels are back-projected and
+   fused into one cloud (complete but for the underside on the table), voxel-thinned and
+   subsampled to :data:`N_POINTS` points, in the
    object's mesh frame (the frame of :mod:`grim.parts`). Normals come from
    :func:`grim.candidates.estimate_normals`, as the studio's demonstration panel gets them.
 2. **Features.** The default backbone (``efficientnet-lite0``) on the same RGB frames, lifted
    onto the points with :func:`grim.features.lift_features`; the task text embedded with the
-   default text encoder (``minilm``).
+   default text encoder (``minilm``) by :func:`grim.retrieve.entry_task_embedding` (the task and
+   "<task> the <object>"), as every writer of a memory entry does.
+   ``--views 3 --partial`` builds the first shipped memory's partial entries instead (three
+   frames from one side).
 3. **The grasp, authored from the part labels** the way a person does it in the studio: a point
    on the named part (at a given share along it), an approach direction (from above, radially,
    or along the part's cross-section), a closing axis across the part, the opening from the
@@ -42,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 import scene_renderer as sr
-from ycb_catalog import MEMORY, YCB_CREDIT, EntrySpec
+from ycb_catalog import MEMORY, PROCEDURAL_CREDIT, YCB_CREDIT, EntrySpec, is_procedural
 
 from grim.candidates import estimate_normals
 from grim.errors import GrimError
@@ -57,7 +63,11 @@ from grim.retrieve import entry_task_embedding
 from grim.types import FeatureCloud, Grasp, MemoryEntry
 
 N_POINTS = 1200
-"""Points per shipped cloud (keeps the store near 20 MB with 112-d float32 features)."""
+"""Points per shipped cloud (keeps the store near 20 MB with 112-d float32 features). A complete
+entry spreads them over the whole seen surface: about 3-4 mm apart on a mug, still finer than
+the alignment's voxels."""
+VIEWS = 10
+"""Camera frames per entry, all around the object (``--views``)."""
 VOXEL = 0.002
 """Voxel size (metres) of the thinning before the subsampling."""
 CREATED = "2025-01-01T00:00:00+00:00"
@@ -265,22 +275,53 @@ def author_grasp(
 # ---- capture ----------------------------------------------------------------------------------
 
 
-def capture_cloud(spec: EntrySpec) -> tuple[sr.Capture, np.ndarray, np.ndarray, np.ndarray]:
-    """Three sensor frames of the object alone on the table and its fused, thinned cloud:
-    ``(capture, T_world_from_object, points_object (N,3), colors (N,3))``."""
+def cameras_around(
+    spec: EntrySpec, rng: np.random.Generator, centre: np.ndarray, extent: float, views: int
+) -> list[np.ndarray]:
+    """``views`` cameras all around the object (a complete entry): evenly spread azimuths from
+    a seeded start, jittered, alternating low (25-42 deg) and high (50-68 deg) elevations, so
+    that every side and the top are seen (never the underside on the table)."""
+    start = rng.uniform(0.0, 360.0)
+    step = 360.0 / views
+    cameras = []
+    for k in range(views):
+        az = start + step * k + rng.uniform(-0.25, 0.25) * step
+        el = rng.uniform(25.0, 42.0) if k % 2 == 0 else rng.uniform(50.0, 68.0)
+        dist = max(0.38, 2.1 * extent) * rng.uniform(0.95, 1.08)
+        cameras.append(sr.orbit_camera(centre, dist, az, el))
+    return cameras
+
+
+def cameras_one_side(
+    spec: EntrySpec, rng: np.random.Generator, centre: np.ndarray, extent: float, views: int
+) -> list[np.ndarray]:
+    """The old partial entries' cameras: ``views`` frames at 120-degree steps (for 3 views:
+    one side-ish sweep at 40-62 deg elevation, as the first shipped memory had)."""
+    start = rng.uniform(0.0, 360.0)
+    cameras = []
+    for k in range(views):
+        az = start + 120.0 * k + rng.uniform(-15.0, 15.0)
+        el = rng.uniform(40.0, 62.0)
+        dist = max(0.38, 2.1 * extent) * rng.uniform(0.95, 1.08)
+        cameras.append(sr.orbit_camera(centre, dist, az, el))
+    return cameras
+
+
+def capture_cloud(
+    spec: EntrySpec, views: int = VIEWS, partial: bool = False
+) -> tuple[sr.Capture, np.ndarray, np.ndarray, np.ndarray]:
+    """Sensor frames of the object alone on the table and its fused, thinned cloud:
+    ``(capture, T_world_from_object, points_object (N,3), colors (N,3))``. ``partial`` places
+    the cameras as the first shipped memory did (:func:`cameras_one_side`), else all around
+    (:func:`cameras_around`)."""
     rng = np.random.default_rng(seed_of("capture:" + entry_id(spec)))
     asset = sr.load_object(spec.key)
     T_world_from_object = sr.rigid(0.0, (0.0, 0.0, -float(asset.vertices[:, 2].min())))
     lo, hi = asset.vertices.min(axis=0), asset.vertices.max(axis=0)
     centre = T_world_from_object[:3, :3] @ ((lo + hi) / 2) + T_world_from_object[:3, 3]
     extent = float(np.linalg.norm(hi - lo))
-    start = rng.uniform(0.0, 360.0)
-    cameras = []
-    for k in range(3):
-        az = start + 120.0 * k + rng.uniform(-15.0, 15.0)
-        el = rng.uniform(40.0, 62.0)
-        dist = max(0.38, 2.1 * extent) * rng.uniform(0.95, 1.08)
-        cameras.append(sr.orbit_camera(centre, dist, az, el))
+    place = cameras_one_side if partial else cameras_around
+    cameras = place(spec, rng, centre, extent, views)
     table = sr.Table(centre=(float(centre[0]), float(centre[1])))
     cap = sr.capture([sr.Instance(asset, T_world_from_object)], cameras, rng, table=table)
     pts = cap.points_world
@@ -294,9 +335,11 @@ def capture_cloud(spec: EntrySpec) -> tuple[sr.Capture, np.ndarray, np.ndarray, 
     return cap, T_world_from_object, pts_obj, cap.colors[keep]
 
 
-def build_entry(spec: EntrySpec, backbone, text_encoder) -> tuple[MemoryEntry, Authored]:
+def build_entry(
+    spec: EntrySpec, backbone, text_encoder, views: int = VIEWS, partial: bool = False
+) -> tuple[MemoryEntry, Authored]:
     """One memory entry from its spec (deterministic)."""
-    cap, T_world_from_object, pts, cols = capture_cloud(spec)
+    cap, T_world_from_object, pts, cols = capture_cloud(spec, views, partial)
     points_world = pts @ T_world_from_object[:3, :3].T + T_world_from_object[:3, 3]
     lifted = lift_features(points_world, cap.views, backbone)
     normals = estimate_normals(pts)
@@ -326,8 +369,9 @@ def build_entry(spec: EntrySpec, backbone, text_encoder) -> tuple[MemoryEntry, A
         created=CREATED,
         provenance=(
             f"{spec.rationale}. Grasp on the {spec.part} (grim.parts labels of {spec.key}), "
-            f"authored by examples/build_default_memory.py; cloud fused from 3 rendered "
-            f"depth-camera views. {YCB_CREDIT}"
+            f"authored by examples/build_default_memory.py; cloud fused from {views} rendered "
+            f"depth-camera views {'from one side' if partial else 'all around the object'}. "
+            f"{PROCEDURAL_CREDIT if is_procedural(spec.key) else YCB_CREDIT}"
         ),
         task_embedding=embedding,
         text_model=text_encoder.id,
@@ -335,7 +379,13 @@ def build_entry(spec: EntrySpec, backbone, text_encoder) -> tuple[MemoryEntry, A
     return entry, authored
 
 
-def build(out: Path, only: list[str] | None = None, log=print) -> list[MemoryEntry]:
+def build(
+    out: Path,
+    only: list[str] | None = None,
+    log=print,
+    views: int = VIEWS,
+    partial: bool = False,
+) -> list[MemoryEntry]:
     """Build the memory into ``out`` (replaced when complete); returns the entries."""
     specs = [s for s in MEMORY if not only or entry_id(s) in only]
     backbone = get_backbone(BACKBONE)
@@ -343,7 +393,7 @@ def build(out: Path, only: list[str] | None = None, log=print) -> list[MemoryEnt
     entries = []
     for spec in specs:
         t0 = time.perf_counter()
-        entry, authored = build_entry(spec, backbone, text_encoder)
+        entry, authored = build_entry(spec, backbone, text_encoder, views, partial)
         entries.append(entry)
         log(
             f"{entry.id:34s} {spec.part:8s} width {entry.grasp.width * 1000:4.0f} mm  "
@@ -382,13 +432,23 @@ def main() -> None:
         "--out", type=Path, default=Path(__file__).resolve().parents[1] / "memory_store"
     )
     parser.add_argument("--only", nargs="*", default=None, help="entry ids (default: all)")
+    parser.add_argument(
+        "--views", type=int, default=VIEWS, help=f"camera frames per entry (default {VIEWS})"
+    )
+    parser.add_argument(
+        "--partial",
+        action="store_true",
+        help="place the cameras on one side, as the first shipped memory did (with --views 3)",
+    )
     args = parser.parse_args()
+    if args.views < 1:
+        parser.error("--views must be at least 1")
     ids = {entry_id(s) for s in MEMORY}
     for name in args.only or []:
         if name not in ids:
             parser.error(f"unknown entry {name!r}; entries: {', '.join(sorted(ids))}")
     t0 = time.perf_counter()
-    entries = build(args.out, args.only)
+    entries = build(args.out, args.only, views=args.views, partial=args.partial)
     cats = {s.category for s in MEMORY if s.object_name in {e.object_name for e in entries}}
     print(
         f"{len(entries)} entries, {len({e.task for e in entries})} tasks, {len(cats)} categories "

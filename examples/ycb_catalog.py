@@ -146,7 +146,28 @@ MEMORY: tuple[EntrySpec, ...] = (
               "hold a bottle across its body to pour from it", "z"),
     EntrySpec("021_bleach_cleanser", "handover", "cap", "major", "across", 0.5,
               "hand a bottle over by its neck so the receiver can take the body", "z"),
+    # frying pan and spatula: procedural meshes of scene_renderer (YCB has neither)
+    EntrySpec("frying_pan", "saute", "handle", "down", "across", 0.55,
+              "hold a frying pan by its long handle to cook and toss the food, away from the heat"),
+    EntrySpec("frying_pan", "handover", "body", "down", "radial", 0.0,
+              "hand a frying pan over by the wall opposite its handle, the handle towards the receiver"),
+    EntrySpec("spatula", "flip", "handle", "down", "across", 0.55,
+              "hold a spatula by its handle to slide the blade under the food and flip it"),
+    EntrySpec("spatula", "handover", "blade", "down", "across", 0.6,
+              "hand a spatula over by its blade so the receiver can take the handle"),
 )  # fmt: skip
+
+
+def is_procedural(key: str) -> bool:
+    """Whether ``key`` is built by ``scene_renderer`` rather than a YCB mesh."""
+    return key in PROCEDURAL_KEYS
+
+
+PROCEDURAL_KEYS = frozenset({"frying_pan", "spatula"})
+"""Objects of the memory made by ``scene_renderer.PROCEDURAL`` (no YCB credit)."""
+PROCEDURAL_CREDIT = (
+    "Object model: procedural mesh made by examples/scene_renderer.py (no YCB model)."
+)
 
 
 def memory_categories() -> frozenset[str]:
@@ -242,7 +263,7 @@ SCENES: tuple[SceneSpec, ...] = (
     ),
     SceneSpec(
         "spatula_and_bottle",
-        "A spatula (a category the default memory lacks) beside a mustard bottle.",
+        "A YCB spatula (an instance the memory lacks) beside a mustard bottle.",
         (
             Placement("033_spatula", 0.0, 0.0, -20.0),
             Placement("006_mustard_bottle", 0.10, 0.16, 30.0),

@@ -117,7 +117,9 @@ def test_some_scene_targets_are_categories_absent_from_the_shipped_memory(
         for obj in meta["objects"]:
             assert obj["category_in_memory"] == (obj["category"] in in_memory), obj["key"]
         held_out += not meta["objects"][meta["target"]]["category_in_memory"]
-    assert held_out >= 2
+    # the pitcher; the spatula scene's YCB spatula is now a held-out instance (the memory's
+    # spatula is procedural), like the flat screwdriver and the large clamp
+    assert held_out >= 1
 
 
 def test_render_scenes_reproduces_the_shipped_scene(tmp_path: Path) -> None:

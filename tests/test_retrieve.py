@@ -272,3 +272,51 @@ def test_centring_the_visual_descriptors_removes_what_every_entry_shares():
     assert centred.best.entry_id == "e1"
     # raw cosines are all near 1 (the shared part dominates); centred ones spread out
     assert np.ptp(raw.visual) < 0.05 < np.ptp(centred.visual)
+
+
+# ---- real scans against the shipped memory ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def shipped_index():
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from grim.memory import MemoryStore
+
+    root = Path(__file__).resolve().parents[1] / "memory_store"
+    with tempfile.TemporaryDirectory() as tmp:
+        dest = Path(tmp) / "memory_store"
+        shutil.copytree(root, dest, ignore=shutil.ignore_patterns(".lock"))
+        yield MemoryStore(dest, create=False).index()
+
+
+@pytest.mark.parametrize(
+    ("view", "task", "category"),
+    [
+        ("mug_1", "hand the mug over to a person", "mug"),
+        ("mug/0", "hand the mug over to a person", "mug"),
+        ("pan_1", "hand over the pan", "pan"),
+        ("pan_1", "cook with the pan", "pan"),
+    ],
+)
+def test_real_scans_retrieve_an_entry_of_their_category_from_the_shipped_memory(
+    shared_data, shipped_index, minilm, view, task, category
+):
+    # RealSense mug_1 with the hand-over task retrieved bowl-handover when the shipped entries
+    # stored the bare verb's embedding (docs/benchmarks/retrieval.md); the pan had no entry
+    from fixtures.views import featurized
+
+    from grim.parts import PARTS
+
+    _, cloud = featurized(view)
+    res = retrieve(
+        shipped_index,
+        cloud.mean_feature(),
+        minilm.encode([task])[0],
+        feature_model=cloud.feature_model,
+        text_model=minilm.id,
+    )
+    category_of = {p.name: p.category for p in PARTS.values()}
+    assert category_of[res.best.object_name] == category, (res.best.entry_id, res.entry_ids[:4])
