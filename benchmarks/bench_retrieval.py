@@ -254,6 +254,27 @@ Memories: {memories}. {n_pairs} (view, task) pairs: every real mug, pan and spat
 
 {exact}
 
+## What is measured and why
+
+An entry's stored task embedding decides the task half of `S_joint`. Embedded as the bare task
+verb (`old`), every entry with that verb ("handover" is on 16 of the objects) gets the same task
+score for a query, so only the visual half can separate a mug's hand-over from a bowl's -- and
+the `visual only` rows show how weak the visual descriptor is on real scans (features lifted
+from a real image, or rendered from a real cloud, against features of the memory's rendered
+frames). `new` embeds each entry's task as the mean of the embeddings of the task and "<task>
+the <object>" (`grim.retrieve.entry_task_embedding`), so the task score also says which object
+the entry was taught on. `+centre` subtracts the memory's mean visual descriptor from both sides
+before the cosine (`retrieve(..., centre_visual=True)`); `/renders` takes the scene descriptor
+from rendered views of the real cloud instead of its real image.
+
+Memories other than `shipped` were built for the comparison with `python
+examples/build_default_memory.py --views 3 --partial --out DIR` (`partial`: the first memory's
+three frames at 40-62 deg elevation, with the pan and spatula entries) or are the store as
+first shipped (`first-shipped`: commit 35aa5ba's `memory_store`, partial and without pan or
+spatula entries).
+
+Pairs `new` still gets wrong on `shipped`: {still_wrong}.
+
 ## Every pair (the retrieved entry per method)
 
 {cases}
@@ -317,6 +338,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 wall=wall,
                 totals=md_table(*totals),
                 exact=md_table(*exact),
+                still_wrong=", ".join(
+                    f"{r['scene']} / {r['task']} -> `{r['entry']}`"
+                    for r in records
+                    if r["method"] == "new" and not r["ok"]
+                )
+                or "none",
                 cases=md_table(*cases),
             ),
             encoding="utf-8",
