@@ -257,7 +257,7 @@ Memories: {memories}. {n_pairs} (view, task) pairs: every real mug, pan and spat
 ## What is measured and why
 
 An entry's stored task embedding decides the task half of `S_joint`. Embedded as the bare task
-verb (`old`), every entry with that verb ("handover" is on 16 of the objects) gets the same task
+verb (`old`), every entry with that verb ("handover" is on every one of the 17 objects) gets the same task
 score for a query, so only the visual half can separate a mug's hand-over from a bowl's -- and
 the `visual only` rows show how weak the visual descriptor is on real scans (features lifted
 from a real image, or rendered from a real cloud, against features of the memory's rendered
