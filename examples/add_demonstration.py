@@ -2,12 +2,12 @@
 
     python examples/add_demonstration.py [--memory DIR]
 
-The default memory has no spatula. Asked to ``flip`` with the spatula of the example scene
-``spatula_and_bottle``, GRIM retrieves some other object's entry. This script
+The default memory has no pitcher. Asked to ``pour`` with the pitcher of the example scene
+``pitcher_and_mug``, GRIM retrieves some other object's entry. This script
 
 1. copies the shipped memory to a working folder (the shipped one is never modified; pass
    ``--memory`` to write into a store of your own instead),
-2. asks GRIM for a ``flip`` grasp on the spatula (before),
+2. asks GRIM for a ``pour`` grasp on the pitcher (before),
 3. makes a demonstration the way the studio's *Teach* panel does: a point on the handle, the
    gripper approaching along the inward surface normal there
    (:func:`grim.candidates.estimate_normals`), closing across the handle, opened to the
@@ -16,7 +16,7 @@ The default memory has no spatula. Asked to ``flip`` with the spatula of the exa
    :meth:`grim.memory.MemoryStore.add`,
 5. asks again (after): the new entry is retrieved and its grasp transferred.
 
-Where is "the handle"? In the studio you click it. Here the example scene knows the spatula's
+Where is "the handle"? In the studio you click it. Here the example scene knows the pitcher's
 pose and :mod:`grim.parts` knows its parts, so the script picks the handle's points that way --
 the one step that stands in for the click.
 """
@@ -41,9 +41,12 @@ from grim.io import SceneFrame, load_scene_folder
 from grim.memory import MemoryStore
 from grim.parts import part_of_point
 from grim.pipeline import Grim, Prediction
+from grim.retrieve import entry_task_embedding
 from grim.types import FeatureCloud, Grasp, MemoryEntry
 
-TASK = "flip"
+TASK = "pour"
+OBJECT = "pitcher"
+SCENE = "pitcher_and_mug"
 MARGIN = 0.008
 """Opening beyond the handle's width on each side (metres)."""
 
@@ -96,7 +99,7 @@ def report(label: str, scene: SceneFrame, pred: Prediction) -> None:
     chosen = part_in_object(scene, pred.chosen.pose[None, :3, 3])[0]
     print(
         f"{label:7s} retrieved {pred.retrieved_id!r} ({pred.entry.task!r} on a "
-        f"{pred.entry.object_name}); its grasp transferred to the spatula lands on the "
+        f"{pred.entry.object_name}); its grasp transferred to the {OBJECT} lands on the "
         f"{transferred}; the chosen {pred.chosen_from} grasp on the {chosen}"
     )
 
@@ -113,7 +116,7 @@ def main() -> None:
         shutil.copytree(ROOT / "memory_store", args.memory, ignore=shutil.ignore_patterns(".lock"))
     try:
         store = MemoryStore(args.memory, create=True)
-        scene = load_scene_folder(SCENES / "spatula_and_bottle")
+        scene = load_scene_folder(SCENES / SCENE)
         backbone = get_backbone(DEFAULT_BACKBONE)
         text_encoder = get_text_encoder(DEFAULT_TEXT_ENCODER)
         cloud = featurize_cloud(scene.target, backbone, views=[scene.view])
@@ -123,14 +126,16 @@ def main() -> None:
 
         grasp = demonstrate(scene, cloud, "handle")
         entry = MemoryEntry(
-            id=store.new_id("spatula"),
-            object_name="spatula",
+            id=store.new_id(OBJECT),
+            object_name=OBJECT,
             task=TASK,
             cloud=cloud.with_normals(estimate_normals(cloud.points)),
             grasp=grasp,
             source="expert_demo",
-            provenance="flip with a spatula held by its handle; added by examples/add_demonstration.py",
-            task_embedding=text_encoder.encode([TASK])[0],
+            provenance=(
+                f"{TASK} with a {OBJECT} held by its handle; added by examples/add_demonstration.py"
+            ),
+            task_embedding=entry_task_embedding(TASK, OBJECT, text_encoder),
             text_model=text_encoder.id,
         )
         store.add(entry)

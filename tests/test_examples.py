@@ -84,9 +84,9 @@ def test_add_demonstration_stores_an_entry_that_the_next_query_retrieves() -> No
     shipped = sorted(p.name for p in (ROOT / "memory_store" / "entries").iterdir())
     out = _run("add_demonstration.py")
     lines = {line.split()[0]: line for line in out.splitlines() if line.strip()}
-    assert "spatula" not in lines["before"].split("retrieved")[1].split()[0]
+    assert "pitcher" not in lines["before"].split("retrieved")[1].split()[0]
     added = lines["added"].split("'")[1]
-    assert added.startswith("spatula-")
+    assert added.startswith("pitcher-")
     assert f"retrieved '{added}'" in lines["after"]
     # the shipped memory was not touched
     assert sorted(p.name for p in (ROOT / "memory_store" / "entries").iterdir()) == shipped

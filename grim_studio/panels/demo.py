@@ -398,7 +398,7 @@ class DemoPanel(Panel):
         }
         if obj != entry.object_name:
             changes["object_name"] = obj
-        if task != entry.task:
+        if task != entry.task or obj != entry.object_name:  # the embedding holds both
             enc = services.models.text_encoder()
             with services.models.lock:
                 from grim.retrieve import entry_task_embedding

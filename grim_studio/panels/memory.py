@@ -185,7 +185,7 @@ class MemoryPanel(Panel):
         changes: dict[str, Any] = {}
         if obj != s.object_name:
             changes["object_name"] = obj
-        if task != s.task:
+        if task != s.task or obj != s.object_name:  # the embedding holds both
             changes["task"] = task
             enc = self.services.models.text_encoder()
             with self.services.models.lock:
