@@ -17,6 +17,7 @@ Threads: viser runs ``def`` callbacks on a thread pool, so
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ from typing import Any, TypeVar
 import viser
 
 from grim import InputError, MemoryStore, MemoryStoreError
+from grim_studio._guard import AccessGuard, is_loopback, start_viser
 
 log = logging.getLogger("grim_studio")
 
@@ -165,10 +167,12 @@ class StudioApp:
         server: viser.ViserServer,
         memory: SharedMemory,
         models: Models | None = None,
+        guard: AccessGuard | None = None,
     ) -> None:
         from grim_studio.panels.session import ClientSession
 
         self.config = config
+        self._guard = guard
         self.server = server
         self.memory = memory
         self.models = Models(config.backbone, config.text_model) if models is None else models
@@ -198,8 +202,15 @@ class StudioApp:
         return self.server.get_port()
 
     @property
+    def token(self) -> str | None:
+        """The secret every request must carry, or ``None`` (loopback-only studio)."""
+        return self._guard.token if self._guard is not None else None
+
+    @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        """The address to open; it carries ``?token=`` when one is required."""
+        base = f"http://{self.host}:{self.port}"
+        return base if self.token is None else f"{base}/?token={self.token}"
 
     # ---- sessions ------------------------------------------------------------------------
 
@@ -310,6 +321,7 @@ def create_app(
     task: str = "",
     host: str = "127.0.0.1",
     port: int = 8080,
+    token: str | None = None,
     read_only: bool = False,
     examples_dir: str | Path | None = None,
     backbone: str | None = None,
@@ -328,6 +340,8 @@ def create_app(
         task: task text pre-filled in the query panel.
         host: interface to bind; ``127.0.0.1`` keeps the studio local to this machine.
         port: TCP port; ``0`` picks a free one (see :attr:`StudioApp.port`).
+        token: a secret every request must carry (``?token=`` or the cookie the page sets);
+            generated with :func:`secrets.token_urlsafe` when ``host`` is not loopback.
         read_only: hide every control that writes to the memory.
         examples_dir: example scenes folder (default ``examples/scenes`` of the checkout).
         backbone: image backbone id (default: GRIM's offline default).
@@ -359,13 +373,18 @@ def create_app(
         max_display_points=int(max_display_points),
         poll_interval_s=float(poll_interval_s),
     )
+    if token is not None and not token:
+        raise InputError("token: must not be empty")
+    if token is None and not is_loopback(host):
+        token = secrets.token_urlsafe(24)
     memory = SharedMemory(config.memory_dir, read_only=read_only)
-    server = viser.ViserServer(host=host, port=port, label="GRIM Studio", verbose=verbose)
+    guard = AccessGuard(host, token)
+    server = start_viser(guard, host=host, port=port, label="GRIM Studio", verbose=verbose)
     try:
         server.gui.configure_theme(
             show_share_button=False, control_width="large", brand_color=(34, 110, 180)
         )
-        app = StudioApp(config, server, memory, models)
+        app = StudioApp(config, server, memory, models, guard)
     except Exception:
         server.stop()
         raise

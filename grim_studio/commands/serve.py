@@ -2,21 +2,12 @@
 
 from __future__ import annotations
 
-import ipaddress
 from pathlib import Path
 
 import click
 
+from grim_studio._guard import is_loopback
 from grim_studio.commands._common import memory_option
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 @click.command("serve")
@@ -32,7 +23,7 @@ def _is_loopback(host: str) -> bool:
     "--host",
     default="127.0.0.1",
     show_default=True,
-    help="Interface to bind (the studio has no login).",
+    help="Interface to bind; beyond loopback every request must carry a secret token.",
 )
 @click.option(
     "--port",
@@ -40,6 +31,13 @@ def _is_loopback(host: str) -> bool:
     default=8080,
     show_default=True,
     help="TCP port (0: any free).",
+)
+@click.option(
+    "--token",
+    envvar="GRIM_STUDIO_TOKEN",
+    default=None,
+    help="Secret the studio's URL must carry [default: random when --host is not loopback; "
+    "env GRIM_STUDIO_TOKEN].",
 )
 @click.option("--read-only", is_flag=True, help="Hide every control that writes to the memory.")
 @click.option(
@@ -69,6 +67,7 @@ def serve(
     task: str,
     host: str,
     port: int,
+    token: str | None,
     read_only: bool,
     examples_dir: Path | None,
     backbone: str | None,
@@ -78,9 +77,10 @@ def serve(
     """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
     from grim_studio.app import create_app
 
-    if not _is_loopback(host):
+    if not is_loopback(host):
         click.echo(
-            f"warning: binding {host}: anyone who can reach this machine can use the studio"
+            f"warning: binding {host}: anyone who can reach this machine and knows the token can"
+            " use the studio"
             + ("" if read_only else " and change the memory (consider --read-only)"),
             err=True,
         )
@@ -90,6 +90,7 @@ def serve(
         task=task,
         host=host,
         port=port,
+        token=token,
         read_only=read_only,
         examples_dir=examples_dir,
         backbone=backbone,
