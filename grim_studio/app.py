@@ -20,7 +20,7 @@ import logging
 import secrets
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +52,8 @@ class StudioConfig:
         text_model: text encoder id used to embed task texts.
         max_display_points: clouds above this are drawn from a subset (display only).
         poll_interval_s: how often the memory store is checked for writes by other processes.
+        allowed_paths: extra folders (or files) whose paths the browser may name (``--allow-path``);
+            the examples, the memory folder and ``scene`` are always allowed.
     """
 
     memory_dir: Path
@@ -63,6 +65,12 @@ class StudioConfig:
     text_model: str | None = None
     max_display_points: int = 100_000
     poll_interval_s: float = 1.0
+    allowed_paths: tuple[Path, ...] = ()
+
+    def path_roots(self) -> tuple[Path, ...]:
+        """Every folder or file the browser may name: examples, memory, scene, allowed paths."""
+        scene = () if self.scene is None else (self.scene,)
+        return (self.examples_dir, self.memory_dir, *scene, *self.allowed_paths)
 
 
 class SharedMemory:
@@ -328,6 +336,7 @@ def create_app(
     text_model: str | None = None,
     max_display_points: int = 100_000,
     poll_interval_s: float = 1.0,
+    allow_paths: Sequence[str | Path] = (),
     models: Models | None = None,
     preload_models: bool = False,
     verbose: bool = False,
@@ -348,6 +357,8 @@ def create_app(
         text_model: text encoder id (default: GRIM's offline default).
         max_display_points: display-only downsampling threshold.
         poll_interval_s: how often to look for writes by other processes.
+        allow_paths: more folders whose files the browser may load by path (the examples, the
+            memory folder and ``scene`` always may; nothing else).
         models: share already loaded models (tests); by default the app loads its own.
         preload_models: load the backbone and text encoder in a background thread now, so
             the first query does not wait for them.
@@ -362,6 +373,9 @@ def create_app(
     scene_path = None if scene is None else Path(scene)
     if scene_path is not None and not scene_path.exists():
         raise InputError(f"scene: {scene_path} does not exist")
+    for extra in allow_paths:
+        if not Path(extra).exists():
+            raise InputError(f"allow_paths: {extra} does not exist")
     config = StudioConfig(
         memory_dir=Path(memory_dir),
         scene=scene_path,
@@ -372,6 +386,7 @@ def create_app(
         text_model=text_model,
         max_display_points=int(max_display_points),
         poll_interval_s=float(poll_interval_s),
+        allowed_paths=tuple(Path(p) for p in allow_paths),
     )
     if token is not None and not token:
         raise InputError("token: must not be empty")

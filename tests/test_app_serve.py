@@ -29,7 +29,16 @@ def _cli() -> click.Group:
 def test_help_lists_the_options() -> None:
     result = CliRunner().invoke(_cli(), ["serve", "--help"])
     assert result.exit_code == 0, result.output
-    for opt in ("--memory", "--scene", "--task", "--host", "--port", "--token", "--read-only"):
+    for opt in (
+        "--memory",
+        "--scene",
+        "--task",
+        "--host",
+        "--port",
+        "--token",
+        "--allow-path",
+        "--read-only",
+    ):
         assert opt in result.output
     assert "127.0.0.1" in result.output
 

@@ -2,18 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
+import numpy as np
 import pytest
 import viser
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from grim_studio.app import StudioApp, create_app
+from grim.errors import InputError, LoadError
+from grim_studio.app import StudioApp, StudioConfig, create_app
+from grim_studio.panels.services import OUTSIDE_ROOTS, ServerPaths
 
 PROTOCOL = f"viser-v{viser.__version__}"
 
@@ -116,3 +122,94 @@ def test_binding_beyond_loopback_generates_a_token(tmp_path: Path) -> None:
         assert _ws_status(app, origin="http://evil.example", path=f"/?token={app.token}") == 403
     finally:
         app.stop()
+
+
+# ---- item 2: paths typed in the browser -------------------------------------------------------
+
+
+def _scene_panel_stub(config: StudioConfig, **fields: str) -> Any:
+    """Just what ScenePanel's loaders read before touching the GUI: the allowed paths and
+    the RGB-D fields."""
+    stub = SimpleNamespace(server_paths=ServerPaths(config.path_roots()))
+    for name, value in fields.items():
+        setattr(stub, name, SimpleNamespace(value=value))
+    stub.depth_scale = SimpleNamespace(value=1000.0)
+    return stub
+
+
+@pytest.fixture
+def confined(tmp_path: Path) -> StudioConfig:
+    examples = tmp_path / "examples"
+    examples.mkdir()
+    np.save(examples / "ok.npy", np.random.default_rng(0).normal(size=(50, 3)))
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "secret.json").write_text('{"aws_key": "AKIA-TOP-SECRET", "fx": "hunter2"}')
+    np.save(outside / "cloud.npy", np.zeros((50, 3)))
+    (examples / "link.npy").symlink_to(outside / "cloud.npy")
+    return StudioConfig(memory_dir=tmp_path / "mem", examples_dir=examples)
+
+
+def test_a_path_outside_the_allowed_folders_gets_one_answer(
+    confined: StudioConfig, tmp_path: Path
+) -> None:
+    paths = ServerPaths(confined.path_roots())
+    answers = set()
+    for text in (
+        "/etc/passwd",  # exists
+        "/etc/no-such-file",  # does not
+        str(tmp_path / "outside" / "cloud.npy"),
+        str(confined.examples_dir / ".." / "outside" / "cloud.npy"),  # climbs out
+        str(confined.examples_dir / "link.npy"),  # a symlink inside pointing outside
+    ):
+        with pytest.raises(InputError) as err:
+            paths.check(text)
+        answers.add(str(err.value))
+    assert answers == {f"path: {OUTSIDE_ROOTS}"}
+    assert paths.check(confined.examples_dir / "ok.npy") == (confined.examples_dir / "ok.npy")
+
+
+def test_the_scene_panel_loads_only_inside_the_allowed_folders(
+    confined: StudioConfig, tmp_path: Path
+) -> None:
+    from grim_studio.panels.scene import ScenePanel
+
+    with pytest.raises(InputError, match="not inside an allowed folder"):
+        ScenePanel.load_path(_scene_panel_stub(confined), Path("/etc/passwd"))
+    secret = str(tmp_path / "outside" / "secret.json")
+    rgbd = _scene_panel_stub(
+        confined,
+        rgb_path=str(confined.examples_dir / "ok.npy"),
+        depth_path=str(confined.examples_dir / "ok.npy"),
+        intrinsics=secret,
+    )
+    with pytest.raises(InputError, match="intrinsics: not inside an allowed folder"):
+        ScenePanel._on_load_rgbd(rgbd, None)
+    rgbd.rgb_path.value = "/etc/hostname"
+    with pytest.raises(InputError, match="colour image: not inside an allowed folder"):
+        ScenePanel._on_load_rgbd(rgbd, None)
+
+
+def test_allow_path_and_the_scene_widen_the_roots(confined: StudioConfig, tmp_path: Path) -> None:
+    outside = tmp_path / "outside" / "cloud.npy"
+    wider = dataclasses.replace(confined, allowed_paths=(tmp_path / "outside",))
+    assert ServerPaths(wider.path_roots()).check(outside) == outside
+    with_scene = dataclasses.replace(confined, scene=outside)
+    assert ServerPaths(with_scene.path_roots()).check(outside) == outside
+    assert ServerPaths(confined.path_roots()).check(confined.memory_dir / "x") is not None
+
+
+def test_a_json_passed_as_intrinsics_is_never_echoed(tmp_path: Path) -> None:
+    from grim.io import load_intrinsics
+
+    for doc in (
+        '{"aws_key": "AKIA-TOP-SECRET"}',  # no fx/fy/cx/cy: the keys present stay unsaid
+        '{"fx": "AKIA-TOP-SECRET", "fy": 1, "cx": 1, "cy": 1}',  # not a number: unsaid too
+        '{"K": "AKIA-TOP-SECRET"}',
+        '["AKIA-TOP-SECRET"]',
+    ):
+        path = tmp_path / "k.json"
+        path.write_text(doc)
+        with pytest.raises(LoadError) as err:
+            load_intrinsics(path)
+        assert "AKIA" not in str(err.value) and "aws_key" not in str(err.value), err.value

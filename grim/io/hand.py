@@ -14,6 +14,7 @@ The order is MediaPipe / OpenPose's (see :mod:`grim.hand`).
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +48,7 @@ def _from_json(doc: Any, label: str) -> np.ndarray:
     try:
         return np.asarray(rows, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise LoadError(f"{label}: keypoints must be lists of 3 numbers ({exc})") from exc
+        raise LoadError(f"{label}: keypoints must be lists of 3 numbers") from exc
 
 
 def load_hand_keypoints(path: PathLike, *, name: str | None = None) -> np.ndarray:
@@ -77,7 +78,10 @@ def load_hand_keypoints(path: PathLike, *, name: str | None = None) -> np.ndarra
         except LoadError:
             raise
         except (OSError, ValueError, UnicodeDecodeError) as exc:
-            raise LoadError(f"{label}: cannot read hand keypoints ({exc})") from exc
+            # Never quote the file's text: say where, not what.
+            where = re.search(r"row (\d+)", str(exc)) if isinstance(exc, ValueError) else None
+            at = f" (a value that is not a number in data row {int(where[1]) + 1})" if where else ""
+            raise LoadError(f"{label}: cannot read hand keypoints{at}") from exc
     check_numeric(arr, label, "hand keypoints")
     if arr.shape == (1, N_KEYPOINTS, 3):
         arr = arr[0]

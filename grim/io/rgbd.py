@@ -163,12 +163,13 @@ def load_intrinsics(intrinsics: np.ndarray | PathLike) -> np.ndarray:
             return _intrinsics_from_array(load_npy(p, label), label)
         if p.suffix.lower() == ".json":
             check_exists(p, label)
+            # Messages never quote the file (keys, values): it may be any file on the server.
             try:
                 doc = json.loads(p.read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise LoadError(f"{label}: not valid JSON ({exc})") from exc
+                raise LoadError(f"{label}: not valid JSON") from exc
             if not isinstance(doc, dict):
-                raise LoadError(f"{label}: expected a JSON object with fx, fy, cx, cy")
+                raise LoadError(f"{label}: expected a JSON object with fx, fy, cx, cy (or K)")
             try:
                 if "K" in doc:
                     vals = np.asarray(doc["K"], dtype=np.float64)
@@ -177,11 +178,11 @@ def load_intrinsics(intrinsics: np.ndarray | PathLike) -> np.ndarray:
                     if missing:
                         raise LoadError(
                             f"{label}: missing key(s) {', '.join(missing)} "
-                            f"(has: {', '.join(sorted(doc)) or 'nothing'})"
+                            "(expected fx, fy, cx, cy or K)"
                         )
                     vals = np.asarray([doc[k] for k in ("fx", "fy", "cx", "cy")], np.float64)
             except (TypeError, ValueError) as exc:
-                raise LoadError(f"{label}: intrinsics must be numbers ({exc})") from exc
+                raise LoadError(f"{label}: intrinsics must be numbers") from exc
             return _intrinsics_from_array(vals, label)
         raise LoadError(f"{label}: intrinsics file must be .npy or .json")
     arr = np.asarray(intrinsics)

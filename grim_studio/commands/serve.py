@@ -48,6 +48,14 @@ from grim_studio.commands._common import memory_option
     help="Folder of example scenes for the Scene tab [default: examples/scenes].",
 )
 @click.option(
+    "--allow-path",
+    "allow_paths",
+    multiple=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="A folder whose files the browser may load by path (repeatable); the examples, the "
+    "memory folder and --scene always may, nothing else.",
+)
+@click.option(
     "--backbone",
     default=None,
     help="Image backbone for scene features [default: GRIM's offline default].",
@@ -70,6 +78,7 @@ def serve(
     token: str | None,
     read_only: bool,
     examples_dir: Path | None,
+    allow_paths: tuple[Path, ...],
     backbone: str | None,
     text_model: str | None,
     preload: bool,
@@ -93,6 +102,7 @@ def serve(
         token=token,
         read_only=read_only,
         examples_dir=examples_dir,
+        allow_paths=allow_paths,
         backbone=backbone,
         text_model=text_model,
         preload_models=preload,

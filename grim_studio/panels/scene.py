@@ -22,7 +22,7 @@ from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import pick_point, wxyz_position_to_pose
 from grim_studio.panels.base import Panel, Services, setv
-from grim_studio.panels.services import scene_viewpoint
+from grim_studio.panels.services import ServerPaths, scene_viewpoint
 from grim_studio.state import SceneState
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npz", ".npy")
@@ -83,6 +83,7 @@ class ScenePanel(Panel):
         gui = services.client.gui
         cb = services.callback
         self.examples = list_examples(services.config.examples_dir)
+        self.server_paths = ServerPaths(services.config.path_roots())
 
         with gui.add_folder("Load a scene"):
             names = [p.name for p in self.examples] or ["(no example scenes yet)"]
@@ -144,11 +145,13 @@ class ScenePanel(Panel):
         return names.index(self.example.value)
 
     def load_path(self, path: Path) -> None:
-        """Load a cloud file, or an RGB-D frame folder (an example scene), from the server."""
+        """Load a cloud file, or an RGB-D frame folder (an example scene), from the server;
+        only inside the allowed folders (:class:`ServerPaths`)."""
         from grim.io import load_cloud, load_scene_folder
 
         if not str(path) or str(path) == ".":
             raise InputError("path: type the path of a cloud file or an RGB-D frame folder")
+        path = self.server_paths.check(path)
         if not path.exists():
             raise LoadError(f"{path}: no such file or folder")
         if path.is_dir():
@@ -189,10 +192,15 @@ class ScenePanel(Panel):
         rgb, depth = Path(self.rgb_path.value.strip()), Path(self.depth_path.value.strip())
         if not str(rgb) or not str(depth) or str(rgb) == "." or str(depth) == ".":
             raise InputError("RGB-D: give the colour image and the depth file")
+        rgb = self.server_paths.check(rgb, "colour image")
+        depth = self.server_paths.check(depth, "depth")
+        intrinsics = parse_intrinsics(self.intrinsics.value)
+        if isinstance(intrinsics, str):
+            intrinsics = str(self.server_paths.check(intrinsics, "intrinsics"))
         view = load_rgbd(
             rgb,
             depth,
-            parse_intrinsics(self.intrinsics.value),
+            intrinsics,
             depth_scale=float(self.depth_scale.value),
         )
         cloud, _pixels = rgbd_to_cloud(view)

@@ -5,6 +5,7 @@
 * :class:`SceneView` -- the scene cloud node at ``/scene/cloud`` and its colours;
 * :class:`SceneClicks` -- which panel hears clicks in the 3D view;
 * :func:`run_grim` -- GRIM's pipeline for a query from a chosen memory entry;
+* :class:`ServerPaths` -- which folders a path typed in the browser may name;
 * :func:`scene_viewpoint` -- the camera centre of the scene's RGB-D view (the sampler's and the
   segmentation's viewpoint).
 
@@ -19,6 +20,7 @@ import time
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -47,6 +49,32 @@ PCA = "PCA features"
 SCENE_NODE = "/scene/cloud"
 
 AddCloud = Callable[..., viser.PointCloudHandle]
+
+OUTSIDE_ROOTS = "not inside an allowed folder (the server's --allow-path option adds folders)"
+"""The one answer for a path outside the roots: the same whether it exists or not, so the
+browser learns nothing about the server's files."""
+
+
+class ServerPaths:
+    """The folders (and files) a path typed in the browser may name, symlinks resolved.
+
+    The studio reads files on the server for whoever holds the page; confining them to the
+    examples, the memory folder, the ``--scene`` and each ``--allow-path`` keeps it from reading
+    anything else (``/etc/...``, ``~/.ssh``) or telling whether it exists.
+    """
+
+    def __init__(self, roots: tuple[Path, ...]) -> None:
+        self.roots = tuple(Path(r).resolve() for r in roots)
+
+    def check(self, text: str | Path, what: str = "path") -> Path:
+        """The resolved path named by ``text``; :class:`InputError` when it is outside."""
+        try:
+            path = Path(text).expanduser().resolve()
+        except (OSError, RuntimeError, ValueError) as exc:  # a symlink loop, a NUL byte
+            raise InputError(f"{what}: {OUTSIDE_ROOTS}") from exc
+        if not any(path == r or r in path.parents for r in self.roots):
+            raise InputError(f"{what}: {OUTSIDE_ROOTS}")
+        return path
 
 
 class SceneFeatures:

@@ -142,11 +142,16 @@ def examples_dir() -> Path:
 
 @pytest.fixture
 def studio(
-    browser: Any, memory_dir: Path, examples_dir: Path, models: Any, artifacts: Path
+    browser: Any,
+    memory_dir: Path,
+    examples_dir: Path,
+    models: Any,
+    artifacts: Path,
+    tmp_path: Path,
 ) -> Iterator[Callable[..., list[Any]]]:
     """Start the studio for one test: ``studio(prefix, tabs=1, **create_app options)`` serves
     this test's memory copy and the example scenes (on a free port, with the shared models and
-    the test display budget), opens ``tabs`` pages on it and returns one open ``StudioDriver``
+    the test display budget; the test's ``tmp_path`` is an allowed path), opens ``tabs`` pages on it and returns one open ``StudioDriver``
     per page (the server built its panels; ``driver.opened_s`` says how long that took). Pages
     and servers are closed after the test."""
     from grim_studio.app import create_app
@@ -162,6 +167,7 @@ def studio(
             "examples_dir": examples_dir,
             "models": models,
             "max_display_points": DISPLAY_POINTS,
+            "allow_paths": (tmp_path,),
             **options,
         }
         app = create_app(memory_dir, **kwargs)

@@ -22,3 +22,12 @@ def test_the_token_url_opens_the_studio_and_the_bare_address_is_refused(
         assert response is not None and response.status == 403
     finally:
         page.close()
+
+
+def test_a_path_outside_the_allowed_folders_is_refused_in_the_browser(studio: Any) -> None:
+    (d,) = studio("outside-path")
+    d.tab("Scene")
+    d.fill("Path", "/etc/passwd")
+    d.click("Load path")
+    d.wait_text("not inside an allowed folder")
+    assert d.session.scene is None
