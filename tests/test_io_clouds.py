@@ -318,3 +318,172 @@ def test_npz_named_npy_is_explained(tmp_path: Path) -> None:
     (tmp_path / "wrong.npz").rename(tmp_path / "wrong.npy")
     with pytest.raises(LoadError, match=r"wrong\.npy: is a \.npz archive"):
         load_cloud(tmp_path / "wrong.npy")
+
+
+# ---- issue 12: declared sizes are checked before anything is allocated -----------------------
+
+
+@pytest.fixture
+def no_open3d_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fail the test if open3d is asked to read: the header check must refuse first."""
+    import open3d as o3d
+
+    def refuse(*_a: object, **_k: object) -> None:
+        raise AssertionError("open3d was asked to read a file the header check should refuse")
+
+    monkeypatch.setattr(o3d.io, "read_point_cloud", refuse)
+
+
+def test_an_npy_header_declaring_a_trillion_rows_is_refused_before_allocating(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "huge.npy"
+    with open(path, "wb") as fh:
+        header = {"descr": "<f8", "fortran_order": False, "shape": (10**12, 3)}
+        np.lib.format.write_array_header_1_0(fh, header)
+        fh.write(b"\0" * 240)
+    assert path.stat().st_size < 400
+    with pytest.raises(LoadError, match=r"huge\.npy: declares a 1000000000000x3 array"):
+        load_cloud(path)
+
+
+def test_a_short_npy_is_refused_from_its_header(tmp_path: Path) -> None:
+    path = tmp_path / "short.npy"
+    with open(path, "wb") as fh:
+        np.lib.format.write_array_header_1_0(
+            fh, {"descr": "<f8", "fortran_order": False, "shape": (1000, 3)}
+        )
+        fh.write(b"\0" * 100)
+    with pytest.raises(LoadError, match=r"short\.npy: .*truncated .*24,000 data bytes"):
+        load_cloud(path)
+
+
+def test_a_binary_ply_declaring_1e8_vertices_in_6_kb_is_refused_before_reading(
+    tmp_path: Path, no_open3d_read: None
+) -> None:
+    path = tmp_path / "liar.ply"
+    head = b"ply\nformat binary_little_endian 1.0\nelement vertex 100000000\n"
+    head += b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    path.write_bytes(head + b"\0" * 6000)
+    with pytest.raises(LoadError, match=r"liar\.ply: truncated: the header declares 100,000,000"):
+        load_cloud(path)
+
+
+def test_a_ply_over_the_point_limit_is_refused(
+    tmp_path: Path, no_open3d_read: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import grim.io.clouds as clouds
+
+    monkeypatch.setattr(clouds, "MAX_POINTS", 10)
+    path = tmp_path / "big.ply"
+    head = b"ply\nformat binary_little_endian 1.0\nelement vertex 11\n"
+    head += b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    path.write_bytes(head + b"\0" * (11 * 12))
+    with pytest.raises(LoadError, match=r"big\.ply: 11 vertices is over the 10 point limit"):
+        load_cloud(path)
+
+
+@pytest.mark.parametrize("kind", ["binary", "ascii", "binary_compressed"])
+def test_a_pcd_declaring_more_points_than_it_holds_is_refused(
+    tmp_path: Path, no_open3d_read: None, kind: str
+) -> None:
+    path = tmp_path / "liar.pcd"
+    head = (
+        "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"WIDTH 100000000\nHEIGHT 1\nPOINTS 100000000\nDATA {kind}\n"
+    ).encode()
+    body = b"0 0 0\n" * 10 if kind == "ascii" else b"\x10\0\0\0\0\0\0\x10" + b"\0" * 500
+    path.write_bytes(head + body)
+    with pytest.raises(LoadError, match=r"liar\.pcd: (truncated|the compressed data)"):
+        load_cloud(path)
+
+
+def _zip_declaring(path: Path, sizes: dict[str, int]) -> None:
+    """A real ``.npz`` whose zip directory then claims each member is ``sizes[name]`` bytes."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name in sizes:
+            with zf.open(name, "w") as fh:
+                np.lib.format.write_array(fh, np.zeros((4, 3)))
+    data = bytearray(path.read_bytes())
+    at = data.find(b"PK\x01\x02")
+    while at >= 0:
+        name_len = struct.unpack_from("<H", data, at + 28)[0]
+        name = data[at + 46 : at + 46 + name_len].decode()
+        struct.pack_into("<I", data, at + 24, sizes[name])  # uncompressed size
+        at = data.find(b"PK\x01\x02", at + 1)
+    path.write_bytes(bytes(data))
+
+
+def test_an_npz_zip_bomb_is_refused_from_its_directory(tmp_path: Path) -> None:
+    path = tmp_path / "bomb.npz"
+    _zip_declaring(path, {"points.npy": 0xF0000000, "colors.npy": 0xF0000000})
+    assert path.stat().st_size < 2000
+    with pytest.raises(LoadError, match=r"bomb\.npz: its arrays declare 8,053,063,680 bytes"):
+        load_cloud(path)
+
+
+def test_an_npz_member_whose_header_lies_is_refused_before_decompressing(tmp_path: Path) -> None:
+    import zipfile
+
+    path = tmp_path / "liar.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("points.npy", "w") as fh:
+            np.lib.format.write_array_header_1_0(
+                fh, {"descr": "<f8", "fortran_order": False, "shape": (10**8, 3)}
+            )
+            fh.write(b"\0" * 64)
+    with pytest.raises(LoadError, match=r"liar\.npz\['points'\]: the header declares"):
+        load_cloud(path)
+
+
+# ---- issue 12: a malformed number is an error naming the line, never a zero ------------------
+
+_PLY_ASCII_HEAD = (
+    "ply\nformat ascii 1.0\ncomment made by hand\nelement vertex 4\n"
+    "property float x\nproperty float y\nproperty float z\nend_header\n"
+)
+_PCD_ASCII_HEAD = (
+    "# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+    "WIDTH 4\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\nDATA ascii\n"
+)
+
+
+@pytest.mark.parametrize(
+    ("rows", "line", "what"),
+    [
+        (["0 0 0", "abc 0 0", "1 1 1", "2 2 2"], 2, "is not 3 numbers"),
+        (["0 0 0", "1 1 1", "2 2 2", "3 0x 3"], 4, "is not 3 numbers"),
+        (["0 0 0", "1 1 1", "2 2", "3 3 3"], 3, "is not 3 numbers"),
+        (["0 0 0", "1 nan 1", "2 2 2", "3 3 3"], 2, "holds a NaN or infinite value"),
+    ],
+)
+@pytest.mark.parametrize("fmt", ["ply", "pcd"])
+def test_a_bad_number_in_an_ascii_cloud_names_its_line(
+    tmp_path: Path, fmt: str, rows: list[str], line: int, what: str
+) -> None:
+    head = _PLY_ASCII_HEAD if fmt == "ply" else _PCD_ASCII_HEAD
+    path = tmp_path / f"bad.{fmt}"
+    path.write_text(head + "\n".join(rows) + "\n")
+    n_head = head.count("\n")
+    kind = "vertex" if fmt == "ply" else "point"
+    with pytest.raises(LoadError, match=rf"bad\.{fmt}: {kind} at line {n_head + line} {what}"):
+        load_cloud(path)
+
+
+def test_an_error_never_quotes_the_bad_token(tmp_path: Path) -> None:
+    path = tmp_path / "bad.ply"
+    path.write_text(_PLY_ASCII_HEAD + "0 0 0\nSECRET 0 0\n1 1 1\n2 2 2\n")
+    with pytest.raises(LoadError) as err:
+        load_cloud(path)
+    assert "SECRET" not in str(err.value)
+
+
+def test_a_good_ascii_cloud_still_loads(tmp_path: Path) -> None:
+    for fmt, head in (("ply", _PLY_ASCII_HEAD), ("pcd", _PCD_ASCII_HEAD)):
+        path = tmp_path / f"ok.{fmt}"
+        path.write_text(head + "0 0 0\n1 1 1\n\n2 2 2\n-3.5e-1 3 3\n")
+        cloud = load_cloud(path)
+        np.testing.assert_allclose(cloud.points[-1], [-0.35, 3, 3], rtol=1e-6)

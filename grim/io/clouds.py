@@ -10,17 +10,23 @@ optional ``colors`` (or ``rgb``) ``(N, 3)``, ``normals`` ``(N, 3)``, ``features`
 
 from __future__ import annotations
 
+import io
+import struct
 import tempfile
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from grim._atomic import atomic_target
 from grim.errors import InputError, LoadError
 from grim.io._files import (
+    MAX_POINTS,
     PathLike,
     as_load_error,
     check_exists,
+    check_file_size,
     check_numeric,
     check_suffix,
     label_of,
@@ -135,71 +141,163 @@ _PLY_SIZES = {
 }  # fmt: skip
 
 
-def _truncation(path: Path, suffix: str) -> str | None:
-    """Why a PLY/PCD file is shorter than its header says (``None`` if it looks whole or
-    cannot be told). open3d pads a short file with zeros instead of failing, so we check."""
-    data = path.read_bytes()
-    marker = b"end_header" if suffix == ".ply" else b"\nDATA"
-    cut = data.find(marker)
-    if cut < 0:
-        return None
-    eol = data.find(b"\n", cut + 1)
+def _numbers(lines: list[tuple[int, bytes]], n_values: int, label: str, what: str) -> None:
+    """Every line holds ``n_values`` finite numbers, or a :class:`LoadError` naming the first
+    line that does not (open3d would store zeros for it). Never quotes the file's text."""
+
+    def first_bad() -> int:
+        for no, ln in lines:
+            words = ln.split()
+            try:
+                if len(words) != n_values or not all(np.isfinite([float(w) for w in words])):
+                    return no
+            except ValueError:
+                return no
+        return lines[0][0]
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            text = b"\n".join(ln for _no, ln in lines)
+            arr = np.loadtxt(io.BytesIO(text), dtype=np.float64, ndmin=2, comments=None)
+    except ValueError as exc:
+        raise LoadError(f"{label}: {what} at line {first_bad()} is not {n_values} numbers") from exc
+    if arr.shape[1] != n_values:
+        raise LoadError(f"{label}: {what} at line {first_bad()} is not {n_values} numbers")
+    finite = np.isfinite(arr).all(axis=1)
+    if not finite.all():
+        bad = lines[int(np.argmin(finite))][0]
+        raise LoadError(f"{label}: {what} at line {bad} holds a NaN or infinite value")
+
+
+def _text_lines(body: bytes, first_line: int) -> list[tuple[int, bytes]]:
+    """The non-blank lines of ``body`` with their line numbers in the file."""
+    return [(no, ln) for no, ln in enumerate(body.split(b"\n"), first_line) if ln.strip()]
+
+
+def _check_ply(data: bytes, label: str) -> None:
+    cut = data.find(b"end_header")
+    eol = data.find(b"\n", cut + 1) if cut >= 0 else -1
     if eol < 0:
-        return None  # no data at all: open3d reads no points and that is reported
+        return  # no header or no data: open3d reads no points and that is reported
     header = data[: eol + 1].decode("ascii", "replace").splitlines()
     body = data[eol + 1 :]
-    if suffix == ".ply":
-        fmt, count, rec, first = "", 0, 0, True
-        for line in header:
-            w = line.split()
-            if w[:1] == ["format"] and len(w) >= 2:
-                fmt = w[1]
-            elif w[:1] == ["element"] and len(w) == 3:
-                if count:  # the vertex element is done
-                    first = False
-                    break
-                if w[1] != "vertex":
-                    return None  # vertices not first: no cheap check
-                count = int(w[2]) if w[2].isdigit() else 0
-            elif w[:1] == ["property"] and count and first:
-                if w[1] == "list" or w[1] not in _PLY_SIZES:
-                    return None
-                rec += _PLY_SIZES[w[1]]
-        if not count:
-            return None
-        if fmt == "ascii":
-            have = sum(1 for ln in body.splitlines() if ln.strip())
-            return None if have >= count else f"{have} of {count} vertex lines"
-        need = count * rec
-        return None if len(body) >= need else f"{len(body)} of {need} vertex bytes"
+    fmt = ""
+    # (name, count, fixed bytes per record, value lines for ascii, has a list property)
+    elements: list[list[Any]] = []
+    for line in header:
+        w = line.split()
+        if w[:1] == ["format"] and len(w) >= 2:
+            fmt = w[1]
+        elif w[:1] == ["element"]:
+            if len(w) != 3 or not w[2].isdigit():
+                raise LoadError(f"{label}: bad PLY header (an element without a count)")
+            elements.append([w[1], int(w[2]), 0, 0, False])
+        elif w[:1] == ["property"] and elements:
+            el = elements[-1]
+            if len(w) >= 5 and w[1] == "list":
+                if w[2] not in _PLY_SIZES or w[3] not in _PLY_SIZES:
+                    raise LoadError(f"{label}: bad PLY header (unknown list type)")
+                el[2] += _PLY_SIZES[w[2]]  # an empty list: just its length
+                el[4] = True
+            elif len(w) >= 3 and w[1] in _PLY_SIZES:
+                el[2] += _PLY_SIZES[w[1]]
+                el[3] += 1
+            else:
+                raise LoadError(f"{label}: bad PLY header (unknown property type)")
+    n_vertex = next((el[1] for el in elements if el[0] == "vertex"), 0)
+    if fmt == "ascii":
+        lines = _text_lines(body, len(header) + 1)
+        need = sum(el[1] for el in elements)
+        if len(lines) < need:
+            raise LoadError(
+                f"{label}: truncated: the header declares {need:,} element lines, the file "
+                f"holds {len(lines):,}"
+            )
+    else:
+        need = sum(el[1] * el[2] for el in elements)
+        if len(body) < need:
+            raise LoadError(
+                f"{label}: truncated: the header declares {n_vertex:,} vertices "
+                f"({need:,} bytes at least), the file holds {len(body):,} bytes after it"
+            )
+    if n_vertex > MAX_POINTS:
+        raise LoadError(f"{label}: {n_vertex:,} vertices is over the {MAX_POINTS:,} point limit")
+    if fmt == "ascii":
+        first = 0
+        for name, count, _rec, n_values, has_list in elements:
+            if name == "vertex" and not has_list and count:
+                _numbers(lines[first : first + count], n_values, label, "vertex")
+            first += count
+
+
+def _check_pcd(data: bytes, label: str) -> None:
+    cut = data.find(b"\nDATA")
+    eol = data.find(b"\n", cut + 1) if cut >= 0 else -1
+    if eol < 0:
+        return
+    header = data[: eol + 1].decode("ascii", "replace").splitlines()
+    body = data[eol + 1 :]
     fields: dict[str, list[str]] = {}
     for line in header:
         w = line.split()
-        if w:
+        if w and not w[0].startswith("#"):
             fields[w[0].upper()] = w[1:]
-    pts = fields.get("POINTS", [""])[0]
+    try:
+        count = int(fields["POINTS"][0])
+        width, height = int(fields.get("WIDTH", ["0"])[0]), int(fields.get("HEIGHT", ["1"])[0])
+        sizes = [int(v) for v in fields["SIZE"]]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    except (KeyError, IndexError, ValueError) as exc:
+        raise LoadError(f"{label}: bad PCD header (POINTS, WIDTH, HEIGHT, SIZE or COUNT)") from exc
+    if min(count, width, height, *sizes, *counts) < 0:
+        raise LoadError(f"{label}: bad PCD header (a negative size)")
     kind = fields.get("DATA", [""])[0].lower()
-    if not pts.isdigit():
-        return None
-    count = int(pts)
+    rec = sum(a * b for a, b in zip(sizes, counts, strict=False))
+    declared = max(count, width * height)
     if kind == "ascii":
-        have = sum(1 for ln in body.splitlines() if ln.strip())
-        return None if have >= count else f"{have} of {count} point lines"
-    if kind == "binary":
-        try:
-            rec = sum(
-                int(a) * int(b)
-                for a, b in zip(fields["SIZE"], fields.get("COUNT", ["1"] * 99), strict=False)
+        lines = _text_lines(body, len(header) + 1)
+        if len(lines) < count:
+            raise LoadError(
+                f"{label}: truncated: the header declares {count:,} point lines, the file "
+                f"holds {len(lines):,}"
             )
-        except (KeyError, ValueError):
-            return None
-        need = count * rec
-        return None if len(body) >= need else f"{len(body)} of {need} point bytes"
-    return None
+    elif kind == "binary":
+        if len(body) < declared * rec:
+            raise LoadError(
+                f"{label}: truncated: the header declares {declared:,} points "
+                f"({declared * rec:,} bytes), the file holds {len(body):,} bytes after it"
+            )
+    elif kind == "binary_compressed":
+        if len(body) < 8:
+            raise LoadError(f"{label}: truncated: no compressed data after the header")
+        packed, unpacked = struct.unpack("<II", body[:8])
+        if packed > len(body) - 8 or unpacked != declared * rec:
+            raise LoadError(
+                f"{label}: the compressed data's sizes do not match the header's {declared:,} "
+                "points"
+            )
+    if declared > MAX_POINTS:
+        raise LoadError(f"{label}: {declared:,} points is over the {MAX_POINTS:,} point limit")
+    if kind == "ascii" and count:
+        _numbers(lines[:count], sum(counts), label, "point")
+
+
+def _check_declared(path: Path, label: str, suffix: str) -> None:
+    """Check what a PLY/PCD header declares against the file before open3d reads it: open3d
+    allocates the declared count (10^8 vertices from a 6 KB file), pads a short file with zeros
+    and stores zero for a token it cannot parse. ASCII bodies are parsed here, every line."""
+    check_file_size(path, label)
+    data = path.read_bytes()
+    if suffix == ".ply":
+        _check_ply(data, label)
+    else:
+        _check_pcd(data, label)
 
 
 def _load_o3d_cloud(path: Path, label: str) -> FeatureCloud:
     check_exists(path, label)
+    _check_declared(path, label, path.suffix.lower())
     import open3d as o3d  # slow to import: only when a .ply/.pcd is read
 
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
@@ -210,9 +308,6 @@ def _load_o3d_cloud(path: Path, label: str) -> FeatureCloud:
             f"{label}: no points could be read (the file is empty, truncated, or not a point "
             "cloud open3d can parse)"
         )
-    short = _truncation(path, path.suffix.lower())
-    if short is not None:
-        raise LoadError(f"{label}: truncated: the file holds only {short} its header declares")
     check_numeric(pts, label, "points")
     colors = None
     if pcd.has_colors():
