@@ -2,10 +2,13 @@
 
 Loaders validate once, at this boundary: shape, dtype, finite values, non-empty, never a
 pickle (``allow_pickle=False`` always); every failure is a :class:`grim.errors.LoadError` whose
-message names the file and the problem. Writers are atomic (temp file, fsync, rename).
+message names the file and the problem. What a file declares (header counts, a zip's sizes) is
+checked against its size and :data:`MAX_POINTS` / :data:`MAX_ARRAY_BYTES` / :data:`MAX_FILE_BYTES`
+before anything is allocated. Writers are atomic (temp file, fsync, rename).
 """
 
 from grim.gripper import GRASP_FORMATS, GraspFormat
+from grim.io._files import MAX_ARRAY_BYTES, MAX_FILE_BYTES, MAX_POINTS
 from grim.io.clouds import CLOUD_SUFFIXES, load_cloud, load_cloud_bytes, save_cloud
 from grim.io.grasps import grasps_to_format, load_grasps, save_grasps
 from grim.io.rgbd import image_shape, load_intrinsics, load_rgbd, rgbd_to_cloud
@@ -20,6 +23,9 @@ from grim.io.taskgrasp import (
 __all__ = [
     "CLOUD_SUFFIXES",
     "GRASP_FORMATS",
+    "MAX_ARRAY_BYTES",
+    "MAX_FILE_BYTES",
+    "MAX_POINTS",
     "GraspFormat",
     "SceneFrame",
     "TaskGraspScan",

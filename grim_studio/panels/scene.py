@@ -22,13 +22,14 @@ from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import pick_point, wxyz_position_to_pose
 from grim_studio.panels.base import Panel, Services, setv
-from grim_studio.panels.services import ServerPaths, scene_viewpoint
+from grim_studio.panels.services import ServerPaths, refuse_uploads_over, scene_viewpoint
 from grim_studio.state import SceneState
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npz", ".npy")
 """File types the loaders read (and the upload button accepts)."""
 
 MAX_UPLOAD_BYTES = 200 * 1024 * 1024
+"""Largest cloud upload; refused as the browser announces it, before viser buffers it."""
 
 CROP_NODE = "/scene/crop"
 
@@ -130,6 +131,7 @@ class ScenePanel(Panel):
         )
         self.load_path_button.on_click(cb(lambda _: self.load_path(Path(self.path.value.strip()))))
         self.upload.on_upload(cb(self._on_upload))
+        refuse_uploads_over(services.client, self.upload, MAX_UPLOAD_BYTES, self._refuse_upload)
         self.load_rgbd_button.on_click(cb(self._on_load_rgbd))
         self.segment_button.on_click(cb(self._on_segment))
         self.pick_button.on_click(cb(self._on_pick_toggle))
@@ -171,6 +173,16 @@ class ScenePanel(Panel):
             )
         else:
             self.set_cloud(load_cloud(path), path.name)
+
+    def _refuse_upload(self, filename: str, size: int) -> None:
+        """Called as the browser announces an upload over the limit (before any byte is kept)."""
+        self.services.notify(
+            "Upload refused",
+            f"upload {Path(filename).name!r}: {size:,} bytes is over the "
+            f"{MAX_UPLOAD_BYTES:,} byte limit",
+            color="red",
+            seconds=None,
+        )
 
     def _on_upload(self, event: viser.GuiEvent) -> None:
         from grim.io import load_cloud_bytes

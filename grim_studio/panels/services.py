@@ -55,6 +55,40 @@ OUTSIDE_ROOTS = "not inside an allowed folder (the server's --allow-path option 
 browser learns nothing about the server's files."""
 
 
+def refuse_uploads_over(
+    client: viser.ClientHandle,
+    button: viser.GuiUploadButtonHandle,
+    max_bytes: int,
+    on_refuse: Callable[[str, int], None],
+) -> bool:
+    """Drop an upload to ``button`` as soon as the browser declares more than ``max_bytes``.
+
+    viser buffers every part of an upload in memory and offers no size limit; its
+    ``FileTransferStartUpload`` message declares ``size_bytes`` first. This handler runs after
+    viser's (same message, registered later), removes the transfer so the parts that follow are
+    ignored, and calls ``on_refuse(filename, size_bytes)``. It uses viser's private
+    ``_websock_connection`` and ``GuiApi._current_file_upload_states`` (viser 1.1, checked with
+    :mod:`grim_studio._guard`); returns ``False`` (the panel's after-upload size check remains)
+    when they are missing.
+    """
+    from viser import _messages
+
+    conn = getattr(client, "_websock_connection", None)
+    states = getattr(client.gui, "_current_file_upload_states", None)
+    start = getattr(_messages, "FileTransferStartUpload", None)
+    if conn is None or not isinstance(states, dict) or start is None:
+        return False
+    uuid = button._impl.uuid
+
+    def on_start(_client_id: Any, message: Any) -> None:
+        if message.source_component_uuid == uuid and message.size_bytes > max_bytes:
+            states.pop(message.transfer_uuid, None)
+            on_refuse(str(message.filename), int(message.size_bytes))
+
+    conn.register_handler(start, on_start)
+    return True
+
+
 class ServerPaths:
     """The folders (and files) a path typed in the browser may name, symlinks resolved.
 

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+
+from .driver import wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -30,4 +35,23 @@ def test_a_path_outside_the_allowed_folders_is_refused_in_the_browser(studio: An
     d.fill("Path", "/etc/passwd")
     d.click("Load path")
     d.wait_text("not inside an allowed folder")
+    assert d.session.scene is None
+
+
+def test_an_upload_over_the_limit_is_refused_before_it_is_buffered(
+    studio: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import grim_studio.panels.scene as scene
+
+    monkeypatch.setattr(scene, "MAX_UPLOAD_BYTES", 10_000)
+    (d,) = studio("big-upload")
+    big = tmp_path / "big.npy"
+    np.save(big, np.random.default_rng(0).normal(size=(2000, 3)))  # 48 kB
+    d.tab("Scene")
+    d.upload("Upload a cloud", big)
+    wait_until(lambda: any(t == "Upload refused" for t, _ in d.session.notifications), 60)
+    body = next(b for t, b in d.session.notifications if t == "Upload refused")
+    assert "48,128 bytes is over the 10,000 byte limit" in body
+    assert d.session.client.gui._current_file_upload_states == {}  # nothing kept
+    time.sleep(1.0)
     assert d.session.scene is None
