@@ -159,6 +159,14 @@ def run_together(*fns: Callable[[], Any], timeout: float = 120.0) -> None:
         pytest.fail(f"a thread was still running after {timeout} s")
 
 
+def idle(session: Any) -> bool:
+    """True when no GUI callback of ``session`` is running (callbacks hold its lock)."""
+    if not session.lock.acquire(blocking=False):
+        return False
+    session.lock.release()
+    return True
+
+
 def wait_until(pred: Callable[[], Any], timeout: float = 60.0, what: str = "condition") -> Any:
     """Poll ``pred`` until it returns something truthy; fail with ``what`` after ``timeout``."""
     deadline = time.monotonic() + timeout

@@ -14,7 +14,7 @@ from grim_studio.panels.demo import DemoPanel
 from grim_studio.panels.memory import MemoryPanel
 
 from .conftest import EXAMPLE
-from .driver import run_together, wait_until
+from .driver import idle, run_together, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -80,12 +80,36 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
     d1.select("Deleted entry", saved[0])
     d1.click("Restore")
     wait_until(lambda: saved[0] in MemoryStore(memory_dir).ids(), what="the restore")
+    # Every step below waits for the server to have handled the one before, not for time to
+    # pass: a memory refresh re-selects the entry and resets "New task" to its task, so the
+    # restore's refresh arriving in tab 0 after the typing (on a loaded machine) used to undo
+    # the edit ("nothing changed"), and so did the Entry selection's own callback.
     s0 = d0.session
-    d0.select("Entry", next(o for o in s0.panel(MemoryPanel).entry.options if saved[1] in o))
+    m0 = s0.panel(MemoryPanel)
+    wait_until(
+        lambda: saved[0] in {s.id for s in m0.summaries} and not m0.deleted and idle(s0),
+        timeout=90,
+        what="tab 0 to show the restore",
+    )
+    option = next(o for o in m0.entry.options if saved[1] in o)
+    d0.select("Entry", option)
+    wait_until(
+        lambda: (
+            m0.entry.value == option
+            and saved[1] in m0.entry_info.content
+            and m0.edit_task.value == "lift"
+            and idle(s0)
+        ),
+        timeout=90,
+        what="tab 0 to select the entry",
+    )
     d0.fill("New task", "lift the mug")
+    wait_until(lambda: m0.edit_task.value == "lift the mug", timeout=90, what="the typed task")
     d0.click("Save edit (new revision)")
     wait_until(
-        lambda: MemoryStore(memory_dir).get(saved[1]).task == "lift the mug", what="the edit"
+        lambda: MemoryStore(memory_dir).get(saved[1]).task == "lift the mug",
+        timeout=120,
+        what="the edit",
     )
     assert MemoryStore(memory_dir).get(saved[1]).revision == 2
     for d in drivers:
