@@ -97,3 +97,12 @@ def test_serve_answers_http_until_interrupted(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_an_empty_token_is_a_one_line_error(tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        _cli(), ["serve", "--memory", str(tmp_path / "m"), "--port", "0", "--token", ""]
+    )
+    assert result.exit_code == 1, result.output
+    assert result.output.strip().splitlines()[-1] == "Error: token: must not be empty"
+    assert "Traceback" not in result.output
