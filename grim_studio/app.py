@@ -17,9 +17,10 @@ Threads: viser runs ``def`` callbacks on a thread pool, so
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from typing import Any, TypeVar
 import viser
 
 from grim import InputError, MemoryStore, MemoryStoreError
+from grim_studio._guard import AccessGuard, is_loopback, start_viser
 
 log = logging.getLogger("grim_studio")
 
@@ -50,6 +52,8 @@ class StudioConfig:
         text_model: text encoder id used to embed task texts.
         max_display_points: clouds above this are drawn from a subset (display only).
         poll_interval_s: how often the memory store is checked for writes by other processes.
+        allowed_paths: extra folders (or files) whose paths the browser may name (``--allow-path``);
+            the examples, the memory folder and ``scene`` are always allowed.
     """
 
     memory_dir: Path
@@ -61,6 +65,12 @@ class StudioConfig:
     text_model: str | None = None
     max_display_points: int = 100_000
     poll_interval_s: float = 1.0
+    allowed_paths: tuple[Path, ...] = ()
+
+    def path_roots(self) -> tuple[Path, ...]:
+        """Every folder or file the browser may name: examples, memory, scene, allowed paths."""
+        scene = () if self.scene is None else (self.scene,)
+        return (self.examples_dir, self.memory_dir, *scene, *self.allowed_paths)
 
 
 class SharedMemory:
@@ -165,10 +175,12 @@ class StudioApp:
         server: viser.ViserServer,
         memory: SharedMemory,
         models: Models | None = None,
+        guard: AccessGuard | None = None,
     ) -> None:
         from grim_studio.panels.session import ClientSession
 
         self.config = config
+        self._guard = guard
         self.server = server
         self.memory = memory
         self.models = Models(config.backbone, config.text_model) if models is None else models
@@ -198,8 +210,15 @@ class StudioApp:
         return self.server.get_port()
 
     @property
+    def token(self) -> str | None:
+        """The secret every request must carry, or ``None`` (loopback-only studio)."""
+        return self._guard.token if self._guard is not None else None
+
+    @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        """The address to open; it carries ``?token=`` when one is required."""
+        base = f"http://{self.host}:{self.port}"
+        return base if self.token is None else f"{base}/?token={self.token}"
 
     # ---- sessions ------------------------------------------------------------------------
 
@@ -310,12 +329,14 @@ def create_app(
     task: str = "",
     host: str = "127.0.0.1",
     port: int = 8080,
+    token: str | None = None,
     read_only: bool = False,
     examples_dir: str | Path | None = None,
     backbone: str | None = None,
     text_model: str | None = None,
     max_display_points: int = 100_000,
     poll_interval_s: float = 1.0,
+    allow_paths: Sequence[str | Path] = (),
     models: Models | None = None,
     preload_models: bool = False,
     verbose: bool = False,
@@ -328,12 +349,16 @@ def create_app(
         task: task text pre-filled in the query panel.
         host: interface to bind; ``127.0.0.1`` keeps the studio local to this machine.
         port: TCP port; ``0`` picks a free one (see :attr:`StudioApp.port`).
+        token: a secret every request must carry (``?token=`` or the cookie the page sets);
+            generated with :func:`secrets.token_urlsafe` when ``host`` is not loopback.
         read_only: hide every control that writes to the memory.
         examples_dir: example scenes folder (default ``examples/scenes`` of the checkout).
         backbone: image backbone id (default: GRIM's offline default).
         text_model: text encoder id (default: GRIM's offline default).
         max_display_points: display-only downsampling threshold.
         poll_interval_s: how often to look for writes by other processes.
+        allow_paths: more folders whose files the browser may load by path (the examples, the
+            memory folder and ``scene`` always may; nothing else).
         models: share already loaded models (tests); by default the app loads its own.
         preload_models: load the backbone and text encoder in a background thread now, so
             the first query does not wait for them.
@@ -348,6 +373,9 @@ def create_app(
     scene_path = None if scene is None else Path(scene)
     if scene_path is not None and not scene_path.exists():
         raise InputError(f"scene: {scene_path} does not exist")
+    for extra in allow_paths:
+        if not Path(extra).exists():
+            raise InputError(f"allow_paths: {extra} does not exist")
     config = StudioConfig(
         memory_dir=Path(memory_dir),
         scene=scene_path,
@@ -358,14 +386,20 @@ def create_app(
         text_model=text_model,
         max_display_points=int(max_display_points),
         poll_interval_s=float(poll_interval_s),
+        allowed_paths=tuple(Path(p) for p in allow_paths),
     )
+    if token is not None and not token:
+        raise InputError("token: must not be empty")
+    if token is None and not is_loopback(host):
+        token = secrets.token_urlsafe(24)
     memory = SharedMemory(config.memory_dir, read_only=read_only)
-    server = viser.ViserServer(host=host, port=port, label="GRIM Studio", verbose=verbose)
+    guard = AccessGuard(host, token)
+    server = start_viser(guard, host=host, port=port, label="GRIM Studio", verbose=verbose)
     try:
         server.gui.configure_theme(
             show_share_button=False, control_width="large", brand_color=(34, 110, 180)
         )
-        app = StudioApp(config, server, memory, models)
+        app = StudioApp(config, server, memory, models, guard)
     except Exception:
         server.stop()
         raise

@@ -29,7 +29,16 @@ def _cli() -> click.Group:
 def test_help_lists_the_options() -> None:
     result = CliRunner().invoke(_cli(), ["serve", "--help"])
     assert result.exit_code == 0, result.output
-    for opt in ("--memory", "--scene", "--task", "--host", "--port", "--read-only"):
+    for opt in (
+        "--memory",
+        "--scene",
+        "--task",
+        "--host",
+        "--port",
+        "--token",
+        "--allow-path",
+        "--read-only",
+    ):
         assert opt in result.output
     assert "127.0.0.1" in result.output
 
@@ -88,3 +97,12 @@ def test_serve_answers_http_until_interrupted(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_an_empty_token_is_a_one_line_error(tmp_path: Path) -> None:
+    result = CliRunner().invoke(
+        _cli(), ["serve", "--memory", str(tmp_path / "m"), "--port", "0", "--token", ""]
+    )
+    assert result.exit_code == 1, result.output
+    assert result.output.strip().splitlines()[-1] == "Error: token: must not be empty"
+    assert "Traceback" not in result.output

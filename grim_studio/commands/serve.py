@@ -2,21 +2,12 @@
 
 from __future__ import annotations
 
-import ipaddress
 from pathlib import Path
 
 import click
 
+from grim_studio._guard import is_loopback
 from grim_studio.commands._common import memory_option
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 @click.command("serve")
@@ -32,7 +23,7 @@ def _is_loopback(host: str) -> bool:
     "--host",
     default="127.0.0.1",
     show_default=True,
-    help="Interface to bind (the studio has no login).",
+    help="Interface to bind; beyond loopback every request must carry a secret token.",
 )
 @click.option(
     "--port",
@@ -41,6 +32,13 @@ def _is_loopback(host: str) -> bool:
     show_default=True,
     help="TCP port (0: any free).",
 )
+@click.option(
+    "--token",
+    envvar="GRIM_STUDIO_TOKEN",
+    default=None,
+    help="Secret the studio's URL must carry [default: random when --host is not loopback; "
+    "env GRIM_STUDIO_TOKEN].",
+)
 @click.option("--read-only", is_flag=True, help="Hide every control that writes to the memory.")
 @click.option(
     "--examples",
@@ -48,6 +46,14 @@ def _is_loopback(host: str) -> bool:
     type=click.Path(file_okay=False, path_type=Path),
     default=None,
     help="Folder of example scenes for the Scene tab [default: examples/scenes].",
+)
+@click.option(
+    "--allow-path",
+    "allow_paths",
+    multiple=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="A folder whose files the browser may load by path (repeatable); the examples, the "
+    "memory folder and --scene always may, nothing else.",
 )
 @click.option(
     "--backbone",
@@ -69,8 +75,10 @@ def serve(
     task: str,
     host: str,
     port: int,
+    token: str | None,
     read_only: bool,
     examples_dir: Path | None,
+    allow_paths: tuple[Path, ...],
     backbone: str | None,
     text_model: str | None,
     preload: bool,
@@ -78,9 +86,10 @@ def serve(
     """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
     from grim_studio.app import create_app
 
-    if not _is_loopback(host):
+    if not is_loopback(host):
         click.echo(
-            f"warning: binding {host}: anyone who can reach this machine can use the studio"
+            f"warning: binding {host}: anyone who can reach this machine and knows the token can"
+            " use the studio"
             + ("" if read_only else " and change the memory (consider --read-only)"),
             err=True,
         )
@@ -90,8 +99,10 @@ def serve(
         task=task,
         host=host,
         port=port,
+        token=token,
         read_only=read_only,
         examples_dir=examples_dir,
+        allow_paths=allow_paths,
         backbone=backbone,
         text_model=text_model,
         preload_models=preload,

@@ -22,13 +22,14 @@ from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import pick_point, wxyz_position_to_pose
 from grim_studio.panels.base import Panel, Services, setv
-from grim_studio.panels.services import scene_viewpoint
+from grim_studio.panels.services import ServerPaths, refuse_uploads_over, scene_viewpoint
 from grim_studio.state import SceneState
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npz", ".npy")
 """File types the loaders read (and the upload button accepts)."""
 
 MAX_UPLOAD_BYTES = 200 * 1024 * 1024
+"""Largest cloud upload; refused as the browser announces it, before viser buffers it."""
 
 CROP_NODE = "/scene/crop"
 
@@ -83,6 +84,7 @@ class ScenePanel(Panel):
         gui = services.client.gui
         cb = services.callback
         self.examples = list_examples(services.config.examples_dir)
+        self.server_paths = ServerPaths(services.config.path_roots())
 
         with gui.add_folder("Load a scene"):
             names = [p.name for p in self.examples] or ["(no example scenes yet)"]
@@ -129,6 +131,7 @@ class ScenePanel(Panel):
         )
         self.load_path_button.on_click(cb(lambda _: self.load_path(Path(self.path.value.strip()))))
         self.upload.on_upload(cb(self._on_upload))
+        refuse_uploads_over(services.client, self.upload, MAX_UPLOAD_BYTES, self._refuse_upload)
         self.load_rgbd_button.on_click(cb(self._on_load_rgbd))
         self.segment_button.on_click(cb(self._on_segment))
         self.pick_button.on_click(cb(self._on_pick_toggle))
@@ -144,11 +147,13 @@ class ScenePanel(Panel):
         return names.index(self.example.value)
 
     def load_path(self, path: Path) -> None:
-        """Load a cloud file, or an RGB-D frame folder (an example scene), from the server."""
+        """Load a cloud file, or an RGB-D frame folder (an example scene), from the server;
+        only inside the allowed folders (:class:`ServerPaths`)."""
         from grim.io import load_cloud, load_scene_folder
 
         if not str(path) or str(path) == ".":
             raise InputError("path: type the path of a cloud file or an RGB-D frame folder")
+        path = self.server_paths.check(path)
         if not path.exists():
             raise LoadError(f"{path}: no such file or folder")
         if path.is_dir():
@@ -168,6 +173,16 @@ class ScenePanel(Panel):
             )
         else:
             self.set_cloud(load_cloud(path), path.name)
+
+    def _refuse_upload(self, filename: str, size: int) -> None:
+        """Called as the browser announces an upload over the limit (before any byte is kept)."""
+        self.services.notify(
+            "Upload refused",
+            f"upload {Path(filename).name!r}: {size:,} bytes is over the "
+            f"{MAX_UPLOAD_BYTES:,} byte limit",
+            color="red",
+            seconds=None,
+        )
 
     def _on_upload(self, event: viser.GuiEvent) -> None:
         from grim.io import load_cloud_bytes
@@ -189,10 +204,15 @@ class ScenePanel(Panel):
         rgb, depth = Path(self.rgb_path.value.strip()), Path(self.depth_path.value.strip())
         if not str(rgb) or not str(depth) or str(rgb) == "." or str(depth) == ".":
             raise InputError("RGB-D: give the colour image and the depth file")
+        rgb = self.server_paths.check(rgb, "colour image")
+        depth = self.server_paths.check(depth, "depth")
+        intrinsics = parse_intrinsics(self.intrinsics.value)
+        if isinstance(intrinsics, str):
+            intrinsics = str(self.server_paths.check(intrinsics, "intrinsics"))
         view = load_rgbd(
             rgb,
             depth,
-            parse_intrinsics(self.intrinsics.value),
+            intrinsics,
             depth_scale=float(self.depth_scale.value),
         )
         cloud, _pixels = rgbd_to_cloud(view)
