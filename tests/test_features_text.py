@@ -181,3 +181,14 @@ def test_a_bert_folder_without_tokenizer_json_goes_through_transformers(tmp_path
     assert enc._plain is None
     texts = ["pour water", "hand over the knife"]
     np.testing.assert_allclose(enc.encode(texts), mini.encode(texts), atol=1e-5)
+
+
+def test_the_shipped_minilm_files_match_their_known_hashes(tmp_path):
+    from grim.features.backbones import check_known_weights
+    from grim.features.text import MINILM_SHA256, _minilm_folder
+
+    folder = _minilm_folder()  # checks the real files
+    tok = tmp_path / "tokenizer.json"
+    tok.write_bytes((folder / "tokenizer.json").read_bytes().replace(b'"[UNK]"', b'"[UNX]"', 1))
+    with pytest.raises(ModelUnavailableError, match="is not the expected one"):
+        check_known_weights(tok, MINILM_SHA256["tokenizer.json"], "minilm")

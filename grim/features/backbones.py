@@ -148,6 +148,10 @@ def check_known_weights(path: Path, sha256: str, what: str) -> None:
     """Raise :class:`ModelUnavailableError` unless ``path`` hashes to ``sha256``: a shipped
     weights file that changed (a corrupt download, another package version) would otherwise
     give other features, silently incomparable with a memory built from the real ones."""
+    if not path.is_file():
+        raise ModelUnavailableError(
+            f"{what}: weights file {path} is missing; reinstall its package"
+        )
     got = _file_sha256(path)
     if got != sha256:
         raise ModelUnavailableError(
