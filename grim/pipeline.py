@@ -18,7 +18,8 @@
 
 :meth:`Grim.predict_frame` is the operating case, one RGB-D frame (:class:`grim.io.SceneFrame`):
 it finds the target object, lifts its features from the frame's image and passes the camera as
-the sampler's viewpoint.
+the sampler's viewpoint. Without a viewpoint, the sampler estimates the camera of a cloud that
+looks like one view (:func:`grim.candidates.estimate_viewpoint`), and the later steps use it.
 
 Everything is returned in one :class:`Prediction` with the time of each stage, so a caller (the
 studio, the CLI, the evaluation) can show every intermediate without recomputing.
@@ -57,6 +58,7 @@ from grim.transfer import RankedGrasps, rerank, transfer_grasp
 from grim.types import FeatureCloud, Grasp, GraspSet, MemoryEntry, MemoryIndex
 
 if TYPE_CHECKING:  # pragma: no cover
+    from grim.candidates import ViewpointEstimate
     from grim.features.backbones import ImageBackbone
     from grim.features.text import TextEncoder
     from grim.io.scenes import SceneFrame
@@ -171,8 +173,14 @@ class Prediction:
             ``align``, ``transfer``, ``candidates``, ``local`` (the local candidates around
             ``G_S``), ``rerank``, ``total`` (stages that did not run are absent).
         config: the :class:`GrimConfig` used.
-        viewpoint: ``(3,)`` the camera centre the candidate sampler was given (scene frame),
-            or ``None``.
+        viewpoint: ``(3,)`` the camera centre (scene frame) the candidate sampler and the local
+            candidates used, or ``None``: the one :meth:`Grim.predict` was given, or -- when
+            none was given and candidates were sampled -- the one the sampler estimated from
+            the cloud (then ``viewpoint_estimate`` is set; ``None`` for a complete or fused
+            cloud, where none is found).
+        viewpoint_estimate: the sampler's estimate of the camera
+            (:class:`~grim.candidates.ViewpointEstimate`) when ``viewpoint`` was estimated,
+            ``None`` when it was given or there is none.
         target: how :meth:`Grim.predict_frame` found the target object in its frame (its
             ``indices`` into ``frame.cloud``, the mask or clusters, the rule), or ``None``
             when :meth:`Grim.predict` was given the object cloud itself.
@@ -194,6 +202,7 @@ class Prediction:
     config: GrimConfig
     viewpoint: np.ndarray | None = None
     target: TargetChoice | None = None
+    viewpoint_estimate: ViewpointEstimate | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "timings_ms", MappingProxyType(dict(self.timings_ms)))
@@ -442,7 +451,11 @@ class Grim:
         with clock("transfer"):  # 5. transfer
             transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
         notes: list[str] = []
-        cands = self._candidates(scene, transferred, candidates, viewpoint, notes, clock)  # 6.
+        cands, estimate = self._candidates(  # 6. candidates
+            scene, transferred, candidates, viewpoint, notes, clock
+        )
+        if estimate is not None:
+            viewpoint = estimate.centre
         ranked = None
         if cands is not None:
             with clock("rerank"):  # 7. re-rank
@@ -466,6 +479,7 @@ class Grim:
             timings_ms=clock.total(),
             config=cfg,
             viewpoint=viewpoint,
+            viewpoint_estimate=estimate,
         )
 
     # -- the steps of predict ------------------------------------------------------------------
@@ -533,23 +547,28 @@ class Grim:
         viewpoint: np.ndarray | None,
         notes: list[str],
         clock: _Clock,
-    ) -> GraspSet | None:
+    ) -> tuple[GraspSet | None, ViewpointEstimate | None]:
         """The given candidates, or (with refinement on) candidates sampled on the scene,
         plus the fitted ``G_S`` when ``include_transferred`` is set and the local candidates
-        around ``G_S`` when ``local_candidates`` is (timed as the stage ``local``)."""
+        around ``G_S`` when ``local_candidates`` is (timed as the stage ``local``); and the
+        sampler's camera estimate when no ``viewpoint`` was given (every later step here
+        uses that camera)."""
         cfg = self.config
         if candidates is not None or not cfg.refine:
-            return candidates
+            return candidates, None
         with clock("candidates"):
-            from grim.candidates import sample_candidates
+            from grim.candidates import sample_candidates_with_view
 
-            cands = sample_candidates(
+            cands, estimate = sample_candidates_with_view(
                 scene,
                 gripper=self.gripper,
                 n_candidates=cfg.n_candidates,
                 seed=cfg.seed,
                 viewpoint=viewpoint,
             )
+            if estimate is not None:
+                viewpoint = estimate.centre
+                notes.append(f"no viewpoint given: the camera was estimated ({estimate.reason})")
             if cfg.include_transferred:
                 cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
                 notes.append(note)
@@ -557,7 +576,7 @@ class Grim:
             with clock("local"):
                 cands, note = _with_local(scene, cands, transferred, self.gripper, viewpoint)
             notes.append(note)
-        return cands
+        return cands, estimate
 
     # -- one RGB-D frame -----------------------------------------------------------------------
 

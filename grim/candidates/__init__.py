@@ -9,7 +9,8 @@ seen. Its stages, one module each:
 
 1. **Clouds** (:mod:`~grim.candidates.prepare`): seed points, a collision cloud, normals.
 2. **Hypotheses** (:mod:`~grim.candidates.hypotheses`): gripper frames from antipodal
-   contact pairs and, for a single view (``viewpoint`` given), from one seen face.
+   contact pairs and, for a single view (``viewpoint`` given, or estimated from the cloud by
+   :mod:`~grim.candidates.viewpoint`), from one seen face.
 3. **Jaw fitting, collision, contacts** (:mod:`~grim.candidates.contacts`, with the points
    near each frame from :mod:`~grim.candidates.near`, and :mod:`~grim.candidates.seen_space`
    keeping one-face grasps out of space the camera did not see).
@@ -43,8 +44,9 @@ from grim.candidates.formats import (
     candidates_from_set,
 )
 from grim.candidates.local import LocalCandidates, LocalConfig, local_candidates
-from grim.candidates.sampler import sample_candidates
+from grim.candidates.sampler import sample_candidates, sample_candidates_with_view
 from grim.candidates.scoring import symmetric_rotation_angle
+from grim.candidates.viewpoint import ViewpointEstimate, estimate_viewpoint
 from grim.geometry import estimate_normals
 
 __all__ = [
@@ -60,13 +62,16 @@ __all__ = [
     "LocalConfig",
     "PoseFormat",
     "SamplerConfig",
+    "ViewpointEstimate",
     "candidates_from_graspnet_rows",
     "candidates_from_poses",
     "candidates_from_set",
     "estimate_normals",
+    "estimate_viewpoint",
     "evaluate_grasps",
     "fit_grasps",
     "local_candidates",
     "sample_candidates",
+    "sample_candidates_with_view",
     "symmetric_rotation_angle",
 ]

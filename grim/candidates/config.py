@@ -52,6 +52,10 @@ class SamplerConfig:
             viewpoint also the one-face kinds (on complete clouds the one-face kinds displace
             better contact pairs, and without a viewpoint their fingers often reach into the
             unseen back of a single view: ``docs/benchmarks/sampler.md``).
+        estimate_viewpoint: without a given viewpoint, estimate the camera of a cloud that
+            looks like one depth view (:func:`grim.candidates.estimate_viewpoint`) and sample
+            it as if that camera had been given; complete and fused clouds are left as they
+            are (no camera is found for them).
 
         max_sample_points: seeds and contact partners come from at most this many points (a
             seeded random subset).
@@ -131,6 +135,7 @@ class SamplerConfig:
     """
 
     hypotheses: tuple[str, ...] | None = None
+    estimate_viewpoint: bool = True
     # cloud preparation
     max_sample_points: int = 2048
     voxel_size: float = 0.0025
@@ -181,6 +186,11 @@ class SamplerConfig:
     chunk_entries: int = 1 << 18
 
     def __post_init__(self) -> None:
+        if not isinstance(self.estimate_viewpoint, bool):
+            raise InputError(
+                "SamplerConfig.estimate_viewpoint: must be True or False, "
+                f"got {self.estimate_viewpoint!r}"
+            )
         if self.hypotheses is not None:
             object.__setattr__(self, "hypotheses", _checked_hypotheses(self.hypotheses))
         for name, positive in _NUMBERS:

@@ -28,6 +28,7 @@ from grim.candidates.prepare import (
     seed_order,
 )
 from grim.candidates.scoring import best_first, nms, s_geo, score_terms
+from grim.candidates.viewpoint import ViewpointEstimate, estimate_viewpoint
 from grim.errors import InputError
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
 from grim.types import FeatureCloud, GraspSet
@@ -42,6 +43,27 @@ def sample_candidates(
     config: SamplerConfig | None = None,
     viewpoint: np.ndarray | None = None,
 ) -> GraspSet:
+    """The grasps of :func:`sample_candidates_with_view` (without the camera estimate)."""
+    grasps, _ = sample_candidates_with_view(
+        cloud,
+        gripper=gripper,
+        n_candidates=n_candidates,
+        seed=seed,
+        config=config,
+        viewpoint=viewpoint,
+    )
+    return grasps
+
+
+def sample_candidates_with_view(
+    cloud: FeatureCloud,
+    *,
+    gripper: GripperModel = DEFAULT_GRIPPER,
+    n_candidates: int = 500,
+    seed: int = 0,
+    config: SamplerConfig | None = None,
+    viewpoint: np.ndarray | None = None,
+) -> tuple[GraspSet, ViewpointEstimate | None]:
     """Sample up to ``n_candidates`` collision-free grasps on ``cloud``.
 
     See :mod:`grim.candidates` for the method. The result is in the cloud's frame, sorted by
@@ -67,6 +89,13 @@ def sample_candidates(
     ``config.hypotheses``) and the seen-space test. Do not pass one for a cloud fused from
     several views: space behind the first view's surfaces was seen by the others.
 
+    Without ``viewpoint`` and with ``config.estimate_viewpoint`` (the default), the camera is
+    estimated from the cloud (:func:`grim.candidates.estimate_viewpoint`, seeded by ``seed``):
+    a cloud that looks like one depth view is sampled as if its estimated centre had been
+    given; a complete or fused cloud gets ``None`` and is sampled as without a viewpoint.
+    Returns the grasps and that estimate (``None`` when a viewpoint was given, estimation is
+    off, or the cloud is not taken for a single view).
+
     Fewer than ``n_candidates`` (possibly zero) come back when the cloud does not offer more;
     an empty result keeps the fields (with length 0). The same cloud, arguments and seed give
     the same grasps.
@@ -75,7 +104,22 @@ def sample_candidates(
     view = check_viewpoint(viewpoint)
     _check_count_and_seed(n_candidates, seed)
     if n_candidates == 0 or len(cloud) < 3:
-        return _empty_candidates()
+        return _empty_candidates(), None
+    estimate = None
+    if view is None and cfg.estimate_viewpoint:
+        estimate = estimate_viewpoint(cloud.points, seed=seed)
+        view = None if estimate is None else estimate.centre
+    return _sampled(cloud, gripper, n_candidates, seed, cfg, view), estimate
+
+
+def _sampled(
+    cloud: FeatureCloud,
+    gripper: GripperModel,
+    n_candidates: int,
+    seed: int,
+    cfg: SamplerConfig,
+    view: np.ndarray | None,
+) -> GraspSet:
     # The products here are thin ((K, 3) @ (3, N)): a threaded BLAS spends more time waking
     # threads than computing, so one thread (docs/benchmarks/sampler.md).
     with threadpool_limits(limits=1, user_api="blas"):

@@ -1,0 +1,162 @@
+"""grim/candidates/viewpoint.py: the camera of a single-view cloud, estimated from the cloud.
+
+On the real single views of ``../shared/data`` (``benchmarks/real_views.py``) the estimate
+lands near the true camera direction where that is known; on the fused TaskGrasp scan and on
+a complete sampled mesh there is none; and the sampler, given no viewpoint, fills the set on
+the views it finds a camera for. The views are subsampled (seeded) to keep the file quick.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+import trimesh
+from fixtures import load_script
+
+from grim.candidates import (
+    SamplerConfig,
+    estimate_viewpoint,
+    sample_candidates,
+    sample_candidates_with_view,
+)
+from grim.errors import InputError
+from grim.types import FeatureCloud
+
+VIEW_POINTS = 6000
+"""Points each real view is subsampled to (seeded) here."""
+MAX_ANGLE_DEG = 25.0
+"""How far the estimated viewing direction may lie from the true one."""
+
+
+def _subsample(cloud: FeatureCloud, n: int = VIEW_POINTS) -> FeatureCloud:
+    if len(cloud) <= n:
+        return cloud
+    return cloud.subset(np.sort(np.random.default_rng(0).choice(len(cloud), n, replace=False)))
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+
+
+class _Views:
+    """The real views by name, each read when first asked for (the catalogue's readers are
+    cached), so a test reads only the sources it needs."""
+
+    def __init__(self) -> None:
+        self.rv = load_script("benchmarks/real_views.py")
+
+    def __getitem__(self, name: str) -> Any:
+        source, _, rest = name.partition("/")
+        if source == "taskgrasp":
+            return self.rv.taskgrasp_mug(int(rest.rsplit("/", 1)[1]))
+        if source == "realsense":
+            return self.rv.realsense(rest)
+        return {v.name: v for v in self.rv.graspnet_objects()}[name]
+
+
+@pytest.fixture(scope="module")
+def real_views(shared_data: object) -> _Views:
+    return _Views()
+
+
+# Where the estimator finds a camera today (docs/benchmarks/sampler.md, real views): a view
+# missing here gets none and keeps the contact pairs only.
+ESTIMATED = (
+    "taskgrasp/018_mug/0",
+    "taskgrasp/018_mug/1",
+    "taskgrasp/018_mug/2",
+    "realsense/mug_1",
+    "realsense/pan_1",
+    "graspnet/object_1",
+    "graspnet/object_39",
+)
+"""Views whose true camera is known and whose estimate lands within ``MAX_ANGLE_DEG``."""
+
+
+@pytest.mark.parametrize("name", ESTIMATED)
+def test_the_estimate_points_at_the_true_camera(real_views: _Views, name: str) -> None:
+    view = real_views[name]
+    cloud = _subsample(view.cloud)
+    est = estimate_viewpoint(cloud.points)
+    assert est is not None, name
+    centroid = cloud.points.mean(axis=0)
+    assert _angle_deg(est.direction, view.viewpoint - centroid) < MAX_ANGLE_DEG
+    assert est.visible >= 0.99
+    assert _angle_deg(est.direction, est.centre - centroid) < 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_fused_scan_is_no_single_view(mug_scan: Any, seed: int) -> None:
+    fused = np.load(mug_scan / "fused_pc_clean.npy", allow_pickle=False)[:, :3]
+    assert estimate_viewpoint(fused, seed=seed) is None
+
+
+def test_a_complete_sampled_mesh_is_no_single_view() -> None:
+    mesh = trimesh.creation.annulus(0.037, 0.04, 0.1)  # a mug's wall, inside and out
+    pts, _ = trimesh.sample.sample_surface(mesh, 6000, seed=0)
+    assert estimate_viewpoint(np.asarray(pts)) is None
+
+
+def test_a_single_view_of_a_box_is_recognised_from_its_camera() -> None:
+    """A box is convex: the points seen from a camera are those of its faces turned to it."""
+    mesh = trimesh.creation.box([0.06, 0.04, 0.1])
+    camera = np.array([0.3, 0.25, 0.2])
+    pts, faces = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    facing = np.einsum("ij,ij->i", mesh.face_normals[faces], camera - pts) > 0
+    seen = np.asarray(pts)[facing]
+    est = estimate_viewpoint(seen)
+    assert est is not None
+    assert _angle_deg(est.direction, camera - seen.mean(axis=0)) < MAX_ANGLE_DEG
+
+
+@pytest.mark.parametrize("name", ["taskgrasp/018_mug/1", "realsense/mug_1", "graspnet/object_39"])
+def test_without_a_viewpoint_the_sampler_fills_a_real_view(real_views: _Views, name: str) -> None:
+    cloud = _subsample(real_views[name].cloud)
+    grasps, est = sample_candidates_with_view(cloud, n_candidates=500)
+    assert est is not None
+    assert len(grasps) >= 300
+    # without the estimate (today's contact pairs only) a real view gives far fewer
+    off = sample_candidates(cloud, n_candidates=500, config=SamplerConfig(estimate_viewpoint=False))
+    assert len(off) < len(grasps)
+
+
+def test_a_given_viewpoint_is_used_as_given(real_views: _Views) -> None:
+    view = real_views["realsense/mug_1"]
+    cloud = _subsample(view.cloud, 3000)
+    grasps, est = sample_candidates_with_view(cloud, n_candidates=50, viewpoint=view.viewpoint)
+    assert est is None
+    same = sample_candidates(cloud, n_candidates=50, viewpoint=view.viewpoint)
+    assert np.array_equal(grasps.rotations, same.rotations)
+
+
+def test_the_estimate_is_deterministic_for_a_seed(real_views: _Views) -> None:
+    pts = _subsample(real_views["taskgrasp/018_mug/0"].cloud).points
+    a, b = estimate_viewpoint(pts, seed=3), estimate_viewpoint(pts, seed=3)
+    assert a is not None and b is not None
+    assert np.array_equal(a.centre, b.centre) and a.visible == b.visible
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"points": np.zeros((5, 2))}, "points: expected shape"),
+        ({"points": np.full((20, 3), np.nan)}, "non-finite"),
+        ({"points": np.zeros((20, 3)), "min_visible": 1.5}, "min_visible"),
+        ({"points": np.zeros((20, 3)), "tolerance": 0.0}, "tolerance"),
+        ({"points": np.zeros((20, 3)), "distances": ()}, "distances"),
+        ({"points": np.zeros((20, 3)), "seed": 1.5}, "seed"),
+        ({"points": np.zeros((20, 3)), "n_directions": 3}, "n_directions"),
+    ],
+)
+def test_bad_inputs_are_refused_with_the_reason(kwargs: dict[str, Any], match: str) -> None:
+    with pytest.raises(InputError, match=match):
+        estimate_viewpoint(**kwargs)
+
+
+def test_the_config_flag_must_be_a_bool() -> None:
+    with pytest.raises(InputError, match="estimate_viewpoint"):
+        SamplerConfig(estimate_viewpoint=1)  # type: ignore[arg-type]
