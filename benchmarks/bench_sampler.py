@@ -20,6 +20,11 @@ Sections (``--sections``, default all):
   by registering the depth back-projection to the view's cloud, as the data README says) and
   the fused 3-view cloud. Counts, and for view 0 the share of candidates collision-free
   against the fused cloud mapped with ``0_to_fused.npy`` (registration error ~2 mm).
+* ``real_views`` -- every real single view of ``benchmarks/real_views.py`` (TaskGrasp 018_mug
+  views 0-2, RealSense mug_1 / pan_1 / spat_1, the TaskGrasp demo objects, the graspnet scene's
+  objects), seeded-subsampled to ``--real-points`` (default 10,000): candidates with the true
+  camera (where known) and without one (the default, which estimates the camera), whether a
+  camera was estimated, its direction's angle from the true one's, and CPU s per call.
 * ``scenes`` -- the target object of every example scene (``examples/scenes``; RGB-D, the
   target cut out with ``mask.png``): counts, candidates per part (:func:`grim.parts.part_of_point`
   with the object's pose from ``scene.json``), the share on a right part per task, and the
@@ -33,7 +38,8 @@ is collision-free against a reference cloud when no reference point lies deeper 
 finger or the palm.
 
 Usage: ``python benchmarks/bench_sampler.py [--points 4096] [--candidates 500] [--seeds 3]
-[--mesh-normals] [--sections acronym,views,real,scenes] [--json] [--write-doc PATH]``.
+[--mesh-normals] [--real-points 10000] [--sections acronym,views,real,real_views,scenes]
+[--json] [--write-doc PATH]``.
 ``--write-doc docs/benchmarks/sampler.md`` also writes each chosen section's tables, as
 Markdown with the command and commit that measured them, between that section's markers in
 the page (``<!-- bench_sampler:acronym begin -->`` ... ``end -->``), leaving the rest of the
@@ -69,6 +75,7 @@ from grim.candidates import (  # noqa: E402
     HYPOTHESIS_KINDS,
     SamplerConfig,
     sample_candidates,
+    sample_candidates_with_view,
     symmetric_rotation_angle,
 )
 from grim.gripper import DEFAULT_GRIPPER, GripperModel, acronym_to_internal  # noqa: E402
@@ -80,7 +87,7 @@ MUG_SCAN = DATA / "taskgrasp" / "scans" / "018_mug"
 MATCH_DISTANCE = 0.01
 MATCH_ANGLE = np.radians(15.0)
 PENETRATION_TOLERANCE = 0.002
-SECTIONS = ("acronym", "views", "real", "scenes")
+SECTIONS = ("acronym", "views", "real", "real_views", "scenes")
 
 
 @dataclass(frozen=True)
@@ -225,7 +232,10 @@ def kinds_of(grasps: GraspSet) -> dict[str, int]:
     return {k: int(np.sum(codes == i)) for i, k in enumerate(HYPOTHESIS_KINDS)}
 
 
-ALL_KINDS = SamplerConfig(hypotheses=HYPOTHESIS_KINDS)
+ALL_KINDS = SamplerConfig(hypotheses=HYPOTHESIS_KINDS, estimate_viewpoint=False)
+PAIRS_ONLY = SamplerConfig(estimate_viewpoint=False)
+"""No viewpoint and none estimated: contact pairs only (what the sampler did before it
+estimated the camera)."""
 
 
 # ---- sections ---------------------------------------------------------------------------------
@@ -285,6 +295,9 @@ def section_views(args: argparse.Namespace) -> dict:
         n_points.append(len(cloud))
         runs = {
             "contact pairs": lambda cloud=cloud: sample_candidates(
+                cloud, n_candidates=args.candidates, seed=0, config=PAIRS_ONLY
+            ),
+            "default, no viewpoint": lambda cloud=cloud: sample_candidates(
                 cloud, n_candidates=args.candidates, seed=0
             ),
             "default + viewpoint": lambda cloud=cloud, camera=camera: sample_candidates(
@@ -368,7 +381,10 @@ def section_real(args: argparse.Namespace) -> dict:
         )
 
     runs = {
-        "contact pairs": lambda: sample_candidates(cloud, n_candidates=args.candidates),
+        "contact pairs": lambda: sample_candidates(
+            cloud, n_candidates=args.candidates, config=PAIRS_ONLY
+        ),
+        "default, no viewpoint": lambda: sample_candidates(cloud, n_candidates=args.candidates),
         "default + viewpoint": lambda: sample_candidates(
             cloud, n_candidates=args.candidates, viewpoint=camera
         ),
@@ -396,6 +412,43 @@ def section_real(args: argparse.Namespace) -> dict:
     gs, t = timed(lambda: sample_candidates(fused_cloud, n_candidates=args.candidates))
     out["fused"] = {"points": len(fused_cloud), "n": len(gs), "cpu_s": t}
     return out
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def section_real_views(args: argparse.Namespace) -> dict:
+    from tests.fixtures import load_script
+
+    rv = load_script("benchmarks/real_views.py")
+    rows = []
+    for view in rv.single_views():
+        cloud = view.cloud
+        if len(cloud) > args.real_points:
+            pick = np.random.default_rng(0).choice(len(cloud), args.real_points, replace=False)
+            cloud = cloud.subset(np.sort(pick))
+        row: dict = {"view": view.name, "points": len(cloud)}
+        if view.viewpoint is not None:
+            gs, t = timed(
+                lambda c=cloud, v=view: sample_candidates(
+                    c, n_candidates=args.candidates, viewpoint=v.viewpoint
+                )
+            )
+            row["with_camera"] = {"n": len(gs), "cpu_s": t}
+        t0 = time.process_time()
+        gs, est = sample_candidates_with_view(cloud, n_candidates=args.candidates)
+        row["without"] = {"n": len(gs), "cpu_s": time.process_time() - t0}
+        row["estimated"] = est is not None
+        if est is not None:
+            row["visible"] = est.visible
+            if view.viewpoint is not None:
+                row["angle_deg"] = _angle_deg(
+                    est.direction, view.viewpoint - cloud.points.mean(axis=0)
+                )
+        rows.append(row)
+    return {"points": args.real_points, "views": rows}
 
 
 def section_scenes(args: argparse.Namespace) -> dict:
@@ -501,6 +554,61 @@ def print_real(res: dict) -> None:
         )
     f = res["fused"]
     print(f"fused cloud ({f['points']} points), default: {f['n']} candidates, {f['cpu_s']:.2f} s")
+
+
+def _real_view_cells(r: dict) -> list[str]:
+    cam = r.get("with_camera")
+    return [
+        r["view"],
+        str(r["points"]),
+        "-" if cam is None else str(cam["n"]),
+        "-" if cam is None else f"{cam['cpu_s']:.2f}",
+        str(r["without"]["n"]),
+        f"{r['without']['cpu_s']:.2f}",
+        "yes" if r["estimated"] else "no",
+        f"{r['angle_deg']:.1f}" if "angle_deg" in r else "-",
+    ]
+
+
+REAL_VIEW_HEAD = [
+    "view",
+    "points",
+    "n, camera",
+    "CPU s",
+    "n, no camera",
+    "CPU s",
+    "estimated",
+    "angle °",
+]
+
+
+def print_real_views(res: dict) -> None:
+    print(
+        f"\nReal single views (subsampled to {res['points']} points): candidates with the true "
+        "camera and without one (default: camera estimated); angle = estimated vs true "
+        "viewing direction"
+    )
+    widths = (24, 7, 10, 7, 13, 7, 10, 8)
+    print("".join(f"{h:<{w}}" for h, w in zip(REAL_VIEW_HEAD, widths, strict=True)))
+    for r in res["views"]:
+        cells = _real_view_cells(r)
+        print("".join(f"{c:<{w}}" for c, w in zip(cells, widths, strict=True)))
+
+
+def markdown_real_views(res: dict) -> str:
+    views = res["views"]
+    full = sum(r["without"]["n"] >= 300 for r in views)
+    estimated = sum(r["estimated"] for r in views)
+    intro = (
+        f"Every real single view of `benchmarks/real_views.py`, subsampled to {res['points']} "
+        "points (seeded), 500 candidates asked: with the true camera where it is known, and "
+        "without one (the default then estimates the camera, `estimate_viewpoint`); angle = "
+        "the estimated viewing direction's angle from the true one's. A camera was estimated "
+        f"on {estimated} of {len(views)} views; {full} of {len(views)} give at least 300 "
+        "candidates without a camera."
+    )
+    rows = [_real_view_cells(r) for r in views]
+    return intro + "\n\n" + _md_table(REAL_VIEW_HEAD, rows)
 
 
 def print_scenes(res: dict) -> None:
@@ -658,6 +766,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--candidates", type=int, default=500)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--mesh-normals", action="store_true")
+    ap.add_argument("--real-points", type=int, default=10000)
     ap.add_argument("--sections", default=",".join(SECTIONS))
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
@@ -679,6 +788,7 @@ def main(argv: list[str] | None = None) -> int:
         "acronym": section_acronym,
         "views": section_views,
         "real": section_real,
+        "real_views": section_real_views,
         "scenes": section_scenes,
     }
     result = {"candidates": args.candidates}
@@ -689,6 +799,7 @@ def main(argv: list[str] | None = None) -> int:
             "acronym": lambda r: markdown_acronym(r, args.candidates),
             "views": markdown_views,
             "real": markdown_real,
+            "real_views": markdown_real_views,
             "scenes": markdown_scenes,
         }
         given = sys.argv[1:] if argv is None else argv
@@ -700,6 +811,7 @@ def main(argv: list[str] | None = None) -> int:
         "acronym": lambda r: print_acronym(r, args.candidates),
         "views": print_views,
         "real": print_real,
+        "real_views": print_real_views,
         "scenes": print_scenes,
     }
     for name in chosen:

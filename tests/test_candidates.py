@@ -304,10 +304,12 @@ def top_view_grasps(top_view: FeatureCloud) -> GraspSet:
 
 
 def test_without_a_viewpoint_one_seen_face_gives_no_contact_pair():
-    # the top face alone has no antipodal pair: the default (contact pairs) finds nothing
+    # the top face alone has no antipodal pair: contact pairs (no camera, none estimated)
+    # find nothing
     top = box_cloud((0.04, 0.05, 0.03), 6000, seed=7)
     view = FeatureCloud(points=top.points[top.points[:, 2] > 0.515 - 1e-6])
-    assert len(sample_candidates(view, n_candidates=50, seed=0)) == 0
+    pairs_only = SamplerConfig(estimate_viewpoint=False)
+    assert len(sample_candidates(view, n_candidates=50, seed=0, config=pairs_only)) == 0
 
 
 def test_with_the_viewpoint_a_box_seen_from_above_is_grasped_across_its_top(
@@ -555,10 +557,14 @@ def test_real_mug_candidates_are_collision_free_and_straddle_points(fused_mug):
 def test_real_partial_view_gives_candidates(mug_scan: Path):
     pc = np.load(mug_scan / "0_pc.npy")
     view = FeatureCloud(points=pc[:, :3])
-    got = sample_candidates(view, n_candidates=200, seed=0)
+    # no viewpoint and none estimated: contact pairs only (test_candidates_viewpoint.py has the
+    # default, which estimates the camera of such a view)
+    got = sample_candidates(
+        view, n_candidates=200, seed=0, config=SamplerConfig(estimate_viewpoint=False)
+    )
     # a single view shows one side of the mug: antipodal pairs are rare, but they exist
     assert len(got) >= 1
-    assert set(got.fields["kind"]) == {0.0}  # no viewpoint: contact pairs only
+    assert set(got.fields["kind"]) == {0.0}  # contact pairs only
     assert penetration(view.points.astype(np.float64), got, DEFAULT_GRIPPER).max() < 0.001
 
 
@@ -580,7 +586,9 @@ def test_real_single_view_with_its_camera_gives_dense_candidates_clear_of_the_un
     assert fitness > 0.99
     view = FeatureCloud(points=np.load(mug_scan / "0_pc.npy")[:, :3])
     got = sample_candidates(view, n_candidates=200, seed=0, viewpoint=camera)
-    pairs_only = sample_candidates(view, n_candidates=200, seed=0)
+    pairs_only = sample_candidates(
+        view, n_candidates=200, seed=0, config=SamplerConfig(estimate_viewpoint=False)
+    )
     assert len(got) >= 150 and len(got) >= 10 * max(len(pairs_only), 1)
     kinds = {GRASP_KINDS[int(k)] for k in got.fields["kind"]}
     assert "normal_approach" in kinds
