@@ -7,6 +7,7 @@ with a known viewpoint the one-face hypotheses must stay in front of the seen su
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,11 +103,14 @@ def facing_camera(normals: np.ndarray, points: np.ndarray, camera: np.ndarray) -
     return np.where(away[:, None], -normals, normals)
 
 
+@functools.lru_cache(maxsize=16)
 def _gripper_samples(gripper: GripperModel, cfg: SamplerConfig) -> tuple[np.ndarray, np.ndarray]:
     """Points filling the fingers and the palm, in the gripper frame at opening 0, and the
     sign of each one's closing-axis offset by half the opening (fingers +-1, palm 2 -- its
     ``y`` is stored as a fraction of ``±(w/2 + thickness)``). The fingers' inner layer is
-    inset by ``view_inset`` (a finger grazing a seen edge stays clear of the edge's shadow)."""
+    inset by ``view_inset`` (a finger grazing a seen edge stays clear of the edge's shadow).
+    Cached per gripper and config (both frozen): every chunk asks for the same samples; the
+    arrays are read-only."""
     th, inset = gripper.finger_thickness, min(cfg.view_inset, gripper.finger_thickness)
     fx = np.linspace(gripper.finger_base_x, gripper.finger_tip_beyond_centre, 6)
     fy = np.linspace(inset, th, 3)
@@ -118,6 +122,8 @@ def _gripper_samples(gripper: GripperModel, cfg: SamplerConfig) -> tuple[np.ndar
     palm = np.stack(np.meshgrid(px, py, pz, indexing="ij"), axis=-1).reshape(-1, 3)
     base = np.concatenate([finger * [1, 1, 1], finger * [1, -1, 1], palm])
     sign = np.concatenate([np.ones(len(finger)), -np.ones(len(finger)), np.full(len(palm), 2.0)])
+    base.flags.writeable = False
+    sign.flags.writeable = False
     return base, sign
 
 
@@ -130,15 +136,38 @@ def hidden_frames(
     cfg: SamplerConfig,
 ) -> np.ndarray:
     """``(K,)`` True where a finger or the palm of a grasp ``(R, t, widths)`` reaches into
-    space the camera did not see."""
+    space the camera did not see.
+
+    Most frames tested are hidden, and one hidden sample suffices: every seventh sample is
+    tested first, and only the frames it leaves are tested on all samples (the same answer
+    as testing all at once, at a fraction of the cost)."""
     if len(R) == 0:
         return np.zeros(0, dtype=bool)
     base, sign = _gripper_samples(gripper, cfg)
+    hidden = _any_hidden(seen, R, t, widths, base[::7], sign[::7], gripper, cfg)
+    rest = np.flatnonzero(~hidden)
+    if len(rest):
+        hidden[rest] = _any_hidden(seen, R[rest], t[rest], widths[rest], base, sign, gripper, cfg)
+    return hidden
+
+
+def _any_hidden(
+    seen: SeenSpace,
+    R: np.ndarray,
+    t: np.ndarray,
+    widths: np.ndarray,
+    base: np.ndarray,
+    sign: np.ndarray,
+    gripper: GripperModel,
+    cfg: SamplerConfig,
+) -> np.ndarray:
+    """``(K,)`` True where one of the gripper samples ``base`` / ``sign`` (see
+    :func:`_gripper_samples`) of a frame lies in unseen space."""
     half = (widths / 2)[:, None]  # (K, 1)
     y = np.where(sign[None] == 2.0, base[None, :, 1] * (half + gripper.finger_thickness), 0.0)
     y = np.where(np.abs(sign[None]) == 1.0, base[None, :, 1] + sign[None] * half, y)
     local = np.broadcast_to(base[None], (len(R), len(base), 3)).copy()
     local[:, :, 1] = y
-    world = np.einsum("kij,ksj->ksi", R, local) + t[:, None, :]
+    world = np.matmul(local, R.transpose(0, 2, 1)) + t[:, None, :]  # R @ local, per frame
     hidden = seen.hidden(world.reshape(-1, 3), cfg.occlusion_tolerance)
     return np.asarray(hidden.reshape(len(R), len(base)).any(axis=1))
