@@ -430,6 +430,44 @@ def test_a_viewpoint_reaches_the_sampler_and_a_bad_one_is_refused():
         grim.predict(_scene(), "pour", task_embedding=POUR, viewpoint=[0.0, 1.0])
 
 
+def _seen_part(cloud: FeatureCloud, camera: np.ndarray) -> FeatureCloud:
+    """The points of ``cloud`` a camera at ``camera`` sees (hidden-point removal), features
+    kept."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points.astype(np.float64)))
+    _, seen = pc.hidden_point_removal(camera, 100.0)
+    return cloud.subset(np.sort(np.asarray(seen)))
+
+
+def test_without_a_viewpoint_the_estimated_camera_reaches_every_step():
+    from grim.candidates import local_candidates, sample_candidates, sample_candidates_with_view
+
+    cfg = dataclasses.replace(CFG, n_candidates=30, local_candidates=True)
+    grim = Grim(_memory(), config=cfg)
+    full = _scene()
+    view = _seen_part(full, full.points.mean(axis=0) + [0.0, 0.0, 0.5])
+    pred = grim.predict(view, "pour", task_embedding=POUR)
+    _, est = sample_candidates_with_view(view, n_candidates=30, seed=cfg.seed)
+    assert est is not None  # a single view: its camera is estimated
+    assert pred.viewpoint_estimate is not None
+    np.testing.assert_array_equal(pred.viewpoint, est.centre)
+    assert any("camera was estimated" in n for n in pred.notes)
+    # the sampled candidates and the local ones were made with that camera
+    assert pred.candidates is not None
+    sampled = sample_candidates(view, n_candidates=30, seed=cfg.seed, viewpoint=est.centre)
+    n = len(sampled)
+    np.testing.assert_array_equal(pred.candidates.translations[:n], sampled.translations)
+    local = local_candidates(pred.scene, pred.transferred, viewpoint=est.centre).grasps
+    np.testing.assert_array_equal(pred.candidates.translations[n:], local.translations)
+    # a complete cloud gets no camera, and a given one is used as given
+    whole = grim.predict(full, "pour", task_embedding=POUR)
+    assert whole.viewpoint is None and whole.viewpoint_estimate is None
+    given = grim.predict(view, "pour", task_embedding=POUR, viewpoint=est.centre + 0.01)
+    assert given.viewpoint_estimate is None
+    np.testing.assert_array_equal(given.viewpoint, est.centre + 0.01)
+
+
 # ---- real data -------------------------------------------------------------------------------
 
 N_SEEDS = 20
