@@ -2,10 +2,10 @@
 
 Seeds are processed in rounds until ``oversample · n_candidates`` grasps survive (then NMS;
 more rounds if NMS leaves too few), so easy objects stop early. Contact pairs go first, with
-that rule of their own (``passes`` sweeps, re-drawing partners): their two seen contacts make
-them the better-founded grasps, and sharing the rule with the one-face kinds would cut the
-pairs explored. The one-face kinds then add at least one round, over the first sweep only,
-until enough survive.
+that rule of their own (``passes`` sweeps, re-drawing partners; one sweep when the one-face
+kinds follow): their two seen contacts make them the better-founded grasps, and sharing the
+rule with the one-face kinds would cut the pairs explored. The one-face kinds then add at
+least one round, over the first sweep only, until enough survive.
 """
 
 from __future__ import annotations
@@ -162,12 +162,16 @@ class _Ranked:
 def _phases(
     kinds: tuple[str, ...], seeds: np.ndarray, n_sample: int
 ) -> list[tuple[tuple[str, ...], np.ndarray]]:
-    """``(kinds, seed order)`` of each phase: contact pairs over every sweep, then the
-    one-face kinds over the first sweep."""
+    """``(kinds, seed order)`` of each phase: contact pairs over every sweep (over the first
+    only when the one-face kinds follow), then the one-face kinds over the first sweep.
+
+    On a single view (where the one-face kinds run) antipodal pairs are rare: on the real
+    018_mug view 0 the second sweep found 2 pairs in 8 rounds, a fifth of the call's time.
+    """
     one_face = tuple(k for k in kinds if k != "contact_pair")
     phases: list[tuple[tuple[str, ...], np.ndarray]] = []
     if "contact_pair" in kinds:
-        phases.append((("contact_pair",), seeds))
+        phases.append((("contact_pair",), seeds[:n_sample] if one_face else seeds))
     if one_face:
         phases.append((one_face, seeds[:n_sample]))
     return phases
