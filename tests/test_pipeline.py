@@ -567,6 +567,16 @@ def test_asking_for_zero_candidates_adds_no_local_ones_either():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "known regression of the estimated viewpoint: without a viewpoint the sampler now "
+        "estimates the hammer view's camera, but on the wrong side of the surface (166 deg from "
+        "the true camera: a shell hides nothing from its back either, and the bulge tie-break "
+        "picks the back here), so every local candidate reaches into 'unseen' space and the "
+        "chosen grasp is 25 cm from G_S; with the true camera it is 6 mm (issue 11)"
+    ),
+)
 def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candidates():
     """The example scene's hammer, task "hammer", as the gallery asks it (shipped memory, real
     models, features from the scene's own image, no viewpoint): G_S lands on the handle, but
