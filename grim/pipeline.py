@@ -173,11 +173,12 @@ class Prediction:
             ``align``, ``transfer``, ``candidates``, ``local`` (the local candidates around
             ``G_S``), ``rerank``, ``total`` (stages that did not run are absent).
         config: the :class:`GrimConfig` used.
-        viewpoint: ``(3,)`` the camera centre (scene frame) the candidate sampler and the local
-            candidates used, or ``None``: the one :meth:`Grim.predict` was given, or -- when
-            none was given and candidates were sampled -- the one the sampler estimated from
-            the cloud (then ``viewpoint_estimate`` is set; ``None`` for a complete or fused
-            cloud, where none is found).
+        viewpoint: ``(3,)`` the camera centre (scene frame) the candidate sampler used, or
+            ``None``: the one :meth:`Grim.predict` was given (the local candidates used it
+            too), or -- when none was given and candidates were sampled -- the one the sampler
+            estimated from the cloud (then ``viewpoint_estimate`` is set; ``None`` for a
+            complete or fused cloud, where none is found; the local candidates then use no
+            camera).
         viewpoint_estimate: the sampler's estimate of the camera
             (:class:`~grim.candidates.ViewpointEstimate`) when ``viewpoint`` was estimated,
             ``None`` when it was given or there is none.
@@ -551,8 +552,10 @@ class Grim:
         """The given candidates, or (with refinement on) candidates sampled on the scene,
         plus the fitted ``G_S`` when ``include_transferred`` is set and the local candidates
         around ``G_S`` when ``local_candidates`` is (timed as the stage ``local``); and the
-        sampler's camera estimate when no ``viewpoint`` was given (every later step here
-        uses that camera)."""
+        sampler's camera estimate when no ``viewpoint`` was given. The estimate serves the
+        global sampler only (its yield on a bare single view); the local candidates and the
+        fitted ``G_S`` use a given camera alone, since an estimate on the wrong side of the
+        surface would put every grasp near ``G_S`` in "unseen" space (the hammer scene)."""
         cfg = self.config
         if candidates is not None or not cfg.refine:
             return candidates, None
@@ -567,8 +570,9 @@ class Grim:
                 viewpoint=viewpoint,
             )
             if estimate is not None:
-                viewpoint = estimate.centre
-                notes.append(f"no viewpoint given: the camera was estimated ({estimate.reason})")
+                notes.append(
+                    f"no viewpoint given: the sampler estimated the camera ({estimate.reason})"
+                )
             if cfg.include_transferred:
                 cands, note = _with_transferred(scene, cands, transferred, self.gripper, viewpoint)
                 notes.append(note)

@@ -440,7 +440,7 @@ def _seen_part(cloud: FeatureCloud, camera: np.ndarray) -> FeatureCloud:
     return cloud.subset(np.sort(np.asarray(seen)))
 
 
-def test_without_a_viewpoint_the_estimated_camera_reaches_every_step():
+def test_without_a_viewpoint_the_estimated_camera_serves_the_sampler_not_the_local_step():
     from grim.candidates import local_candidates, sample_candidates, sample_candidates_with_view
 
     cfg = dataclasses.replace(CFG, n_candidates=30, local_candidates=True)
@@ -452,13 +452,14 @@ def test_without_a_viewpoint_the_estimated_camera_reaches_every_step():
     assert est is not None  # a single view: its camera is estimated
     assert pred.viewpoint_estimate is not None
     np.testing.assert_array_equal(pred.viewpoint, est.centre)
-    assert any("camera was estimated" in n for n in pred.notes)
-    # the sampled candidates and the local ones were made with that camera
+    assert any("sampler estimated the camera" in n for n in pred.notes)
+    # the sampled candidates were made with that camera, the local ones without any (an
+    # estimate on the wrong side would reject every local candidate)
     assert pred.candidates is not None
     sampled = sample_candidates(view, n_candidates=30, seed=cfg.seed, viewpoint=est.centre)
     n = len(sampled)
     np.testing.assert_array_equal(pred.candidates.translations[:n], sampled.translations)
-    local = local_candidates(pred.scene, pred.transferred, viewpoint=est.centre).grasps
+    local = local_candidates(pred.scene, pred.transferred, viewpoint=None).grasps
     np.testing.assert_array_equal(pred.candidates.translations[n:], local.translations)
     # a complete cloud gets no camera, and a given one is used as given
     whole = grim.predict(full, "pour", task_embedding=POUR)
@@ -567,16 +568,6 @@ def test_asking_for_zero_candidates_adds_no_local_ones_either():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "known regression of the estimated viewpoint: without a viewpoint the sampler now "
-        "estimates the hammer view's camera, but on the wrong side of the surface (166 deg from "
-        "the true camera: a shell hides nothing from its back either, and the bulge tie-break "
-        "picks the back here), so every local candidate reaches into 'unseen' space and the "
-        "chosen grasp is 25 cm from G_S; with the true camera it is 6 mm (issue 11)"
-    ),
-)
 def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candidates():
     """The example scene's hammer, task "hammer", as the gallery asks it (shipped memory, real
     models, features from the scene's own image, no viewpoint): G_S lands on the handle, but
