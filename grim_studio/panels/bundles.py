@@ -14,6 +14,7 @@ import viser
 from grim import export_bundle, import_bundle
 from grim.errors import BundleError, InputError
 from grim_studio.panels.base import FilterDropdowns, Panel, Services
+from grim_studio.panels.services import refuse_uploads_over
 
 MAX_BUNDLE_UPLOAD_BYTES = 512 * 1024 * 1024
 
@@ -55,6 +56,9 @@ class BundlesPanel(Panel):
         self.filters.on_update(cb(lambda _: self._update_selection()))
         self.export_button.on_click(cb(lambda _: self.export()))
         self.upload.on_upload(cb(lambda _: self._on_upload()))
+        refuse_uploads_over(
+            services.client, self.upload, MAX_BUNDLE_UPLOAD_BYTES, self._refuse_upload
+        )
         self.refresh()
 
     def on_memory_changed(self) -> None:
@@ -89,6 +93,17 @@ class BundlesPanel(Panel):
             "Bundle exported", f"{name}: {n} entries, {len(data) / 1e6:.2f} MB", seconds=5
         )
         return data
+
+    def _refuse_upload(self, filename: str, size: int) -> None:
+        """Called as the browser announces a bundle over the limit (before any byte is kept)."""
+        name = Path(filename).name or "bundle.zip"
+        self.import_result.content = f"**Refused** `{name}`: too large"
+        self.services.notify(
+            "Upload refused",
+            f"bundle {name!r}: {size:,} bytes is over the {MAX_BUNDLE_UPLOAD_BYTES:,} byte limit",
+            color="red",
+            seconds=None,
+        )
 
     def _on_upload(self) -> None:
         file = self.upload.value

@@ -55,3 +55,23 @@ def test_an_upload_over_the_limit_is_refused_before_it_is_buffered(
     assert d.session.client.gui._current_file_upload_states == {}  # nothing kept
     time.sleep(1.0)
     assert d.session.scene is None
+
+
+def test_a_bundle_upload_over_the_limit_is_refused_before_it_is_buffered(
+    studio: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import grim_studio.panels.bundles as bundles
+
+    monkeypatch.setattr(bundles, "MAX_BUNDLE_UPLOAD_BYTES", 10_000)
+    (d,) = studio("big-bundle")
+    before = d.session.panel(bundles.BundlesPanel).services.memory.read(lambda s: s.ids())
+    big = tmp_path / "big.zip"
+    big.write_bytes(bytes(30_000))
+    d.tab("Bundles")
+    d.upload("Import a bundle", big)
+    wait_until(lambda: any(t == "Upload refused" for t, _ in d.session.notifications), 60)
+    body = next(b for t, b in d.session.notifications if t == "Upload refused")
+    assert "30,000 bytes is over the 10,000 byte limit" in body
+    assert d.session.client.gui._current_file_upload_states == {}  # nothing kept
+    d.wait_text("too large")
+    assert d.session.panel(bundles.BundlesPanel).services.memory.read(lambda s: s.ids()) == before
