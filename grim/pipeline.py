@@ -279,13 +279,24 @@ def _with_local(
     transferred: Grasp,
     gripper: GripperModel,
     viewpoint: np.ndarray | None,
+    memory_points: np.ndarray,
 ) -> tuple[GraspSet, str]:
     """``sampled`` plus the local candidates around ``G_S``
-    (:attr:`GrimConfig.local_candidates`), after them; and a note saying what was found."""
+    (:attr:`GrimConfig.local_candidates`), after them; and a note saying what was found.
+    ``memory_points`` (the aligned memory object, scene frame) stands in for the scene
+    object's unseen side (:class:`grim.candidates.seen_space.Completion`)."""
     from grim.candidates import local_candidates
 
-    found = local_candidates(scene, transferred, gripper=gripper, viewpoint=viewpoint)
+    found = local_candidates(
+        scene, transferred, gripper=gripper, viewpoint=viewpoint, completion=memory_points
+    )
     return _joined(sampled, found.grasps), found.summary()
+
+
+def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``points`` ``(N, 3)`` moved by the rigid transform ``T`` ``(4, 4)``."""
+    pts = np.asarray(points, dtype=np.float64)
+    return np.asarray(pts @ T[:3, :3].T + T[:3, 3])
 
 
 def _joined(first: GraspSet, then: GraspSet) -> GraspSet:
@@ -452,8 +463,9 @@ class Grim:
         with clock("transfer"):  # 5. transfer
             transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
         notes: list[str] = []
+        memory_points = _moved(entry.cloud.points, alignment.T_scene_from_memory)
         cands, estimate = self._candidates(  # 6. candidates
-            scene, transferred, candidates, viewpoint, notes, clock
+            scene, transferred, candidates, viewpoint, notes, clock, memory_points
         )
         if estimate is not None:
             viewpoint = estimate.centre
@@ -548,6 +560,7 @@ class Grim:
         viewpoint: np.ndarray | None,
         notes: list[str],
         clock: _Clock,
+        memory_points: np.ndarray,
     ) -> tuple[GraspSet | None, ViewpointEstimate | None]:
         """The given candidates, or (with refinement on) candidates sampled on the scene,
         plus the fitted ``G_S`` when ``include_transferred`` is set and the local candidates
@@ -555,7 +568,9 @@ class Grim:
         sampler's camera estimate when no ``viewpoint`` was given. The estimate serves the
         global sampler only (its yield on a bare single view); the local candidates and the
         fitted ``G_S`` use a given camera alone, since an estimate on the wrong side of the
-        surface would put every grasp near ``G_S`` in "unseen" space (the hammer scene)."""
+        surface would put every grasp near ``G_S`` in "unseen" space (the hammer scene). The
+        aligned memory object (``memory_points``) fills in the unseen side for the local
+        candidates."""
         cfg = self.config
         if candidates is not None or not cfg.refine:
             return candidates, None
@@ -578,7 +593,9 @@ class Grim:
                 notes.append(note)
         if cfg.local_candidates and cfg.n_candidates > 0:
             with clock("local"):
-                cands, note = _with_local(scene, cands, transferred, self.gripper, viewpoint)
+                cands, note = _with_local(
+                    scene, cands, transferred, self.gripper, viewpoint, memory_points
+                )
             notes.append(note)
         return cands, estimate
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fixtures.core import penetration_depths as penetration
 from fixtures.core import pose, synthetic_object
 
 from grim.candidates import (
@@ -23,24 +24,9 @@ from grim.candidates import (
 from grim.candidates.local import perturbations
 from grim.errors import InputError
 from grim.geometry import invert_homogeneous
-from grim.gripper import DEFAULT_GRIPPER
-from grim.types import FeatureCloud, Grasp, GraspSet
+from grim.types import FeatureCloud, Grasp
 
 MIN_POINTS = DEFAULT_SAMPLER_CONFIG.min_points_between
-
-
-def penetration(points: np.ndarray, grasps: GraspSet) -> np.ndarray:
-    """Per grasp, how deep the deepest point of ``points`` lies in a finger or palm box of
-    :meth:`GripperModel.boxes` (0 = free): one grasp at a time, no code of the sampler."""
-    out = np.zeros(len(grasps))
-    for k in range(len(grasps)):
-        q = (points - grasps.translations[k]) @ grasps.rotations[k]
-        for centre, half in DEFAULT_GRIPPER.boxes(grasps.widths[k]):
-            depth = half - np.abs(q - centre)
-            inside = (depth > 0).all(axis=1)
-            if inside.any():
-                out[k] = max(out[k], float(depth[inside].min(axis=1).max()))
-    return out
 
 
 def _best_sampled(cloud: FeatureCloud) -> Grasp:

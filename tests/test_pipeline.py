@@ -599,3 +599,43 @@ def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candid
     assert dist[False] > 0.02, "the paper's candidates should miss G_S here"
     assert dist[True] < 0.02 and part(local.chosen) == "handle"
     assert any("is a local candidate" in n for n in local.notes)
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_on_a_real_mug_view_the_aligned_memory_fills_the_unseen_side_behind_the_handle(
+    shared_data,
+):
+    """TaskGrasp 018_mug view 0, "drink from the mug", shipped memory and real models, the
+    camera given -- as bench_real.py runs it. G_S lands on the handle from above; every
+    grasp around it puts a finger in the handle's shadow, so with the view alone no local
+    candidate is allowed and the re-ranking chose the rim. The aligned memory mug says that
+    space is free: local candidates exist, none cuts into the memory mug's surface, and the
+    chosen grasp is one of them, within 2 cm of G_S, on the handle."""
+    from fixtures import load_script
+    from fixtures.core import penetration_depths
+    from fixtures.features import efficientnet, minilm
+
+    from grim.candidates import local_candidates
+
+    br = load_script("benchmarks/bench_real.py")
+    view = next(v for v in br.real_scenes(quick=False) if v.name == "taskgrasp/018_mug/0")
+    scene = br.prepare(view, efficientnet(), 10000)
+    store = MemoryStore(ROOT / "memory_store", create=False)
+    pred = Grim(store, efficientnet(), minilm()).predict(
+        scene.cloud, "drink from the mug", viewpoint=view.viewpoint
+    )
+    assert pred.entry.id == "mug-drink"
+    assert br.part_of(scene, pred.transferred)[0] == "handle"
+    T = pred.alignment.T_scene_from_memory
+    memory_points = pred.entry.cloud.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    bare = local_candidates(scene.cloud, pred.transferred, viewpoint=view.viewpoint)
+    assert len(bare.grasps) == 0 and "space the camera did not see" in bare.summary()
+    filled = local_candidates(
+        scene.cloud, pred.transferred, viewpoint=view.viewpoint, completion=memory_points
+    )
+    assert len(filled.grasps) >= 5
+    assert penetration_depths(memory_points, filled.grasps).max() < 0.004
+    assert any("is a local candidate" in n for n in pred.notes)
+    assert grasp_error(pred.chosen.pose, pred.transferred.pose)[0] < 0.02
+    assert br.part_of(scene, pred.chosen)[0] == "handle"

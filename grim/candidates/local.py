@@ -47,7 +47,7 @@ from grim.candidates.prepare import (
     check_viewpoint,
 )
 from grim.candidates.scoring import best_first, nms, s_geo, score_terms
-from grim.candidates.seen_space import SeenSpace, facing_camera, hidden_frames
+from grim.candidates.seen_space import Completion, SeenSpace, facing_camera, hidden_frames
 from grim.errors import InputError
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
 from grim.types import FeatureCloud, Grasp, GraspSet
@@ -70,17 +70,25 @@ class LocalConfig:
             the jaws on the run of points around the shifted centre).
         rolls_deg: turns about the approach axis (after the pitch: about the tilted one).
         pitches_deg: turns about ``G_S``'s closing axis, tilting the approach.
+        completion_clearance: with a ``completion`` (:func:`local_candidates`), unseen space
+            within this of one of its points counts as filled.
     """
 
     depths: tuple[float, ...] = (-0.01, -0.005, 0.0, 0.005, 0.01)
     closing_shifts: tuple[float, ...] = (0.0,)
     rolls_deg: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0, 90.0)
     pitches_deg: tuple[float, ...] = (-20.0, 0.0, 20.0)
+    completion_clearance: float = 0.005
 
     def __post_init__(self) -> None:
         limits = {"depths": 0.05, "closing_shifts": 0.05, "rolls_deg": 180.0, "pitches_deg": 90.0}
         for name, limit in limits.items():
             object.__setattr__(self, name, _checked_offsets(name, getattr(self, name), limit))
+        gap = self.completion_clearance
+        if not (_is_number(gap) and 0 < gap <= 0.05):
+            raise InputError(
+                f"LocalConfig.completion_clearance: need a number in (0, 0.05] m, got {gap!r}"
+            )
 
     @property
     def n_frames(self) -> int:
@@ -162,6 +170,7 @@ def local_candidates(
     viewpoint: np.ndarray | None = None,
     config: LocalConfig | None = None,
     sampler_config: SamplerConfig | None = None,
+    completion: np.ndarray | None = None,
 ) -> LocalCandidates:
     """Grasps on ``cloud`` around ``grasp`` (the transferred ``G_S``, cloud frame).
 
@@ -170,8 +179,12 @@ def local_candidates(
     ``sampler_config.min_points_between`` points and, with a ``viewpoint`` (the camera centre
     of a single-view ``cloud``), obeys the sampler's seen-space rule: a grasp that reaches
     into space the camera did not see is kept only when both pads touch seen points (like the
-    sampler's contact pairs; its one-face grasps must stay in seen space). Near duplicates
-    are removed with the sampler's NMS. Deterministic: the same inputs give the same grasps.
+    sampler's contact pairs; its one-face grasps must stay in seen space). ``completion``
+    (``(N, 3)`` points, cloud frame: the aligned memory object that placed ``G_S``) relaxes
+    that rule to unseen space the completed object fills (:class:`~grim.candidates.seen_space.Completion` says why):
+    on a single view a finger closing behind a thin handle is always in the handle's shadow.
+    Near duplicates are removed with the sampler's NMS. Deterministic: the same inputs give
+    the same grasps.
     """
     cfg = check_inputs(cloud, gripper, sampler_config)
     view = check_viewpoint(viewpoint)
@@ -180,13 +193,16 @@ def local_candidates(
     local = DEFAULT_LOCAL_CONFIG if config is None else config
     if not isinstance(local, LocalConfig):
         raise InputError(f"config: expected a LocalConfig, got {type(local).__name__}")
+    filled = None
+    if completion is not None and view is not None:
+        filled = Completion.of(completion, local.completion_clearance)
     R, t = perturbations(grasp, local)
     with threadpool_limits(limits=1, user_api="blas"):  # thin products: see sample_candidates
         radius = reach(gripper, cfg) + local.max_shift + fit_shift(gripper, cfg)
         region = local_region(cloud, grasp.pose[:3, 3], radius, cfg, gripper, view)
         if len(region.scene.collide) == 0:  # G_S is nowhere near the cloud
             return LocalCandidates(_no_grasps(), len(R), 0, 0, 0, 0)
-        return _tested(cloud, region, R, t, gripper, cfg)
+        return _tested(cloud, region, R, t, gripper, cfg, filled)
 
 
 def perturbations(grasp: Grasp, config: LocalConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -340,6 +356,7 @@ def _allowed(
     ins: Inspection,
     gripper: GripperModel,
     cfg: SamplerConfig,
+    completion: Completion | None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """``(held, allowed, score terms)``: grasps that are free and hold enough points, and
     those among them the seen space allows (see :func:`local_candidates`)."""
@@ -349,7 +366,9 @@ def _allowed(
     if scene.seen is not None:
         two_sided = (terms["one_sided"] == 0) & (terms["antipodal"] > 0)
         check = np.flatnonzero(held & ~two_sided)
-        allowed[check] = ~hidden_frames(scene.seen, R[check], t[check], w[check], gripper, cfg)
+        allowed[check] = ~hidden_frames(
+            scene.seen, R[check], t[check], w[check], gripper, cfg, completion
+        )
     return held, allowed, terms
 
 
@@ -360,6 +379,7 @@ def _tested(
     t: np.ndarray,
     gripper: GripperModel,
     cfg: SamplerConfig,
+    completion: Completion | None = None,
 ) -> LocalCandidates:
     """Fit, test and score the frames; the distinct grasps among them, best first, tested
     again on their final poses (a point on a box face may flip between the moved near
@@ -368,14 +388,14 @@ def _tested(
     scene = with_contact_normals(cloud, region, fits.centres, gripper, cfg)
     ins = _inspected(scene, R, fits, gripper, cfg)
     Rf, tf, wf = R[fits.fitted], fits.centres, fits.widths
-    held, allowed, terms = _allowed(scene, Rf, tf, wf, ins, gripper, cfg)
+    held, allowed, terms = _allowed(scene, Rf, tf, wf, ins, gripper, cfg, completion)
     ok = np.flatnonzero(allowed)
     order = best_first(s_geo(terms, cfg)[ok])
     angle = math.radians(cfg.nms_angle_deg)
     distinct = ok[nms(Rf[ok], tf[ok], order, distance=cfg.nms_distance, angle=angle, limit=len(ok))]
     Rk, tk, wk = Rf[distinct], tf[distinct], wf[distinct]
     again = inspect_chunked(scene, Rk, tk, wk, gripper, cfg, widen=False, score_all=True)
-    _, still, terms = _allowed(scene, Rk, tk, wk, again, gripper, cfg)
+    _, still, terms = _allowed(scene, Rk, tk, wk, again, gripper, cfg, completion)
     fields = {k: v[still] for k, v in terms.items()}
     fields["s_geo"] = s_geo(terms, cfg)[still]
     fields["kind"] = np.full(int(still.sum()), float(GRASP_KINDS.index("local")))

@@ -8,9 +8,11 @@ with a known viewpoint the one-face hypotheses must stay in front of the seen su
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from grim.candidates.config import SamplerConfig
 from grim.errors import InputError
@@ -134,9 +136,11 @@ def hidden_frames(
     widths: np.ndarray,
     gripper: GripperModel,
     cfg: SamplerConfig,
+    completion: Completion | None = None,
 ) -> np.ndarray:
     """``(K,)`` True where a finger or the palm of a grasp ``(R, t, widths)`` reaches into
-    space the camera did not see.
+    space the camera did not see -- with a ``completion`` (the object's unseen shape, e.g.
+    the aligned memory object), only into unseen space the completed object fills.
 
     Most frames tested are hidden, and one hidden sample suffices: every seventh sample is
     tested first, and only the frames it leaves are tested on all samples (the same answer
@@ -144,10 +148,12 @@ def hidden_frames(
     if len(R) == 0:
         return np.zeros(0, dtype=bool)
     base, sign = _gripper_samples(gripper, cfg)
-    hidden = _any_hidden(seen, R, t, widths, base[::7], sign[::7], gripper, cfg)
+    hidden = _any_hidden(seen, R, t, widths, base[::7], sign[::7], gripper, cfg, completion)
     rest = np.flatnonzero(~hidden)
     if len(rest):
-        hidden[rest] = _any_hidden(seen, R[rest], t[rest], widths[rest], base, sign, gripper, cfg)
+        hidden[rest] = _any_hidden(
+            seen, R[rest], t[rest], widths[rest], base, sign, gripper, cfg, completion
+        )
     return hidden
 
 
@@ -160,14 +166,57 @@ def _any_hidden(
     sign: np.ndarray,
     gripper: GripperModel,
     cfg: SamplerConfig,
+    completion: Completion | None = None,
 ) -> np.ndarray:
     """``(K,)`` True where one of the gripper samples ``base`` / ``sign`` (see
-    :func:`_gripper_samples`) of a frame lies in unseen space."""
+    :func:`_gripper_samples`) of a frame lies in unseen space (that ``completion`` fills)."""
     half = (widths / 2)[:, None]  # (K, 1)
     y = np.where(sign[None] == 2.0, base[None, :, 1] * (half + gripper.finger_thickness), 0.0)
     y = np.where(np.abs(sign[None]) == 1.0, base[None, :, 1] + sign[None] * half, y)
     local = np.broadcast_to(base[None], (len(R), len(base), 3)).copy()
     local[:, :, 1] = y
     world = np.matmul(local, R.transpose(0, 2, 1)) + t[:, None, :]  # R @ local, per frame
-    hidden = seen.hidden(world.reshape(-1, 3), cfg.occlusion_tolerance)
+    flat = world.reshape(-1, 3)
+    hidden = seen.hidden(flat, cfg.occlusion_tolerance)
+    if completion is not None:
+        hidden[hidden] = completion.fills(flat[hidden])
     return np.asarray(hidden.reshape(len(R), len(base)).any(axis=1))
+
+
+@dataclass(frozen=True)
+class Completion:
+    """A guess at the object's shape where the camera did not look: points of a complete
+    object cloud registered to the view (GRIM's aligned memory object). Unseen space within
+    ``clearance`` of one of them (at least the cloud's median point spacing, so a finger
+    cannot pass between two points of a sparse cloud) is taken as filled, the rest of the
+    unseen space as free.
+
+    Only the local candidates around ``G_S`` use it: the alignment that put ``G_S`` there is
+    the same that places these points, so a grasp the memory's complete object leaves room
+    for (a finger behind a thin handle, in the handle's shadow) is not refused for lying in
+    space this one view could not see.
+    """
+
+    tree: cKDTree
+    clearance: float
+
+    @classmethod
+    def of(cls, points: np.ndarray, clearance: float) -> Completion:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
+            raise InputError(f"completion: need (N, 3) finite points, N > 0, got {pts.shape}")
+        if not (math.isfinite(clearance) and clearance > 0):
+            raise InputError(f"completion: clearance must be positive, got {clearance!r}")
+        tree = cKDTree(pts)
+        spacing = 0.0
+        if len(pts) > 1:
+            d, _ = tree.query(pts, k=2)
+            spacing = float(np.median(d[:, 1]))
+        return cls(tree, max(float(clearance), spacing))
+
+    def fills(self, points: np.ndarray) -> np.ndarray:
+        """``(M,)`` True where a point lies within ``clearance`` of the completed object."""
+        if len(points) == 0:
+            return np.zeros(0, dtype=bool)
+        d, _ = self.tree.query(points, distance_upper_bound=self.clearance)
+        return np.asarray(np.isfinite(d))
