@@ -3,6 +3,7 @@ and killed writer processes."""
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import os
@@ -257,7 +258,7 @@ def test_index_is_patched_by_writes_and_read_back_from_one_file(tmp_path):
         store.add(make_entry(i))
     on_disk = np.load(tmp_path / "index.npz", allow_pickle=False)
     assert int(on_disk["generation"]) == store.generation() == 4
-    assert len(on_disk["ids"]) == 4
+    assert len(on_disk["ids_ends"]) == 4
     # a fresh object answers from index.npz alone: entry arrays are not touched
     for p in (tmp_path / "entries").glob("*/rev-1.npz"):
         p.chmod(0)
@@ -267,6 +268,21 @@ def test_index_is_patched_by_writes_and_read_back_from_one_file(tmp_path):
         for p in (tmp_path / "entries").glob("*/rev-1.npz"):
             p.chmod(0o644)
     assert len(idx) == 4
+
+
+def test_the_index_file_grows_with_the_text_not_with_the_longest_string(tmp_path):
+    """Issue 12: one long task must not pad every row of index.npz to its length (a
+    fixed-width string column grew it by rows x longest x 4 bytes)."""
+    store = MemoryStore(tmp_path)
+    store.add_many([make_entry(i) for i in range(40)])
+    before = (tmp_path / "index.npz").stat().st_size
+    long_task = "pour " + "x" * 490
+    store.add(dataclasses.replace(make_entry(99), task=long_task))
+    grown = (tmp_path / "index.npz").stat().st_size - before
+    assert grown < 2 * len(long_task) + 1500, grown  # one row's text, not 41 x 500 x 4 bytes
+    fresh = MemoryStore(tmp_path, create=False).index()
+    assert long_task in fresh.tasks and len(fresh) == 41
+    assert set(fresh.tasks) == {e.task for e in map(store.get, store.ids())}
 
 
 def test_a_stale_or_damaged_index_is_rebuilt(tmp_path):

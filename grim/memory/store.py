@@ -18,7 +18,8 @@ On-disk layout
         HEAD                     the current revision number ("3\\n")
       trash/<id>/                deleted entries, same layout (``restore`` moves them back)
       index.npz                  cached global descriptors of the live entries (one read gives a
-                                 :class:`~grim.types.MemoryIndex`), stamped with the generation
+                                 :class:`~grim.types.MemoryIndex`), stamped with the generation;
+                                 texts packed as UTF-8 bytes + offsets (no fixed-width padding)
       index.json                 a human-readable summary of index.npz (never read back)
       staging/<token>/           transient: where new entries are assembled before they move in
 
@@ -119,7 +120,7 @@ log = logging.getLogger(__name__)
 STORE_SCHEMA = "grim-memory"
 STORE_VERSION = 1
 INDEX_SCHEMA = "grim-memory-index"
-INDEX_VERSION = 1
+INDEX_VERSION = 2
 
 OnConflict = Literal["error", "new-id", "skip"]
 ON_CONFLICT: tuple[str, ...] = ("error", "new-id", "skip")
@@ -288,26 +289,62 @@ def _patch_arrays(
     return out
 
 
-_INDEX_KEYS = frozenset(
+_TEXT_KEYS = (
+    "ids",
+    "object_names",
+    "tasks",
+    "sources",
+    "visual_row_models",
+    "text_row_models",
+)
+"""The index's per-row text columns. On disk each is one UTF-8 byte string and the end offset
+of every row in it (``<key>_utf8``, ``<key>_ends``), so ``index.npz`` grows with the total
+text, not with the longest string times the rows (a fixed-width string array would)."""
+
+_INDEX_ARRAY_KEYS = frozenset(
     {
         "generation",
-        "ids",
-        "object_names",
-        "tasks",
-        "sources",
         "revisions",
         "visual",
         "visual_status",
         "visual_model",
-        "visual_row_models",
         "visual_row_dims",
         "text",
         "text_status",
         "text_model",
-        "text_row_models",
         "text_row_dims",
     }
 )
+_INDEX_KEYS = _INDEX_ARRAY_KEYS | {f"{k}_{part}" for k in _TEXT_KEYS for part in ("utf8", "ends")}
+
+
+def _packed_index(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The on-disk form of index arrays: text columns packed (:data:`_TEXT_KEYS`)."""
+    out = {k: v for k, v in raw.items() if k not in _TEXT_KEYS}
+    for key in _TEXT_KEYS:
+        enc = [str(s).encode("utf-8") for s in raw[key]]
+        out[f"{key}_utf8"] = np.frombuffer(b"".join(enc), dtype=np.uint8)
+        out[f"{key}_ends"] = np.cumsum([len(e) for e in enc], dtype=np.int64)
+    return out
+
+
+def _unpacked_index(npz: Any) -> dict[str, np.ndarray]:
+    """Index arrays from their on-disk form; ValueError when a text column does not decode
+    to one valid UTF-8 string per row."""
+    raw = {k: npz[k] for k in _INDEX_ARRAY_KEYS}
+    n_rows = len(raw["revisions"])
+    for key in _TEXT_KEYS:
+        blob, ends = npz[f"{key}_utf8"], npz[f"{key}_ends"]
+        if blob.dtype != np.uint8 or blob.ndim != 1 or ends.dtype.kind != "i" or ends.ndim != 1:
+            raise ValueError(f"{key}: not a packed text column")
+        starts = np.r_[0, ends[:-1]] if len(ends) else ends
+        if len(ends) != n_rows or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
+            raise ValueError(f"{key}: offsets do not match its {n_rows} rows")
+        data = blob.tobytes()
+        col = np.empty(n_rows, dtype=object)
+        col[:] = [data[a:b].decode("utf-8") for a, b in zip(starts, ends, strict=True)]
+        raw[key] = col
+    return raw
 
 
 # ---- the store ---------------------------------------------------------------------------------
@@ -964,8 +1001,8 @@ class MemoryStore:
         try:
             with np.load(path, allow_pickle=False) as npz:
                 if set(npz.files) != _INDEX_KEYS:
-                    return None
-                raw = {k: npz[k] for k in npz.files}
+                    return None  # another layout (an older version): rebuilt
+                raw = _unpacked_index(npz)
         except FileNotFoundError:
             return None
         except Exception as exc:  # a damaged cache is rebuilt, never fatal
@@ -987,7 +1024,7 @@ class MemoryStore:
 
     def _save_index(self, raw: dict[str, np.ndarray]) -> None:
         buf = io.BytesIO()
-        np.savez(buf, **raw)  # type: ignore[arg-type]
+        np.savez(buf, **_packed_index(raw))  # type: ignore[arg-type]
         atomic_write(self.root / "index.npz", buf.getvalue(), durable=False)
         atomic_write(self.root / "index.json", dumps_meta(_index_summary(raw)), durable=False)
 
