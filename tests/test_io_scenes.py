@@ -101,6 +101,25 @@ def test_a_hostile_scene_json_is_refused_naming_the_key(
         load_scene_folder(scene)
 
 
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"files": {"color": "/SECRET-1234"}},
+        {"files": {"color": "../../SECRET-1234"}},
+        {"files": {"color": ["SECRET-1234"]}},
+        {"depth_scale": "SECRET-1234"},
+        {"depth_scale": {"SECRET-1234": 1}},
+    ],
+)
+def test_no_error_quotes_a_value_of_the_scene_file(scene: Path, changes: dict) -> None:
+    """Issue 12: an error names the key and the kind of value, never the value's text (a
+    studio user can point the reader at any file inside the allowed folders)."""
+    _rewrite(scene, **changes)
+    with pytest.raises(LoadError) as err:
+        load_scene_folder(scene)
+    assert "SECRET" not in str(err.value) and "scene.json" in str(err.value)
+
+
 def test_unreadable_or_huge_scene_json_is_refused(scene: Path) -> None:
     (scene / "scene.json").write_text("{not json")
     with pytest.raises(LoadError, match=r"scene\.json: not readable JSON"):

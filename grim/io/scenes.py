@@ -180,7 +180,7 @@ def _target(meta: Mapping[str, Any], objects: list[dict[str, Any]], where: str) 
 def _inside(root: Path, path: Path, what: str) -> Path:
     """``path`` when it (links resolved) lies inside the folder ``root``, else a LoadError."""
     if not path.resolve().is_relative_to(root.resolve()):
-        raise LoadError(f"{what} {str(path)!r} points outside the scene folder {root}")
+        raise LoadError(f"{what} points outside the scene folder {root}")
     return path
 
 
@@ -201,7 +201,8 @@ def _files(folder: Path, meta: Mapping[str, Any], where: str) -> dict[str, Path 
             out[key] = _inside(folder, found[0], f"{folder}: {key}") if found else None
             continue
         if not isinstance(rel, str) or not rel or Path(rel).is_absolute():
-            raise LoadError(f"{where}: files.{key} must be a relative path, got {rel!r}")
+            got = "an absolute path" if isinstance(rel, str) and rel else _kind_of(rel)
+            raise LoadError(f"{where}: files.{key} must be a relative path, got {got}")
         path = _inside(folder, folder / rel, f"{where}: files.{key}")
         check_exists(path, f"{where}: files.{key} ({path})")
         out[key] = path
@@ -211,10 +212,23 @@ def _files(folder: Path, meta: Mapping[str, Any], where: str) -> dict[str, Path 
 def _depth_scale(meta: Mapping[str, Any], where: str) -> float:
     val = meta.get("depth_scale", 1000.0)
     if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
-        raise LoadError(f"{where}: 'depth_scale' must be a positive number, got {val!r}")
+        raise LoadError(f"{where}: 'depth_scale' must be a positive number, got {_kind_of(val)}")
     if val <= 0:
-        raise LoadError(f"{where}: 'depth_scale' must be a positive number, got {val!r}")
+        raise LoadError(f"{where}: 'depth_scale' must be a positive number, got {val:g}")
     return float(val)
+
+
+def _kind_of(val: object) -> str:
+    """What a bad JSON value is, without quoting it (a scene file's text is not echoed)."""
+    if val is None:
+        return "null"
+    if isinstance(val, bool):
+        return "true/false"
+    if isinstance(val, int | float):
+        return "a non-finite number" if not math.isfinite(val) else f"{val:g}"
+    if isinstance(val, str):
+        return "an empty string" if not val else f"a string of {len(val)} characters"
+    return f"a JSON {'list' if isinstance(val, list) else 'object'}"
 
 
 def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
