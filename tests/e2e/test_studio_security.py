@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +52,7 @@ def test_an_upload_over_the_limit_is_refused_before_it_is_buffered(
     body = next(b for t, b in d.session.notifications if t == "Upload refused")
     assert "48,128 bytes is over the 10,000 byte limit" in body
     assert d.session.client.gui._current_file_upload_states == {}  # nothing kept
-    time.sleep(1.0)
+    d.sync()  # a round trip after the browser's last chunk: had it been kept, it would show
     assert d.session.scene is None
 
 
