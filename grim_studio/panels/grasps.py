@@ -51,6 +51,7 @@ class GraspsPanel(Panel):
     def __init__(self, services: Services) -> None:
         super().__init__(services)
         self.ranked: Any = None
+        self.shown_query: QueryResult | None = None  # the query whose drawing is complete
         self._shown = np.zeros(0, dtype=int)
         self.clicked: int | None = None
         self._nodes: dict[str, Any] = {}
@@ -97,7 +98,8 @@ class GraspsPanel(Panel):
     # ---- results ---------------------------------------------------------------------------
 
     def set_result(self, q: QueryResult) -> None:
-        """Draw the re-ranked candidates of a query."""
+        """Draw the re-ranked candidates of a query (``shown_query`` is ``q`` once done)."""
+        self.shown_query = None
         self.ranked = q.ranked
         self.clicked = None
         self.clicked_info.content = ""
@@ -106,6 +108,7 @@ class GraspsPanel(Panel):
         if n == 0:
             self.info.content = "No candidate grasp was found on the scene object."
             self._remove_all()
+            self.shown_query = q
             return
         with self.services.client.atomic():
             self.count.max = max(n, 2)
@@ -122,6 +125,7 @@ class GraspsPanel(Panel):
         self._draw_candidates()
         self._table()
         self._show_disagreement()
+        self.shown_query = q
 
     def ranked_grasps(self) -> Any:
         """The candidates best first (a :class:`~grim.types.GraspSet` with score fields)."""
@@ -187,6 +191,7 @@ class GraspsPanel(Panel):
         self.answer_info.content = f"**Answer: {what}** (your choice; red)."
 
     def clear(self) -> None:
+        self.shown_query = None
         self.ranked = None
         self.answer = None
         self.answer_info.content = ""

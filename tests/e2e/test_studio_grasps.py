@@ -30,8 +30,9 @@ def _transfer_until_disagreement(d: Any, query_panel: QueryPanel, grasps: Grasps
         d.select("Transfer from", label)
         d.click("Use this entry")
         want = hits[rank - 1].entry_id
+        # the panel has drawn this query (not the one before) in full
         wait_until(
-            lambda want=want: s.query.entry.id == want and grasps.ranked is not None,
+            lambda want=want: s.query.entry.id == want and grasps.shown_query is s.query,
             timeout=120,
             what=f"the transfer from {want}",
         )
@@ -54,7 +55,7 @@ def test_a_disagreement_is_shown_and_the_user_answers_with_g_s_or_a_candidate(
     wait_until(lambda: query_panel.task.value == "pour", what="the task text")
     d.click("Run query")
     wait_until(lambda: s.query is not None and s.query.prediction is not None
-               and grasps.ranked is not None, timeout=180, what="the query")  # fmt: skip
+               and grasps.shown_query is s.query, timeout=180, what="the query")  # fmt: skip
     # an agreeing answer shows no notice
     if not grasps.disagrees():
         assert not grasps.disagreement.visible and not grasps.use_transferred.visible
