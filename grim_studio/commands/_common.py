@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import click
 
-from grim.errors import GrimError
+from grim.errors import GrimError, InputError, MemoryStoreError
+from grim_studio import _resources
 
 DEFAULT_MEMORY = "memory_store"
 
@@ -86,16 +88,64 @@ class LazyGroup(GrimGroup):
                 formatter.write_dl(rows)
 
 
-def memory_option_with(help: str) -> Any:
-    """The ``--memory DIR`` option (into ``memory_dir``) with its own help text."""
+def memory_option_with(help: str, *, default: str | None = DEFAULT_MEMORY) -> Any:
+    """The ``--memory DIR`` option (into ``memory_dir``) with its own help text (``default=None``:
+    the command resolves the folder itself, see :func:`choose_memory`)."""
     return click.option(
         "--memory",
         "memory_dir",
         type=click.Path(file_okay=False, path_type=Path),
-        default=DEFAULT_MEMORY,
-        show_default=True,
+        default=default,
+        show_default=default is not None,
         help=help,
     )
+
+
+@dataclass(frozen=True)
+class MemoryChoice:
+    """The memory store a studio opens, and how.
+
+    Attributes:
+        path: the store folder.
+        read_only: open it read-only (asked for, or forced: the shipped memory of an installed
+            copy is never written).
+        shipped: ``path`` is the shipped memory (the default without ``./memory_store``, or an
+            installed copy's named with ``--memory``).
+    """
+
+    path: Path
+    read_only: bool
+    shipped: bool
+
+
+def choose_memory(given: Path | None, *, new: bool, read_only: bool) -> MemoryChoice:
+    """The store ``serve`` opens: ``--memory`` as given, else ``./memory_store`` where it exists
+    (or ``--new`` makes it), else the shipped memory, read-only. A folder holding no store is an
+    error unless ``new`` -- a typo must not quietly start an empty memory.
+
+    Raises:
+        InputError: ``new`` with ``read_only``, or with the shipped memory of an installed copy.
+        MemoryStoreError: no store at the folder and no ``new``; the message says how to make one.
+    """
+    if new and read_only:
+        raise InputError("--new creates a memory store to write to; it cannot go with --read-only")
+    path = Path(DEFAULT_MEMORY) if given is None else given
+    shipped = _resources.shipped_memory()
+    if given is None and not new and not path.exists() and shipped is not None:
+        return MemoryChoice(shipped, read_only=True, shipped=True)
+    if _resources.is_installed_shipped_memory(path):
+        if new:
+            raise InputError(f"--new: {path} is the shipped memory, which is never written")
+        return MemoryChoice(path, read_only=True, shipped=True)
+    if not new and not (path / "store.json").is_file():
+        how = (
+            f"start with `--memory {path} --new` to create an empty store there, or fill one "
+            "with `grim-studio memory add` or `memory import`"
+        )
+        if not path.exists():
+            raise MemoryStoreError(f"memory folder {path} does not exist; {how}")
+        raise MemoryStoreError(f"{path} is not a memory store (no store.json); {how}")
+    return MemoryChoice(path, read_only=read_only, shipped=False)
 
 
 memory_option = memory_option_with("Memory store folder.")

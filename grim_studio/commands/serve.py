@@ -7,11 +7,22 @@ from pathlib import Path
 import click
 
 from grim_studio._guard import is_loopback
-from grim_studio.commands._common import memory_option
+from grim_studio.commands._common import choose_memory, memory_option_with
 
 
 @click.command("serve")
-@memory_option
+@memory_option_with(
+    "Memory store folder [default: ./memory_store where it exists, else the shipped memory, "
+    "read-only].",
+    default=None,
+)
+@click.option(
+    "--new",
+    "new_store",
+    is_flag=True,
+    help="Create an empty memory store in --memory if it holds none (without --new a folder "
+    "with no store is an error).",
+)
 @click.option(
     "--scene",
     type=click.Path(exists=True, path_type=Path),
@@ -70,7 +81,8 @@ from grim_studio.commands._common import memory_option
     help="Load the models in the background at start, so the first query does not wait.",
 )
 def serve(
-    memory_dir: Path,
+    memory_dir: Path | None,
+    new_store: bool,
     scene: Path | None,
     task: str,
     host: str,
@@ -84,8 +96,14 @@ def serve(
     preload: bool,
 ) -> None:
     """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
+    from grim_studio import _resources
     from grim_studio.app import create_app
+    from grim_studio.panels.scene import list_examples
 
+    memory = choose_memory(memory_dir, new=new_store, read_only=read_only)
+    read_only = memory.read_only
+    if examples_dir is None:
+        examples_dir = _resources.example_scenes()
     if not is_loopback(host):
         click.echo(
             f"warning: binding {host}: anyone who can reach this machine and knows the token can"
@@ -94,7 +112,7 @@ def serve(
             err=True,
         )
     app = create_app(
-        memory_dir,
+        memory.path,
         scene=scene,
         task=task,
         host=host,
@@ -107,7 +125,21 @@ def serve(
         text_model=text_model,
         preload_models=preload,
     )
+    entries = app.memory.read(lambda store: len(store.ids()))
     click.echo(
-        f"GRIM Studio: {app.url}  (memory {memory_dir}{', read-only' if read_only else ''}; Ctrl-C stops)"
+        f"memory: {memory.path} ({'the shipped memory, ' if memory.shipped else ''}{entries} "
+        f"entries{', read-only' if read_only else ''})"
+    )
+    if memory.shipped:
+        click.echo(
+            "  it is never written; to teach GRIM, copy it to a folder of your own "
+            f"(cp -r {memory.path} DIR) and serve --memory DIR, or start empty with "
+            "--memory DIR --new"
+        )
+    scenes = [p.name for p in list_examples(examples_dir)]
+    click.echo(f"example scenes: {examples_dir} ({len(scenes)}: {', '.join(scenes) or 'none'})")
+    click.echo(
+        f"GRIM Studio: {app.url}  (memory {memory.path}{', read-only' if read_only else ''}; "
+        "Ctrl-C stops)"
     )
     app.wait()
