@@ -34,7 +34,15 @@ ROOT = Path(__file__).resolve().parents[1]
 N_SHIPPED_ENTRIES = 40
 
 _NOT_SOURCE = shutil.ignore_patterns(
-    ".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", "test-artifacts"
+    ".git",
+    ".venv",
+    "build",
+    "dist",
+    "*.egg-info",
+    "__pycache__",
+    ".*_cache",
+    "test-artifacts",
+    "eval_results",
 )
 
 
@@ -46,13 +54,15 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     src = tmp / "src"
     shutil.copytree(ROOT, src, ignore=_NOT_SOURCE)
     out = tmp / "dist"
-    subprocess.run(
+    built = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index"]
         + ["--disable-pip-version-check", "-q", "-w", str(out), str(src)],
-        check=True,
         capture_output=True,
+        text=True,
         timeout=180,
     )
+    # needs setuptools >= 70.1 (it builds wheels itself) in this venv: torch requires >= 77.0.3
+    assert built.returncode == 0, built.stdout + built.stderr
     (found,) = out.glob("grim_studio-*.whl")
     return found
 
@@ -71,13 +81,14 @@ def venv(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     ).stdout.strip()
     borrowed = [p for p in site.getsitepackages() if Path(p).is_dir()]
     (Path(purelib) / "_grim_test_deps.pth").write_text("\n".join(borrowed) + "\n")
-    subprocess.run(
+    installed = subprocess.run(
         [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index"]
         + ["--disable-pip-version-check", "-q", str(wheel)],
-        check=True,
         capture_output=True,
+        text=True,
         timeout=180,
     )
+    assert installed.returncode == 0, installed.stdout + installed.stderr
     return root
 
 
