@@ -56,7 +56,8 @@ from grim_studio.commands._common import choose_memory, memory_option_with
     "examples_dir",
     type=click.Path(file_okay=False, path_type=Path),
     default=None,
-    help="Folder of example scenes for the Scene tab [default: examples/scenes].",
+    help="Folder of example scenes for the Scene tab [default: a checkout's examples/scenes, "
+    "else the shipped ones].",
 )
 @click.option(
     "--allow-path",
