@@ -199,7 +199,10 @@ def test_serve_and_memory_list_run_on_the_shipped_data_outside_a_checkout(
     try:
         deadline = time.monotonic() + 90
         while not any(line.startswith("GRIM Studio:") for line in log):
-            line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
+            try:
+                line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
+            except queue.Empty:
+                pytest.fail("serve printed no address in time:\n" + "".join(log))
             assert line is not None, "serve exited early:\n" + "".join(log)
             log.append(line)
         status = None
