@@ -3,9 +3,9 @@
 The repository keeps them at its top level (``memory_store/``, ``examples/scenes/``); a wheel
 carries the same files as the data packages ``grim_studio._memory_store`` and
 ``grim_studio._example_scenes`` (``pyproject.toml`` maps the two folders onto them at build
-time). Both are found through :mod:`importlib.resources` first, so an installed copy and a
-checkout answer the same way; a checkout run from source (no install of the data packages)
-falls back to its top-level folders.
+time). Both are found through :mod:`importlib.resources` first; a checkout (run from source,
+or an editable install, whose finder cannot map a data package inside a regular one) falls back
+to its top-level folders, which hold the same files.
 
 The shipped memory of an installed copy lies inside site-packages and must never be written:
 :func:`is_installed_shipped_memory` tells the commands to open it read-only.
