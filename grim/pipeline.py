@@ -38,6 +38,7 @@ orientation or quality term -- see :attr:`Prediction.scores`.
 from __future__ import annotations
 
 import contextlib
+import re
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -66,6 +67,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from grim.segmentation import TargetChoice
 
 __all__ = ["GrimConfig", "Grim", "Prediction", "index_from_entries"]
+
+_DEVICE = re.compile(r"[a-z_]+(:\d+)?")
+"""The shape of a torch device string (``cpu``, ``cuda:1``); torch itself checks the rest."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,10 @@ class GrimConfig:
             is near it even where the global sampler found little there. Beyond the paper;
             ``False`` gives the paper's candidates, exactly as before
             (``docs/benchmarks/local_candidates.md``).
+        device: torch device the models built from ``backbone`` / ``text_model`` run on
+            (``"cpu"``, ``"cuda"``, ``"cuda:0"``); models passed to :class:`Grim` keep their
+            own. Checked when a model is built: CUDA where there is none is a
+            :class:`~grim.errors.ModelUnavailableError`.
     """
 
     alpha: float = 0.5
@@ -119,6 +127,7 @@ class GrimConfig:
     n_virtual_views: int = 6
     include_transferred: bool = False
     local_candidates: bool = True
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if not isinstance(self.align, AlignConfig):
@@ -143,6 +152,11 @@ class GrimConfig:
             val = getattr(self, name)
             if not isinstance(val, bool):
                 raise InputError(f"GrimConfig.{name}: must be True or False, got {val!r}")
+        if not isinstance(self.device, str) or not _DEVICE.fullmatch(self.device.strip()):
+            raise InputError(
+                f"GrimConfig.device: expected a torch device such as 'cpu', 'cuda' or 'cuda:0', "
+                f"got {self.device!r}"
+            )
 
 
 ChosenFrom = Literal["candidate", "transferred"]
@@ -381,7 +395,7 @@ class Grim:
         if self._backbone is None:
             from grim.features import get_backbone
 
-            self._backbone = get_backbone(self.config.backbone)
+            self._backbone = get_backbone(self.config.backbone, device=self.config.device)
         return self._backbone
 
     @property
@@ -389,7 +403,7 @@ class Grim:
         if self._text_encoder is None:
             from grim.features import get_text_encoder
 
-            self._text_encoder = get_text_encoder(self.config.text_model)
+            self._text_encoder = get_text_encoder(self.config.text_model, device=self.config.device)
         return self._text_encoder
 
     def index(self) -> MemoryIndex:

@@ -50,6 +50,7 @@ class StudioConfig:
         examples_dir: folder of example scenes offered in the scene panel (may be empty).
         backbone: image backbone id used to featurize scene objects.
         text_model: text encoder id used to embed task texts.
+        device: torch device both models run on (``"cpu"``, ``"cuda:0"``).
         max_display_points: clouds above this are drawn from a subset (display only).
         poll_interval_s: how often the memory store is checked for writes by other processes.
         allowed_paths: extra folders (or files) whose paths the browser may name (``--allow-path``);
@@ -63,6 +64,7 @@ class StudioConfig:
     examples_dir: Path = DEFAULT_EXAMPLES_DIR
     backbone: str | None = None
     text_model: str | None = None
+    device: str = "cpu"
     max_display_points: int = 100_000
     poll_interval_s: float = 1.0
     allowed_paths: tuple[Path, ...] = ()
@@ -112,20 +114,26 @@ class SharedMemory:
 
 
 class Models:
-    """The image backbone and the text encoder, loaded once on first use and shared by every
-    tab; inference runs under :attr:`lock` (two shared cores, and models are not re-entrant)."""
+    """The image backbone and the text encoder, loaded once on first use (on ``device``) and
+    shared by every tab; inference runs under :attr:`lock` (two shared cores, and models are
+    not re-entrant)."""
 
-    def __init__(self, backbone: str | None, text_model: str | None) -> None:
+    def __init__(
+        self, backbone: str | None, text_model: str | None, *, device: str = "cpu"
+    ) -> None:
         self.backbone_name = backbone
         self.text_model_name = text_model
+        self.device = device
         self.lock = threading.RLock()
         self._loaded: dict[str, Any] = {}
 
     def _load_once(self, kind: str, load: Callable[..., Any], name: str | None) -> Any:
-        """``load(name)`` (``load()`` for the default) the first time, the same model after."""
+        """``load(name)`` (the default without a name) on :attr:`device` the first time, the
+        same model after."""
         with self.lock:
             if kind not in self._loaded:
-                self._loaded[kind] = load() if name is None else load(name)
+                args = () if name is None else (name,)
+                self._loaded[kind] = load(*args, device=self.device)
             return self._loaded[kind]
 
     def backbone(self) -> Any:
@@ -183,7 +191,11 @@ class StudioApp:
         self._guard = guard
         self.server = server
         self.memory = memory
-        self.models = Models(config.backbone, config.text_model) if models is None else models
+        self.models = (
+            Models(config.backbone, config.text_model, device=config.device)
+            if models is None
+            else models
+        )
         self.timings = _Timings()
         self._session_cls = ClientSession
         self._sessions: dict[int, ClientSession] = {}
@@ -334,6 +346,7 @@ def create_app(
     examples_dir: str | Path | None = None,
     backbone: str | None = None,
     text_model: str | None = None,
+    device: str = "cpu",
     max_display_points: int = 100_000,
     poll_interval_s: float = 1.0,
     allow_paths: Sequence[str | Path] = (),
@@ -355,6 +368,7 @@ def create_app(
         examples_dir: example scenes folder (default ``examples/scenes`` of the checkout).
         backbone: image backbone id (default: GRIM's offline default).
         text_model: text encoder id (default: GRIM's offline default).
+        device: torch device of both models (checked here, before the server starts).
         max_display_points: display-only downsampling threshold.
         poll_interval_s: how often to look for writes by other processes.
         allow_paths: more folders whose files the browser may load by path (the examples, the
@@ -365,7 +379,8 @@ def create_app(
         verbose: let viser print its banner.
 
     Raises:
-        InputError: a bad argument (port, missing scene file).
+        InputError: a bad argument (port, missing scene file, not a torch device).
+        ModelUnavailableError: ``device`` is not on this machine (CUDA without a GPU).
         MemoryStoreError: the memory folder cannot be opened.
     """
     if not isinstance(port, int) or not 0 <= port <= 65535:
@@ -376,6 +391,9 @@ def create_app(
     for extra in allow_paths:
         if not Path(extra).exists():
             raise InputError(f"allow_paths: {extra} does not exist")
+    from grim.features import check_device
+
+    device = check_device(device, "device")
     config = StudioConfig(
         memory_dir=Path(memory_dir),
         scene=scene_path,
@@ -384,6 +402,7 @@ def create_app(
         examples_dir=DEFAULT_EXAMPLES_DIR if examples_dir is None else Path(examples_dir),
         backbone=backbone,
         text_model=text_model,
+        device=device,
         max_display_points=int(max_display_points),
         poll_interval_s=float(poll_interval_s),
         allowed_paths=tuple(Path(p) for p in allow_paths),

@@ -14,7 +14,10 @@ import click
 from grim_studio import __version__
 from grim_studio.commands._common import GrimGroup, LazyGroup
 
-__all__ = ["GrimGroup", "LazyGroup", "main"]
+__all__ = ["GrimGroup", "LazyGroup", "configure_logging", "main"]
+
+LOG_FORMAT = "%(levelname)s %(name)s: %(message)s"
+"""One line per record: its level, the logger (a module name) and the message."""
 
 
 _COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -56,11 +59,20 @@ _COMMANDS: dict[str, tuple[str, str, str]] = {
 @click.option("-v", "--verbose", is_flag=True, help="Log progress to stderr.")
 def main(verbose: bool) -> None:
     """GRIM Studio: task-oriented grasping by retrieval, semantic alignment and transfer."""
-    logging.basicConfig(
-        level=logging.INFO if verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    configure_logging(verbose)
+
+
+def configure_logging(verbose: bool) -> None:
+    """Log to stderr, INFO and above with ``verbose`` (``-v`` on the group or on a command that
+    has it), else warnings only. Safe to call twice: the second call only lowers the level."""
+    root = logging.getLogger()
+    if not root.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter(LOG_FORMAT))
+        root.addHandler(handler)
+        root.setLevel(logging.WARNING)
+    if verbose:
+        root.setLevel(logging.INFO)
 
 
 def _memory_group() -> click.Command:

@@ -11,6 +11,7 @@
 Models load lazily (torch and transformers are imported when a model is built).
 """
 
+from grim.features._hf import check_device
 from grim.features.backbones import (
     DEFAULT_BACKBONE,
     DINOV2_DEFAULT_HUB_ID,
@@ -61,6 +62,7 @@ __all__ = [
     "available_backbones",
     "available_text_encoders",
     "backbone_names",
+    "check_device",
     "check_same_feature_model",
     "correspondence_share",
     "featurize_cloud",

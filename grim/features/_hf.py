@@ -13,16 +13,62 @@ from grim.errors import InputError, ModelUnavailableError
 _HUB_ID = re.compile(r"[A-Za-z0-9][\w.-]*(/[A-Za-z0-9][\w.-]*)?")
 
 
-def check_device(device: str) -> str:
+def check_device(device: str, name: str = "device") -> str:
+    """``device`` as torch spells it (``"cuda"`` stays ``"cuda"``), once it is known to exist
+    here: a torch device string, CUDA only where torch sees a GPU (and an index below the
+    count), another accelerator only where a tensor can be made on it. Raises InputError for
+    a string that is not a device, ModelUnavailableError for one this machine lacks; ``name``
+    (e.g. ``"--device"``) begins their messages."""
     import torch
 
+    if not isinstance(device, str) or not device.strip():
+        raise InputError(
+            f"{name}: expected a torch device such as 'cpu' or 'cuda:0', got {device!r}"
+        )
     try:
-        dev = torch.device(device)
+        dev = torch.device(device.strip())
     except (RuntimeError, TypeError) as exc:
-        raise InputError(f"device: {device!r} is not a torch device ({exc})") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ModelUnavailableError(f"device {device!r}: CUDA is not available here; use 'cpu'")
+        raise InputError(
+            f"{name} {device!r}: not a torch device; use 'cpu', 'cuda' or 'cuda:N'"
+        ) from exc
+    if dev.type == "cpu":
+        return str(dev)
+    if dev.type == "meta":
+        raise InputError(f"{name} {device!r}: holds no data, so no model can run on it; use 'cpu'")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ModelUnavailableError(f"{name} {device!r}: CUDA is not available here; use 'cpu'")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ModelUnavailableError(
+                f"{name} {device!r}: this machine has {torch.cuda.device_count()} CUDA "
+                "device(s), numbered from 0"
+            )
+        return str(dev)
+    try:
+        torch.empty(0, device=dev)
+    except Exception as exc:
+        raise ModelUnavailableError(f"{name} {device!r}: not available here; use 'cpu'") from exc
     return str(dev)
+
+
+def quiet_hf() -> None:
+    """Silence transformers' and huggingface_hub's own output before a model loads: their
+    progress bars and "Loading weights" lines would land on the caller's stderr, where GRIM
+    draws its own progress (on a terminal only) and scripts read errors."""
+    import os
+
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
+    try:
+        from huggingface_hub.utils import disable_progress_bars
+
+        disable_progress_bars()
+    except ImportError:  # pragma: no cover - a dependency of transformers
+        pass
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
 
 
 def hf_error(kind: str, source: str, exc: Exception) -> ModelUnavailableError:

@@ -46,6 +46,7 @@ from grim.features._hf import (
     choices_text,
     hf_cached,
     hf_error,
+    quiet_hf,
     resolve_hf_source,
     split_model_name,
 )
@@ -287,6 +288,7 @@ class DinoV2Backbone:
             raise InputError(f"max_side: must be at least 14, got {max_side}")
         self.device = check_device(device)
         source, local_only, short = resolve_hf_source(weights, DINOV2_DEFAULT_HUB_ID)
+        quiet_hf()
         try:
             model = Dinov2Model.from_pretrained(source, local_files_only=local_only)
         except Exception as exc:

@@ -30,6 +30,7 @@ from grim.features._hf import (
     choices_text,
     hf_cached,
     hf_error,
+    quiet_hf,
     resolve_hf_source,
     split_model_name,
 )
@@ -192,6 +193,7 @@ class MiniLMTextEncoder(_CachedEncoder):
             return
         from transformers import AutoModel, AutoTokenizer
 
+        quiet_hf()
         try:
             self._tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
             model = AutoModel.from_pretrained(str(folder), local_files_only=True)
@@ -234,6 +236,7 @@ class ClipTextEncoder(_CachedEncoder):
 
         self.device = check_device(device)
         source, local_only, short = resolve_hf_source(weights, CLIP_DEFAULT_HUB_ID)
+        quiet_hf()
         try:
             self._tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_only)
             model = CLIPTextModelWithProjection.from_pretrained(source, local_files_only=local_only)

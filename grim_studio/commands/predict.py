@@ -2,7 +2,8 @@
 
 ``predict --scene PATH --task TEXT [--memory DIR] [--candidates PATH]
 [--grasp-format internal|taskgrasp|graspnet|acronym] [--out result.json]
-[--view I] [--intrinsics PATH] [--pick X,Y,Z] [--viewpoint X,Y,Z]``
+[--view I] [--intrinsics PATH] [--pick X,Y,Z] [--viewpoint X,Y,Z] [--device cpu|cuda|cuda:N]
+[-v] [--json]``
 
 ``--scene`` is one of two things:
 
@@ -40,13 +41,18 @@ size than the colour, a pick far from every object, an option that does not fit 
 ``--scene``) is one ``Error:`` line and exit 1, before anything is written.
 
 ``--candidates`` is read in ``--candidates-format`` (default: the ``--grasp-format``). With
-``--out`` the JSON is written atomically and one summary line is printed; otherwise the JSON
-goes to stdout.
+``--out`` the JSON is written atomically and one summary line is printed (``--json``: the summary
+as JSON); otherwise the JSON goes to stdout.
+
+``--device`` is the torch device of the image backbone and the text encoder (CPU by default);
+one this machine lacks (``cuda`` without a GPU) is an ``Error:`` line before anything is read or
+written. ``-v`` (here or on ``grim-studio``) logs each stage's time to stderr, one line each.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,11 +64,19 @@ from grim.errors import InputError
 from grim.features import DEFAULT_BACKBONE, DEFAULT_TEXT_ENCODER
 from grim.io import GRASP_FORMATS
 from grim.types import Grasp, GraspSet, MemoryIndex
-from grim_studio.commands._common import GrimCommand, grasp_format_option, memory_option
+from grim_studio.commands._common import (
+    GrimCommand,
+    echo_json,
+    grasp_format_option,
+    memory_option,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from grim.io import SceneFrame
     from grim.pipeline import GrimConfig, Prediction
+
+
+log = logging.getLogger(__name__)
 
 
 def _finite(x: float) -> float | None:
@@ -247,6 +261,15 @@ def _check_scene_options(
             )
 
 
+def _log_stages(timings_ms: Any) -> None:
+    """One INFO line per stage the pipeline timed (in the order they ran), then the total."""
+    for name, ms in timings_ms.items():
+        if name != "total":
+            log.info("%s %.0f ms", name, ms)
+    if "total" in timings_ms:
+        log.info("total %.0f ms", timings_ms["total"])
+
+
 def _config(
     index: MemoryIndex, backbone: str | None, text_model: str | None, **options: Any
 ) -> GrimConfig:
@@ -368,6 +391,16 @@ def _config(
     help="Write only the TOP best candidates [default: all].",
 )
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Torch device of the image backbone and text encoder, e.g. cuda or cuda:0.",
+)
+@click.option(
+    "--json", "as_json", is_flag=True, help="With --out: print the summary as JSON, not a line."
+)
+@click.option("-v", "--verbose", is_flag=True, help="Log each stage's time to stderr.")
 def predict(
     scene_path: Path,
     task: str,
@@ -391,15 +424,23 @@ def predict(
     geometry_only: bool,
     top: int | None,
     seed: int,
+    device: str,
+    as_json: bool,
+    verbose: bool,
 ) -> None:
     """Predict a task-oriented grasp on a scene object and write it as JSON."""
     from grim.align import AlignConfig
+    from grim.features import check_device
     from grim.io import load_cloud, load_grasps, load_scene_folder
     from grim.memory import MemoryStore
     from grim.pipeline import Grim
+    from grim_studio.cli import configure_logging
 
+    if verbose:
+        configure_logging(verbose=True)
     if not task.strip():
         raise InputError("--task: must not be empty")
+    device = check_device(device, "--device")
     is_folder = scene_path.is_dir()
     _check_scene_options(is_folder, view, intrinsics_path, pick, viewpoint)
     pick_point, viewpoint_point = parse_point(pick, "--pick"), parse_point(viewpoint, "--viewpoint")
@@ -423,6 +464,7 @@ def predict(
         local_candidates=not paper_rerank,
         seed=seed,
         align=AlignConfig(use_features=not geometry_only),
+        device=device,
     )
     grim = Grim(store, config=cfg)
     query: dict[str, Any] = {
@@ -435,12 +477,25 @@ def predict(
     else:
         assert scene is not None
         pred = grim.predict(scene, task, viewpoint=viewpoint_point, **query)
+    _log_stages(pred.timings_ms)
     doc = prediction_to_json(pred, grasp_format, top)
     doc["scene_input"] = _scene_input_json(scene_path, frame, pred)
     if out_path is None:
         click.echo(json.dumps(doc, indent=2, allow_nan=False))
         return
     _write_json_atomic(out_path, doc)
+    if as_json:
+        echo_json(
+            {
+                "out": str(out_path),
+                "retrieved_id": pred.retrieved_id,
+                "chosen_from": pred.chosen_from,
+                "chosen_index": pred.chosen_index,
+                "n_candidates": doc["n_candidates"],
+                "total_ms": doc["timings_ms"]["total"],
+            }
+        )
+        return
     chosen = (
         f"candidate #{pred.chosen_index}"
         if pred.chosen_from == "candidate"

@@ -64,6 +64,12 @@ from grim_studio.commands._common import memory_option
     "--text-model", default=None, help="Task text encoder [default: GRIM's offline default]."
 )
 @click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Torch device of the image backbone and text encoder, e.g. cuda or cuda:0.",
+)
+@click.option(
     "--preload/--no-preload",
     default=True,
     show_default=True,
@@ -81,10 +87,14 @@ def serve(
     allow_paths: tuple[Path, ...],
     backbone: str | None,
     text_model: str | None,
+    device: str,
     preload: bool,
 ) -> None:
     """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
+    from grim.features import check_device
     from grim_studio.app import create_app
+
+    device = check_device(device, "--device")  # before the warning, the folders, the server
 
     if not is_loopback(host):
         click.echo(
@@ -105,6 +115,7 @@ def serve(
         allow_paths=allow_paths,
         backbone=backbone,
         text_model=text_model,
+        device=device,
         preload_models=preload,
     )
     click.echo(
