@@ -33,7 +33,12 @@ backbone_option = click.option(
     "offline default; dinov2:FOLDER_OR_HUB_ID names its weights).",
 )
 
-device_option = click.option("--device", default="cpu", show_default=True, help="Torch device.")
+device_option = click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Torch device of the backbone, e.g. cuda or cuda:0.",
+)
 
 
 def views_option(help: str) -> Any:
@@ -179,11 +184,14 @@ def refeaturize(
     store = MemoryStore(memory_dir, create=False)
     model = get_backbone(backbone, device=device)
     total = len(store.ids())
-    with click.progressbar(
-        length=total,
-        label=f"featurizing with {model.id}",
+    from tqdm import tqdm
+
+    with tqdm(
+        total=total,
+        desc=f"featurizing with {model.id}",
+        unit="entry",
         file=sys.stderr,
-        hidden=not progress_enabled(),
+        disable=not progress_enabled(),  # a bar on a terminal only; silent in pipes and logs
     ) as bar:
         report = refeaturize_store(
             store, model, force=force, n_virtual_views=n_views, on_entry=lambda _e: bar.update(1)

@@ -1,0 +1,159 @@
+"""What the CLI writes to stderr: with ``-v`` one line per pipeline stage of ``predict``; without
+a terminal no progress bar at all (ours or a library's); on a real pseudo-terminal a bar for
+long work. Every case runs the real command in a subprocess."""
+
+from __future__ import annotations
+
+import fcntl
+import importlib.util
+import json
+import os
+import pty
+import re
+import struct
+import subprocess
+import sys
+import termios
+from pathlib import Path
+
+import pytest
+from fixtures.features import tiny_clip_dir, tiny_dinov2_dir
+from fixtures.memory import make_entry
+
+from grim.memory import MemoryStore
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "scenes" / "mug_and_bowl"
+SHIPPED_MEMORY = ROOT / "memory_store"
+STAGE_LINE = re.compile(r"INFO (?P<logger>[\w.]+): (?P<stage>\w+) (?P<ms>\d+) ms")
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return env
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """``grim-studio ARGS`` in a fresh interpreter, stdout and stderr pipes (no terminal)."""
+    return subprocess.run(
+        [sys.executable, "-m", "grim_studio.cli", *args],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        stdin=subprocess.DEVNULL,
+        timeout=300,
+    )
+
+
+def _predict_args(out: Path) -> list[str]:
+    return [
+        "predict", "--scene", str(EXAMPLE), "--task", "pour water", "--memory",
+        str(SHIPPED_MEMORY), "--n-candidates", "40", "--out", str(out), "--json",
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("where", ["command", "group"])
+def test_predict_verbose_logs_one_line_per_stage_with_its_time(tmp_path, where):
+    """``predict -v`` and ``grim-studio -v predict``: the stages the result's ``timings_ms``
+    holds, in the order they ran, ``total`` last, each once, from a module-named logger."""
+    out = tmp_path / "r.json"
+    args = _predict_args(out)
+    args = [*args, "-v"] if where == "command" else ["-v", *args]
+    res = _cli(*args)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    doc = json.loads(out.read_text())
+    assert summary["retrieved_id"] == doc["retrieved_id"] and summary["out"] == str(out)
+    lines = res.stderr.splitlines()
+    matches = [STAGE_LINE.fullmatch(ln) for ln in lines]
+    assert all(matches), res.stderr  # nothing else on stderr: no bars, no library chatter
+    stages = [m["stage"] for m in matches if m]
+    timed = [k for k in doc["timings_ms"] if k != "total"]
+    assert stages == [*timed, "total"]
+    assert {"featurize", "embed", "retrieval", "align", "candidates", "rerank"} <= set(stages)
+    for m in matches:
+        assert m is not None
+        assert abs(int(m["ms"]) - doc["timings_ms"][m["stage"]]) <= 0.501  # the value recorded
+        assert importlib.util.find_spec(m["logger"]) is not None  # a real module's name
+
+
+def test_predict_without_verbose_and_without_a_terminal_writes_nothing_to_stderr(tmp_path):
+    out = tmp_path / "r.json"
+    res = _cli(*_predict_args(out))
+    assert res.returncode == 0 and res.stderr == ""
+    assert json.loads(res.stdout)["n_candidates"] > 0 and out.is_file()
+
+
+@pytest.fixture()
+def small_store(tmp_path: Path) -> Path:
+    """A real store of three entries whose features come from a test backbone, so that
+    ``memory refeaturize`` has work to do for each."""
+    store = MemoryStore(tmp_path / "mem")
+    for seed in (1, 2, 3):
+        store.add(make_entry(seed, n_points=300))
+    return tmp_path / "mem"
+
+
+def _refeaturize(memory: Path) -> list[str]:
+    return [sys.executable, "-m", "grim_studio.cli", "memory", "refeaturize", "--memory",
+            str(memory), "--views", "2", "--json"]  # fmt: skip
+
+
+def test_refeaturize_draws_a_bar_on_a_terminal(small_store: Path):
+    """stderr is a real pseudo-terminal (sized like a window; a fresh one is 0 columns wide,
+    where a bar has no room): the bar counts the three entries to the end."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # 24 x 100 chars
+    proc = subprocess.Popen(
+        _refeaturize(small_store),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=slave,
+        env=_env(),
+    )
+    os.close(slave)
+    drawn = b""
+    while True:  # until the child closes its end (EIO on Linux, b"" elsewhere)
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:
+            break
+        if not chunk:
+            break
+        drawn += chunk
+    os.close(master)
+    stdout, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, drawn.decode(errors="replace")
+    assert len(json.loads(stdout)["changed"]) == 3
+    text = drawn.decode(errors="replace")
+    assert "featurizing with efficientnet-lite0" in text and "3/3" in text, text
+
+
+def test_refeaturize_without_a_terminal_is_silent(small_store: Path):
+    res = subprocess.run(
+        _refeaturize(small_store), capture_output=True, text=True, env=_env(), timeout=300
+    )
+    assert res.returncode == 0 and res.stderr == ""
+    assert len(json.loads(res.stdout)["changed"]) == 3
+
+
+def test_the_transformers_loaders_print_no_bars_or_loading_lines():
+    """DINOv2 and CLIP load through transformers, whose own "Loading weights" bar would
+    otherwise land on stderr."""
+    code = (
+        "import sys\n"
+        "from grim.features import get_backbone, get_text_encoder\n"
+        "get_backbone('dinov2', weights=sys.argv[1])\n"
+        "get_text_encoder('clip', weights=sys.argv[2])\n"
+        "print('loaded')\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code, str(tiny_dinov2_dir()), str(tiny_clip_dir())],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=300,
+    )
+    assert res.returncode == 0 and res.stdout == "loaded\n", res.stderr
+    assert res.stderr == ""
