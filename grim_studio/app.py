@@ -31,7 +31,7 @@ import viser
 from grim import InputError, MemoryStore, MemoryStoreError
 from grim_studio._guard import AccessGuard, is_loopback, start_viser
 
-log = logging.getLogger("grim_studio")
+log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 

@@ -4,6 +4,7 @@ long work. Every case runs the real command in a subprocess."""
 
 from __future__ import annotations
 
+import ast
 import fcntl
 import importlib.util
 import json
@@ -157,3 +158,32 @@ def test_the_transformers_loaders_print_no_bars_or_loading_lines():
     )
     assert res.returncode == 0 and res.stdout == "loaded\n", res.stderr
     assert res.stderr == ""
+
+
+def _logger_names_not_module(path: Path) -> list[str]:
+    """``file:line`` of each ``logging.getLogger(NAME)`` in ``path`` whose NAME is not
+    ``__name__`` (the root logger, ``getLogger()``, is configured, never logged to)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    bad = []
+    for node in ast.walk(tree):
+        if (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Attribute)
+            and node.func.attr == "getLogger"
+            and (node.args or node.keywords)
+            and not (
+                len(node.args) == 1
+                and isinstance(node.args[0], ast.Name)
+                and node.args[0].id == "__name__"
+            )
+        ):
+            bad.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    return bad
+
+
+def test_every_logger_is_named_after_its_module():
+    """So ``-v`` lines say which module spoke (``grim.memory.store``, not a shared name or a
+    lambda's qualified name) and a caller can tune one module's level."""
+    sources = sorted((ROOT / "grim").rglob("*.py")) + sorted((ROOT / "grim_studio").rglob("*.py"))
+    assert len(sources) > 20
+    assert [bad for path in sources for bad in _logger_names_not_module(path)] == []

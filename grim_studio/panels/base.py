@@ -36,7 +36,7 @@ if TYPE_CHECKING:
     from grim_studio.panels.memory_view import MemoryView
     from grim_studio.panels.services import SceneClicks, SceneFeatures, SceneView
 
-log = logging.getLogger("grim_studio")
+log = logging.getLogger(__name__)
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -45,7 +45,7 @@ from grim_studio.state import QueryResult, SceneState
 if TYPE_CHECKING:
     from grim_studio.app import Models, SharedMemory, StudioApp, StudioConfig
 
-log = logging.getLogger("grim_studio")
+log = logging.getLogger(__name__)
 
 P = TypeVar("P", bound=Panel)
 
