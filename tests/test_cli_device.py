@@ -70,6 +70,15 @@ def test_the_studio_models_load_on_its_device():
         Models(None, None, device="cuda:99").backbone()
 
 
+def test_create_app_hands_its_device_to_the_models(tmp_path):
+    app = create_app(tmp_path / "mem", port=0, device="cpu:0")
+    try:
+        assert app.config.device == "cpu:0" and app.models.device == "cpu:0"
+        assert app.models.backbone().device == "cpu:0"
+    finally:
+        app.stop()
+
+
 def test_create_app_refuses_an_absent_device_before_touching_the_memory(tmp_path):
     with pytest.raises(ModelUnavailableError, match="cuda:99"):
         create_app(tmp_path / "mem", port=0, device="cuda:99")
