@@ -76,6 +76,12 @@ from grim_studio.commands._common import choose_memory, memory_option_with
     "--text-model", default=None, help="Task text encoder [default: GRIM's offline default]."
 )
 @click.option(
+    "--device",
+    default="cpu",
+    show_default=True,
+    help="Torch device of the image backbone and text encoder, e.g. cuda or cuda:0.",
+)
+@click.option(
     "--preload/--no-preload",
     default=True,
     show_default=True,
@@ -94,13 +100,16 @@ def serve(
     allow_paths: tuple[Path, ...],
     backbone: str | None,
     text_model: str | None,
+    device: str,
     preload: bool,
 ) -> None:
     """Start GRIM Studio: inspect every step of GRIM in the browser and teach it by clicking."""
+    from grim.features import check_device
     from grim_studio import _resources
     from grim_studio.app import create_app
     from grim_studio.panels.scene import list_examples
 
+    device = check_device(device, "--device")  # before the warning, the folders, the server
     memory = choose_memory(memory_dir, new=new_store, read_only=read_only)
     read_only = memory.read_only
     if examples_dir is None:
@@ -124,6 +133,7 @@ def serve(
         allow_paths=allow_paths,
         backbone=backbone,
         text_model=text_model,
+        device=device,
         preload_models=preload,
     )
     entries = app.memory.read(lambda store: len(store.ids()))
