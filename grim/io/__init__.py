@@ -10,7 +10,13 @@ before anything is allocated. Writers are atomic (temp file, fsync, rename).
 from grim.gripper import GRASP_FORMATS, GraspFormat
 from grim.io._files import MAX_ARRAY_BYTES, MAX_FILE_BYTES, MAX_POINTS
 from grim.io.clouds import CLOUD_SUFFIXES, load_cloud, load_cloud_bytes, save_cloud
-from grim.io.grasps import grasps_to_format, load_grasps, save_grasps
+from grim.io.grasps import (
+    AcronymGrasps,
+    grasps_to_format,
+    load_acronym_h5,
+    load_grasps,
+    save_grasps,
+)
 from grim.io.rgbd import image_shape, load_intrinsics, load_rgbd, rgbd_to_cloud
 from grim.io.scenes import SceneFrame, load_scene_folder, view_indices
 from grim.io.taskgrasp import (
@@ -26,12 +32,14 @@ __all__ = [
     "MAX_ARRAY_BYTES",
     "MAX_FILE_BYTES",
     "MAX_POINTS",
+    "AcronymGrasps",
     "GraspFormat",
     "SceneFrame",
     "TaskGraspScan",
     "TaskGraspView",
     "grasps_to_format",
     "image_shape",
+    "load_acronym_h5",
     "load_cloud",
     "load_cloud_bytes",
     "load_grasps",

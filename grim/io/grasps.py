@@ -7,12 +7,18 @@
   ``object_id`` are kept as :class:`GraspSet` fields of those names, so rows round-trip exactly;
 * ``"internal"`` also reads/writes ``.npz`` with ``rotations`` ``(N, 3, 3)``, ``translations``
   ``(N, 3)``, optional ``widths`` ``(N,)`` and one ``field_<name>`` ``(N,)`` array per field.
-  A ``.npz`` with ``poses`` ``(N, 4, 4)`` (+ optional ``widths``) is read in any 4x4 convention.
+  A ``.npz`` with ``poses`` ``(N, 4, 4)`` (+ optional ``widths``) is read in any 4x4 convention;
+* ``"acronym"`` also reads the ACRONYM dataset's own ``.h5`` (:func:`load_acronym_h5`; needs
+  h5py, the ``acronym`` extra): ``grasps/transforms`` ``(N, 4, 4)`` and, when present, the
+  simulated success labels ``grasps/qualities/flex/object_in_gripper`` ``(N,)``, kept as the
+  ``"success"`` field (1.0 / 0.0).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -32,8 +38,12 @@ from grim.gripper import (
     taskgrasp_to_internal,
 )
 from grim.io._files import (
+    MAX_ARRAY_BYTES,
+    MAX_POINTS,
     PathLike,
     as_load_error,
+    check_exists,
+    check_file_size,
     check_numeric,
     check_suffix,
     label_of,
@@ -43,6 +53,12 @@ from grim.io._files import (
 from grim.types import GraspSet
 
 GRASP_SUFFIXES: tuple[str, ...] = (".npy", ".npz")
+"""Suffixes :func:`save_grasps` writes."""
+H5_SUFFIXES: tuple[str, ...] = (".h5", ".hdf5")
+"""ACRONYM's own grasp files, read by :func:`load_grasps` (format ``"acronym"``) only."""
+ACRONYM_TRANSFORMS = "grasps/transforms"
+ACRONYM_SUCCESS = "grasps/qualities/flex/object_in_gripper"
+ACRONYM_SCALE = "object/scale"
 GRASPNET_FIELDS: tuple[str, ...] = ("score", "height", "depth", "object_id")
 """Graspnet row columns kept as :class:`GraspSet` fields."""
 _FIELD_PREFIX = "field_"
@@ -54,8 +70,9 @@ def _check_format(fmt: str) -> str:
     return fmt
 
 
-def _check_suffix(path: Path, label: str) -> str:
-    return check_suffix(path, label, GRASP_SUFFIXES, "use grasp files")
+def _check_suffix(path: Path, label: str, *, reading: bool = False) -> str:
+    allowed = GRASP_SUFFIXES + H5_SUFFIXES if reading else GRASP_SUFFIXES
+    return check_suffix(path, label, allowed, "read grasps" if reading else "write grasps")
 
 
 def _poses_to_set(poses: np.ndarray, fmt: str, widths: np.ndarray | None) -> GraspSet:
@@ -148,21 +165,155 @@ def load_grasps(path: PathLike, fmt: GraspFormat, *, name: str | None = None) ->
     """Read grasps stored in convention ``fmt``; returns them in the internal convention.
 
     Args:
-        path: a ``.npy`` (4x4 poses or graspnet rows) or ``.npz`` (see the module docstring).
+        path: a ``.npy`` (4x4 poses or graspnet rows), ``.npz``, or (``fmt="acronym"``) an
+            ACRONYM ``.h5`` (see the module docstring).
         fmt: ``"internal"``, ``"taskgrasp"``, ``"graspnet"`` or ``"acronym"``.
         name: how error messages name the file (default: ``path``).
 
     Raises:
         InputError: unknown ``fmt``.
         LoadError: wrong suffix, missing/empty/truncated/pickled file, wrong shape for ``fmt``,
-            non-finite values, matrices that are not rotations -- naming the file.
+            non-finite values, matrices that are not rotations, a ``.h5`` in another format
+            or without h5py -- naming the file.
     """
     _check_format(fmt)
     p = Path(path)
     label = label_of(p, name)
-    if _check_suffix(p, label) == ".npz":
+    suffix = _check_suffix(p, label, reading=True)
+    if suffix in H5_SUFFIXES:
+        if fmt != "acronym":
+            raise LoadError(
+                f"{label}: .h5 grasp files are read as ACRONYM files; use format acronym"
+            )
+        return load_acronym_h5(p, name=name).grasps
+    if suffix == ".npz":
         return _npz_to_set(p, fmt, label)
     return _array_to_set(load_npy(p, label), fmt, label)
+
+
+@dataclass(frozen=True, eq=False)
+class AcronymGrasps:
+    """What an ACRONYM ``.h5`` says about its object's grasps.
+
+    Attributes:
+        grasps: ``grasps/transforms`` converted to the internal convention
+            (:func:`grim.gripper.acronym_to_internal`), in the object mesh's frame; widths
+            :data:`DEFAULT_GRIPPER.max_width`; the field ``"success"`` (1.0 / 0.0) when the
+            file has labels.
+        success: ``(N,)`` bool, ``object_in_gripper == 1`` (the grasp held in simulation), or
+            ``None`` when the file has no labels.
+        object_scale: ``object/scale``, the factor the object's mesh file is scaled by to give
+            the frame of the grasps (metres), or ``None`` when absent.
+    """
+
+    grasps: GraspSet
+    success: np.ndarray | None
+    object_scale: float | None
+
+
+_H5_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, KeyError, TypeError)
+
+
+def _h5_dataset(f: Any, key: str, label: str, *, required: bool) -> Any:
+    """The dataset at ``key`` of an open h5py file, reached through hard links only (an external
+    or soft link could make the file read another file), or ``None`` when absent and optional."""
+    import h5py
+
+    node: Any = f
+    parts = key.split("/")
+    for depth, part in enumerate(parts):
+        link = node.get(part, getlink=True) if isinstance(node, h5py.Group) else None
+        if link is None:
+            if required:
+                raise LoadError(f"{label}: not an ACRONYM grasp file (no dataset {key!r})")
+            return None
+        if not isinstance(link, h5py.HardLink):
+            raise LoadError(
+                f"{label}: {key!r} is a link to elsewhere; only plain datasets are read"
+            )
+        node = node[part]
+        if depth < len(parts) - 1 and not isinstance(node, h5py.Group):
+            raise LoadError(f"{label}: {'/'.join(parts[: depth + 1])!r} must be a group")
+    if not isinstance(node, h5py.Dataset):
+        raise LoadError(f"{label}: {key!r} must be a dataset, not a group")
+    if node.is_virtual or node.external:
+        raise LoadError(f"{label}: {key!r} keeps its data in other files; it is not read")
+    if node.dtype.kind not in "iuf":
+        raise LoadError(f"{label}: {key!r} has dtype {node.dtype} (expected numbers)")
+    return node
+
+
+def _h5_read(ds: Any, key: str, label: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Read ``ds`` after checking its declared shape against ``shape`` (``None``: any length up
+    to :data:`MAX_POINTS`) and its declared size against :data:`MAX_ARRAY_BYTES` (HDF5 caps a
+    chunk at 4 GiB, the same limit, so a chunk cannot allocate more either)."""
+    got = tuple(int(d) for d in ds.shape)
+    want = "(" + ", ".join("N" if d is None else str(d) for d in shape) + ")"
+    if len(got) != len(shape) or any(
+        w is not None and g != w for g, w in zip(got, shape, strict=True)
+    ):
+        raise LoadError(f"{label}: {key!r} must have shape {want}, got {got}")
+    if any(w is None and g > MAX_POINTS for g, w in zip(got, shape, strict=True)):
+        raise LoadError(
+            f"{label}: {key!r} declares {max(got):,} rows, over the {MAX_POINTS:,} limit"
+        )
+    nbytes = int(np.prod(got, dtype=np.int64)) * ds.dtype.itemsize
+    if nbytes > MAX_ARRAY_BYTES:
+        raise LoadError(
+            f"{label}: {key!r} declares {nbytes:,} bytes, over the {MAX_ARRAY_BYTES:,} byte limit"
+        )
+    try:
+        arr = np.asarray(ds[()])
+    except _H5_ERRORS as exc:
+        raise LoadError(f"{label}: {key!r} is unreadable (truncated or corrupt)") from exc
+    return check_numeric(arr, label, repr(key))
+
+
+def load_acronym_h5(path: PathLike, *, name: str | None = None) -> AcronymGrasps:
+    """Read an ACRONYM ``.h5``: its grasps in the internal convention, their simulated success
+    labels and the object's mesh scale.
+
+    Every size the file declares is checked before the data is read, and only plain datasets
+    inside the file are followed (never an external link or external storage).
+
+    Raises:
+        LoadError: h5py is missing (install the ``acronym`` extra), the file is missing, not
+            HDF5, or lacks ``grasps/transforms``; a dataset has the wrong shape or dtype, is too
+            large, holds non-finite values or poses that are not rigid -- naming the file.
+    """
+    p = Path(path)
+    label = label_of(p, name)
+    try:
+        import h5py
+    except ImportError as exc:
+        raise LoadError(
+            f"{label}: reading ACRONYM .h5 grasps needs h5py: pip install 'grim-studio[acronym]'"
+        ) from exc
+    check_exists(p, label)
+    check_file_size(p, label)
+    try:
+        f = h5py.File(p, "r")
+    except _H5_ERRORS as exc:
+        raise LoadError(f"{label}: not a readable HDF5 file") from exc
+    with f:
+        try:
+            tds = _h5_dataset(f, ACRONYM_TRANSFORMS, label, required=True)
+            poses = _h5_read(tds, ACRONYM_TRANSFORMS, label, (None, 4, 4)).astype(np.float64)
+            n = len(poses)
+            sds = _h5_dataset(f, ACRONYM_SUCCESS, label, required=False)
+            labels = None if sds is None else _h5_read(sds, ACRONYM_SUCCESS, label, (n,))
+            cds = _h5_dataset(f, ACRONYM_SCALE, label, required=False)
+            scale = None if cds is None else float(_h5_read(cds, ACRONYM_SCALE, label, ()))
+        except _H5_ERRORS as exc:
+            raise LoadError(f"{label}: not a readable ACRONYM file (corrupt HDF5)") from exc
+    if scale is not None and scale <= 0:
+        raise LoadError(f"{label}: {ACRONYM_SCALE!r} must be positive, got {scale:g}")
+    success = None if labels is None else labels == 1
+    with as_load_error(label):
+        grasps = _poses_to_set(poses, "acronym", None)
+        if success is not None:
+            grasps = grasps.with_fields(success=success.astype(np.float64))
+    return AcronymGrasps(grasps=grasps, success=success, object_scale=scale)
 
 
 def grasps_to_format(grasps: GraspSet, fmt: GraspFormat) -> np.ndarray:
