@@ -204,7 +204,7 @@ def test_npz_missing_keys_are_listed(tmp_path: Path) -> None:
 
 def test_unknown_suffix_lists_the_supported_ones(tmp_path: Path) -> None:
     (tmp_path / "g.json").write_text("[]")
-    with pytest.raises(LoadError, match=r"g\.json: .*\(supported: \.npy, \.npz\)"):
+    with pytest.raises(LoadError, match=r"g\.json: .*\(supported: \.npy, \.npz, \.h5, \.hdf5\)"):
         load_grasps(tmp_path / "g.json", "internal")
 
 
