@@ -210,7 +210,7 @@ def test_bad_intrinsics_and_poses_are_refused(tmp_path: Path, rng) -> None:
     cpath, dpath, _ = _frame(tmp_path, rng)
     (tmp_path / "k.json").write_text(json.dumps({"fx": 1, "fy": 1}))
     with pytest.raises(
-        LoadError, match=r"k\.json: missing key\(s\) cx, cy \(expected fx, fy, cx, cy or K\)"
+        LoadError, match=r"k\.json: missing key\(s\) cx, cy \(expected fx, fy, cx, cy; K or k;"
     ):
         load_rgbd(cpath, dpath, tmp_path / "k.json")
     (tmp_path / "bad.json").write_text("{not json")

@@ -5,7 +5,11 @@
   (metres, used as is) -- or a 16-bit ``.png`` (divided by ``depth_scale``). Zero, NaN and inf
   depths mean "no measurement" and become 0;
 * intrinsics: a ``(3, 3)`` ``K``, four numbers ``(fx, fy, cx, cy)``, a ``.npy`` holding either,
-  or a ``.json`` with keys ``fx fy cx cy`` (or ``K``);
+  or a ``.json`` / ``.yaml`` (:func:`load_intrinsics`): keys ``fx fy cx cy``; ``K`` or ``k``
+  (9 numbers row-major, or 3x3: a ROS ``CameraInfo`` as JSON or as ``rostopic echo`` prints it);
+  ``intrinsic_matrix`` (9 numbers COLUMN-major: open3d's ``PinholeCameraIntrinsic`` JSON); or
+  ``camera_matrix.data`` (row-major: the YAML ROS ``camera_calibration`` writes). A
+  ``width``/``height`` (or ``image_width``/``image_height``) stated there must match the images;
 * pose: ``T_world_from_camera`` as a ``(4, 4)`` array or a ``.npy`` path (OpenCV camera frame).
 
 Images are untrusted: their size is read from the file header (:func:`image_shape`) and checked
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +32,10 @@ from grim.types import FeatureCloud, RGBDView
 
 COLOR_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 DEPTH_SUFFIXES: tuple[str, ...] = (".npy", ".png")
+INTRINSICS_SUFFIXES: tuple[str, ...] = (".npy", ".json", ".yaml", ".yml")
+MAX_INTRINSICS_BYTES = 1 << 20
+"""An intrinsics ``.json`` / ``.yaml`` larger than this (1 MiB) is refused before it is parsed."""
+_MAX_SIDE = 100_000
 MAX_IMAGE_PIXELS = 40_000_000
 """Largest colour / depth / mask image accepted (pixels; 8K video is 33 M), refused from its
 header before it is decoded."""
@@ -153,42 +162,160 @@ def _intrinsics_from_array(arr: np.ndarray, label: str) -> np.ndarray:
     )
 
 
-def load_intrinsics(intrinsics: np.ndarray | PathLike) -> np.ndarray:
-    """A ``(3, 3)`` ``K`` from an array, a ``.npy`` or a ``.json`` (keys ``fx fy cx cy`` or
-    ``K``)."""
+_DOC_KEYS = "fx, fy, cx, cy; K or k; intrinsic_matrix; or camera_matrix"
+
+
+def _read_doc(p: Path, label: str) -> dict[str, Any]:
+    """The mapping in an intrinsics ``.json`` / ``.yaml`` (the first YAML document that holds
+    one: ``rostopic echo`` ends each message with ``---``)."""
+    check_exists(p, label)
+    size = p.stat().st_size
+    if size > MAX_INTRINSICS_BYTES:
+        raise LoadError(
+            f"{label}: {size:,} bytes; an intrinsics file may hold at most {MAX_INTRINSICS_BYTES:,}"
+        )
+    # Messages never quote the file (keys, values): it may be any file on the server.
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LoadError(f"{label}: not readable UTF-8 text") from exc
+    if p.suffix.lower() == ".json":
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise LoadError(f"{label}: not valid JSON") from exc
+    else:
+        try:
+            import yaml
+        except ImportError as exc:  # pragma: no cover - PyYAML comes with transformers
+            raise LoadError(f"{label}: reading YAML intrinsics needs PyYAML") from exc
+        try:
+            docs = [d for d in yaml.safe_load_all(text) if d is not None]
+        except yaml.YAMLError as exc:
+            raise LoadError(f"{label}: not valid YAML (plain YAML only, no tags)") from exc
+        doc = docs[0] if docs else None
+    if not isinstance(doc, dict):
+        raise LoadError(f"{label}: expected a mapping with {_DOC_KEYS}")
+    return doc
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _nine(val: object, label: str, key: str, *, nested: bool) -> np.ndarray:
+    """9 plain numbers from a flat list (or, when ``nested``, 3 rows of 3), checked element by
+    element before NumPy sees them (a YAML alias bomb is never walked)."""
+    flat: list[object] | None = None
+    if isinstance(val, list) and len(val) == 9:
+        flat = val
+    elif nested and isinstance(val, list) and len(val) == 3:
+        if all(isinstance(r, list) and len(r) == 3 for r in val):
+            flat = [x for r in val for x in r]
+    if flat is None:
+        shape = "9 numbers or 3 rows of 3" if nested else "a list of 9 numbers"
+        raise LoadError(f"{label}: {key!r} must be {shape}")
+    if not all(_is_number(x) for x in flat):
+        raise LoadError(f"{label}: {key!r} must hold numbers only")
+    arr = np.array(flat, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise LoadError(f"{label}: {key!r} holds a non-finite number")
+    return arr
+
+
+def _pinhole(K: np.ndarray, label: str, key: str, order: str) -> np.ndarray:
+    """``K`` when it is ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``, else a
+    message that names ``key`` and the element order it is read in (the usual mistake)."""
+    ok = K[1, 0] == 0 and np.array_equal(K[2], [0.0, 0.0, 1.0]) and K[0, 0] > 0 and K[1, 1] > 0
+    if not ok:
+        raise LoadError(
+            f"{label}: {key!r} read {order} is not a pinhole matrix [[fx, 0, cx], [0, fy, cy], "
+            "[0, 0, 1]] with fx, fy > 0"
+        )
+    return K
+
+
+def _doc_size(doc: dict[str, Any], label: str) -> tuple[int, int] | None:
+    """``(height, width)`` the intrinsics are stated for, or ``None``."""
+    for wk, hk in (("width", "height"), ("image_width", "image_height")):
+        if wk in doc or hk in doc:
+            w, h = doc.get(wk), doc.get(hk)
+            good = all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 < v <= _MAX_SIDE
+                for v in (w, h)
+            )
+            if not good:
+                raise LoadError(
+                    f"{label}: {wk!r} and {hk!r} must both be whole numbers of pixels "
+                    f"(1 to {_MAX_SIDE:,})"
+                )
+            assert isinstance(w, int) and isinstance(h, int)
+            return h, w
+    return None
+
+
+def _intrinsics_from_doc(
+    doc: dict[str, Any], label: str
+) -> tuple[np.ndarray, tuple[int, int] | None]:
+    size = _doc_size(doc, label)
+    if "intrinsic_matrix" in doc:  # open3d PinholeCameraIntrinsic: column-major
+        flat = _nine(doc["intrinsic_matrix"], label, "intrinsic_matrix", nested=False)
+        K = _pinhole(flat.reshape(3, 3, order="F"), label, "intrinsic_matrix", "column-major")
+        return K, size
+    for key in ("K", "k"):  # ROS CameraInfo (ROS 1 K, ROS 2 k), or our own JSON: row-major
+        if key in doc:
+            flat = _nine(doc[key], label, key, nested=True)
+            return _pinhole(flat.reshape(3, 3), label, key, "row-major"), size
+    if "camera_matrix" in doc:  # ROS camera_calibration's YAML: {rows, cols, data}
+        cm = doc["camera_matrix"]
+        if not isinstance(cm, dict) or "data" not in cm:
+            raise LoadError(f"{label}: 'camera_matrix' must be a mapping with 'data'")
+        flat = _nine(cm["data"], label, "camera_matrix.data", nested=False)
+        return _pinhole(flat.reshape(3, 3), label, "camera_matrix.data", "row-major"), size
+    keys = ("fx", "fy", "cx", "cy")
+    missing = [k for k in keys if k not in doc]
+    if len(missing) == len(keys):
+        raise LoadError(f"{label}: no intrinsics (expected {_DOC_KEYS})")
+    if missing:
+        raise LoadError(f"{label}: missing key(s) {', '.join(missing)} (expected {_DOC_KEYS})")
+    if not all(_is_number(doc[k]) for k in keys):
+        raise LoadError(f"{label}: intrinsics must be numbers")
+    return _intrinsics_from_array(np.array([doc[k] for k in keys], np.float64), label), size
+
+
+def _read_intrinsics(
+    intrinsics: np.ndarray | PathLike,
+) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """``(K, (height, width) or None)``: the size is known only from a JSON/YAML stating it."""
     if isinstance(intrinsics, str | Path):
         p = Path(intrinsics)
         label = str(p)
-        if p.suffix.lower() == ".npy":
-            return _intrinsics_from_array(load_npy(p, label), label)
-        if p.suffix.lower() == ".json":
-            check_exists(p, label)
-            # Messages never quote the file (keys, values): it may be any file on the server.
-            try:
-                doc = json.loads(p.read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise LoadError(f"{label}: not valid JSON") from exc
-            if not isinstance(doc, dict):
-                raise LoadError(f"{label}: expected a JSON object with fx, fy, cx, cy (or K)")
-            try:
-                if "K" in doc:
-                    vals = np.asarray(doc["K"], dtype=np.float64)
-                else:
-                    missing = [k for k in ("fx", "fy", "cx", "cy") if k not in doc]
-                    if missing:
-                        raise LoadError(
-                            f"{label}: missing key(s) {', '.join(missing)} "
-                            "(expected fx, fy, cx, cy or K)"
-                        )
-                    vals = np.asarray([doc[k] for k in ("fx", "fy", "cx", "cy")], np.float64)
-            except (TypeError, ValueError) as exc:
-                raise LoadError(f"{label}: intrinsics must be numbers") from exc
-            return _intrinsics_from_array(vals, label)
-        raise LoadError(f"{label}: intrinsics file must be .npy or .json")
+        suffix = p.suffix.lower()
+        if suffix == ".npy":
+            return _intrinsics_from_array(load_npy(p, label), label), None
+        if suffix in INTRINSICS_SUFFIXES:
+            return _intrinsics_from_doc(_read_doc(p, label), label)
+        raise LoadError(f"{label}: intrinsics file must be one of {', '.join(INTRINSICS_SUFFIXES)}")
     arr = np.asarray(intrinsics)
     if arr.dtype == object:
         raise InputError("intrinsics: expected numbers, got an object array")
-    return _intrinsics_from_array(arr, "intrinsics")
+    return _intrinsics_from_array(arr, "intrinsics"), None
+
+
+def load_intrinsics(intrinsics: np.ndarray | PathLike) -> np.ndarray:
+    """A ``(3, 3)`` ``K`` from an array, a ``.npy`` or a ``.json`` / ``.yaml`` file.
+
+    The files (module docstring): ``fx fy cx cy``; ROS ``CameraInfo`` ``K`` / ``k`` (row-major,
+    JSON or the YAML of ``rostopic echo``); open3d's ``intrinsic_matrix`` (column-major); ROS
+    ``camera_calibration``'s ``camera_matrix.data``. Messages name the expected field, never
+    the file's own keys or values.
+
+    Raises:
+        LoadError: a missing, unreadable or too large file, no recognised field, a field that is
+            not 9 numbers, or a matrix that is not ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+        InputError: an object array.
+    """
+    return _read_intrinsics(intrinsics)[0]
 
 
 def _load_pose(pose: np.ndarray | PathLike | None) -> np.ndarray | None:
@@ -244,7 +371,8 @@ def load_rgbd(
         color_path: ``.png``/``.jpg`` colour image.
         depth_path: ``.npy`` (integer units / ``depth_scale``, or float metres) or 16-bit
             ``.png`` (units / ``depth_scale``), same size as the colour image.
-        intrinsics: ``(3, 3)`` K, ``(fx, fy, cx, cy)``, or a ``.npy`` / ``.json`` path.
+        intrinsics: ``(3, 3)`` K, ``(fx, fy, cx, cy)``, or a ``.npy`` / ``.json`` / ``.yaml``
+            path (:func:`load_intrinsics`).
         depth_scale: depth units per metre for integer depth (1000 = millimetres).
         pose: ``T_world_from_camera`` (4x4 array or ``.npy`` path), or ``None``.
         name: a label for the view (default: the colour file's stem).
@@ -262,9 +390,15 @@ def load_rgbd(
     depth = _read_depth(dp, scale)
     if depth.shape != color.shape[:2]:
         raise LoadError(_size_mismatch(cp, color.shape[:2], dp, depth.shape))
-    K = load_intrinsics(intrinsics)
-    T = _load_pose(pose)
+    K, size = _read_intrinsics(intrinsics)
     label = str(intrinsics) if isinstance(intrinsics, str | Path) else "intrinsics"
+    if size is not None and size != color.shape[:2]:
+        h, w = color.shape[:2]
+        raise LoadError(
+            f"{label}: states another image size than {cp.name} ({w}x{h}); intrinsics hold "
+            "for the resolution they were calibrated at"
+        )
+    T = _load_pose(pose)
     with as_load_error(f"{cp.name}/{dp.name} ({label})"):
         return RGBDView(color=color, depth=depth, K=K, T_world_from_camera=T, name=name or cp.stem)
 

@@ -12,12 +12,14 @@ one uses the conventional file names)::
      "tasks": [{"task": str, ...}], ...}
 
 Without ``files`` the names are ``color.png``/``.jpg``, ``depth.png``/``.npy``,
-``intrinsics.json``/``.npy`` (or ``K.npy``), optional ``camera_pose.npy`` and ``mask.png``.
+``intrinsics.json``/``.yaml``/``.npy`` (or ``K.npy``), optional ``camera_pose.npy`` and
+``mask.png``.
 
 **Indexed layout** (``layout == "indexed"``): views ``i`` found by ``{i}_color.png``, each with
 ``{i}_depth.npy`` (or ``.png``; uint16 millimetres), intrinsics ``{i}_camerainfo.npy`` (3x3 K, as
 in a TaskGrasp scan folder) or -- a RealSense capture stores none -- the ``intrinsics`` argument
-or an ``intrinsics.json``/``.npy``/``K.npy`` beside them, and an optional ``{i}_camera_pose.npy``
+or an ``intrinsics.json``/``.yaml``/``.npy``/``K.npy`` beside them (any form
+:func:`grim.io.load_intrinsics` reads), and an optional ``{i}_camera_pose.npy``
 (camera-to-world). ``view`` picks ``i`` (default: the lowest). Other files (``{i}_pc.npy``,
 ``{i}_to_fused.npy``, ...) are not read. No mask, no ``scene.json``.
 
@@ -58,7 +60,7 @@ FILE_KEYS: tuple[str, ...] = ("color", "depth", "intrinsics", "camera_pose", "ma
 _CONVENTIONAL: Mapping[str, tuple[str, ...]] = {
     "color": ("color.png", "color.jpg"),
     "depth": ("depth.png", "depth.npy"),
-    "intrinsics": ("intrinsics.json", "intrinsics.npy", "K.npy"),
+    "intrinsics": ("intrinsics.json", "intrinsics.yaml", "intrinsics.npy", "K.npy"),
     "camera_pose": ("camera_pose.npy",),
     "mask": ("mask.png",),
 }
@@ -267,8 +269,9 @@ def _frame(
 
 def _no_intrinsics(root: Path, expected: str) -> LoadError:
     return LoadError(
-        f"{root}: no camera intrinsics (no {expected}); pass them (a 3x3 K .npy, or a JSON "
-        "with fx, fy, cx, cy or K; the CLI's --intrinsics)"
+        f"{root}: no camera intrinsics (no {expected}); pass them (a 3x3 K .npy, a JSON "
+        "with fx, fy, cx, cy or K, an open3d intrinsics JSON, or a ROS CameraInfo JSON/YAML; "
+        "the CLI's --intrinsics)"
     )
 
 
@@ -284,7 +287,7 @@ def _load_scene_layout(root: Path, intrinsics: IntrinsicsArg) -> SceneFrame:
         )
     K = intrinsics if intrinsics is not None else files["intrinsics"]
     if K is None:
-        raise _no_intrinsics(root, "intrinsics.json / intrinsics.npy / K.npy")
+        raise _no_intrinsics(root, "intrinsics.json / .yaml / .npy or K.npy")
     objects = _records(meta, "objects", MAX_OBJECTS, where)
     _check_objects(objects, where)
     target_object = _target(meta, objects, where)
@@ -375,7 +378,7 @@ def _load_indexed_layout(
     if K is None:
         K = _indexed_file(root, i, ("{i}_camerainfo.npy", *_CONVENTIONAL["intrinsics"]))
     if K is None:
-        raise _no_intrinsics(root, f"{i}_camerainfo.npy, intrinsics.json / .npy or K.npy")
+        raise _no_intrinsics(root, f"{i}_camerainfo.npy, intrinsics.json / .yaml / .npy or K.npy")
     pose = _indexed_file(root, i, ("{i}_camera_pose.npy",))
     frame_view, cloud, pixels = _frame(
         root, color, depth, K, depth_scale=1000.0, pose=pose, name=f"{root.name}/{i}"
@@ -408,7 +411,7 @@ def load_scene_folder(
         folder: the folder.
         view: the view ``i`` of an indexed folder (default: the lowest); a scene folder holds
             one frame, so it takes none.
-        intrinsics: a ``(3, 3)`` K, ``(fx, fy, cx, cy)``, or a ``.npy`` / ``.json`` path
+        intrinsics: a ``(3, 3)`` K, ``(fx, fy, cx, cy)``, or a ``.npy`` / ``.json`` / ``.yaml`` path
             (:func:`grim.io.load_intrinsics`); overrides the folder's own.
 
     Raises:
