@@ -4,9 +4,13 @@
 ``(N, 3)``, ``features`` ``(N, D)``, ``feature_filled`` ``(N,)``, ``seen_count`` ``(N,)`` and
 ``feature_model`` (a 0-d string array) -- plain arrays, readable with
 ``np.load(..., allow_pickle=False)``. Without ``--views-from`` the features come from virtual
-views rendered around the cloud; with it, from the RGB-D views of a TaskGrasp-layout scan
-folder, whose camera poses are recovered and expressed in the scan's fused frame (so the cloud
-should be the fused cloud, e.g. ``fused_pc_clean.npy``).
+views rendered around the cloud; with it, from the real RGB-D views of a folder
+(:func:`_real_views`): views that store their camera pose (``{i}_camera_pose.npy``, a RealSense
+capture; ``--intrinsics`` where the folder has none) are used as posed, the cloud being in that
+world frame; otherwise (a TaskGrasp scan) each pose is recovered from ``{i}_pc.npy`` and
+expressed in the scan's fused frame through ``{i}_to_fused.npy`` (so the cloud should be the
+fused cloud, e.g. ``fused_pc_clean.npy``) -- a folder of one view needs no ``to_fused``: its own
+frame is the frame of its cloud.
 
 ``refeaturize`` (attached to the ``memory`` group by the CLI) re-featurizes every entry of a
 store whose features came from another backbone, one new revision per entry.
@@ -16,12 +20,12 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import click
 import numpy as np
 
-from grim.errors import InputError, PipelineError
+from grim.errors import InputError, LoadError, PipelineError
 from grim.features import DEFAULT_BACKBONE, backbone_names
 from grim_studio.commands._common import GrimCommand, echo_json, memory_option, progress_enabled
 
@@ -60,6 +64,49 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_write(path, buf.getvalue())
 
 
+def _real_views(views_dir: Path, intrinsics: Path | None) -> tuple[list[Any], list[dict], str]:
+    """``(views, pose summaries, the frame they are posed in)`` for ``--views-from``.
+
+    Stored camera poses (``{i}_camera_pose.npy``, camera-to-world) are used as they are; without
+    them each pose is recovered from ``{i}_pc.npy``, in the fused frame when the folder has
+    several views (``{i}_to_fused.npy``), in the view's own frame when it has one."""
+    from grim.features.scan_views import load_scan_views
+    from grim.io import load_scene_folder, view_indices
+
+    indices = view_indices(views_dir)
+    if not indices:
+        raise LoadError(f"{views_dir}: no views ({{i}}_color.png) in this folder")
+    unposed = [i for i in indices if not (views_dir / f"{i}_camera_pose.npy").is_file()]
+    if len(unposed) < len(indices):
+        if unposed:
+            raise LoadError(
+                f"{views_dir}: view(s) {unposed} have no {{i}}_camera_pose.npy while others do; "
+                "give every view its camera pose, or none"
+            )
+        views = [load_scene_folder(views_dir, view=i, intrinsics=intrinsics).view for i in indices]
+        return views, [{"view": i, "pose": "stored"} for i in indices], "camera_pose"
+    if intrinsics is not None:
+        raise InputError(
+            "--intrinsics: only for views that store their camera pose ({i}_camera_pose.npy); "
+            f"the views of {views_dir} are posed from their {{i}}_camerainfo.npy and {{i}}_pc.npy"
+        )
+    one = len(indices) == 1 and not (views_dir / f"{indices[0]}_to_fused.npy").is_file()
+    frame: Literal["view", "fused"] = "view" if one else "fused"
+    scan = load_scan_views(views_dir, frame=frame)
+    poses = [
+        {"view": s.index, "fitness": round(s.fitness, 4), "rmse_mm": round(1000 * s.rmse, 3)}
+        for s in scan
+    ]
+    return [s.view for s in scan], poses, frame
+
+
+_FRAME_WORDS = {
+    "camera_pose": "the world frame of the views' camera poses",
+    "fused": "the scan's fused frame",
+    "view": "the frame of the view's own cloud ({i}_pc.npy)",
+}
+
+
 @click.command("featurize", cls=GrimCommand)
 @click.option(
     "--cloud",
@@ -73,8 +120,17 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     "views_dir",
     type=click.Path(file_okay=False, path_type=Path),
     default=None,
-    help="Scan folder in the TaskGrasp layout ({i}_color.png, {i}_depth.npy, "
-    "{i}_camerainfo.npy, {i}_pc.npy, {i}_to_fused.npy): lift from its real views.",
+    help="Folder of real views to lift from: {i}_color.png + {i}_depth.npy with a stored "
+    "{i}_camera_pose.npy (a RealSense capture), or a TaskGrasp scan ({i}_camerainfo.npy, "
+    "{i}_pc.npy, and {i}_to_fused.npy when it has several views).",
+)
+@click.option(
+    "--intrinsics",
+    "intrinsics_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="With --views-from, for posed views that store none: 3x3 K .npy, JSON (fx, fy, cx, "
+    "cy or K), open3d intrinsics JSON or ROS CameraInfo JSON/YAML.",
 )
 @backbone_option
 @views_option("Virtual views to render (without --views-from).")
@@ -97,6 +153,7 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def featurize(
     cloud_path: Path,
     views_dir: Path | None,
+    intrinsics_path: Path | None,
     backbone: str,
     n_views: int,
     image_size: int,
@@ -107,28 +164,24 @@ def featurize(
     """Lift per-point image features onto a point cloud and save them."""
     from grim.features.backbones import get_backbone
     from grim.features.lifting import lift_cloud
-    from grim.features.scan_views import load_scan_views
     from grim.io.clouds import load_cloud
 
     if out_path.suffix.lower() != ".npz":
         raise InputError(f"--out: must end in .npz, got {out_path.name!r}")
+    if intrinsics_path is not None and views_dir is None:
+        raise InputError("--intrinsics: only with --views-from (rendered views need none)")
     cloud = load_cloud(cloud_path)
-    model = get_backbone(backbone, device=device)
     poses: list[dict[str, Any]] = []
-    views = None
+    views, frame = None, None
     if views_dir is not None:
-        scan = load_scan_views(views_dir, frame="fused")
-        views = [s.view for s in scan]
-        poses = [
-            {"view": s.index, "fitness": round(s.fitness, 4), "rmse_mm": round(1000 * s.rmse, 3)}
-            for s in scan
-        ]
+        views, poses, frame = _real_views(views_dir, intrinsics_path)
+    model = get_backbone(backbone, device=device)
     res = lift_cloud(cloud, model, views=views, n_virtual_views=n_views, image_size=image_size)
     n_used = n_views if views is None else len(views)
-    if views_dir is not None and res.seen_share < 0.05:
+    if views_dir is not None and frame is not None and res.seen_share < 0.05:
         raise PipelineError(
             f"only {100 * res.seen_share:.1f}% of the cloud's points are visible in the views of "
-            f"{views_dir}: the cloud is probably not in the scan's fused frame"
+            f"{views_dir}: the cloud is probably not in {_FRAME_WORDS[frame]}"
         )
     _write_npz(
         out_path,
@@ -147,6 +200,7 @@ def featurize(
         "feature_dim": int(res.features.shape[1]),
         "views": n_used,
         "real_views": views_dir is not None,
+        "frame": frame,
         "seen_share": round(res.seen_share, 4),
         "filled_points": int(res.filled.sum()),
         "poses": poses,
