@@ -159,9 +159,11 @@ def test_ros_yaml_files_give_the_row_major_K(tmp_path: Path, name: str, text: st
 
 
 def test_a_second_echoed_message_does_not_matter(tmp_path: Path) -> None:
-    """``rostopic echo`` without ``-n 1`` prints message after message; the first is read."""
+    """``rostopic echo`` without ``-n 1`` prints message after message, the last one cut short
+    where it was stopped; the first is read."""
     path = tmp_path / "many.yaml"
-    path.write_text(ROSTOPIC_ECHO + ROSTOPIC_ECHO.replace(f"{FX}", "1.0"))
+    second = ROSTOPIC_ECHO.replace(f"{FX}", "1.0")
+    path.write_text(ROSTOPIC_ECHO + second[: len(second) // 2] + "\n  [{")  # cut short
     np.testing.assert_array_equal(load_intrinsics(path), K)
 
 

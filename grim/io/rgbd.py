@@ -189,11 +189,14 @@ def _read_doc(p: Path, label: str) -> dict[str, Any]:
             import yaml
         except ImportError as exc:  # pragma: no cover - PyYAML comes with transformers
             raise LoadError(f"{label}: reading YAML intrinsics needs PyYAML") from exc
-        try:
-            docs = [d for d in yaml.safe_load_all(text) if d is not None]
+        doc = None
+        try:  # stop at the first message: a later one may be cut short (Ctrl-C on the echo)
+            for candidate in yaml.safe_load_all(text):
+                if candidate is not None:
+                    doc = candidate
+                    break
         except yaml.YAMLError as exc:
             raise LoadError(f"{label}: not valid YAML (plain YAML only, no tags)") from exc
-        doc = docs[0] if docs else None
     if not isinstance(doc, dict):
         raise LoadError(f"{label}: expected a mapping with {_DOC_KEYS}")
     return doc

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import click
 import numpy as np
@@ -28,6 +28,9 @@ import numpy as np
 from grim.errors import InputError, LoadError, PipelineError
 from grim.features import DEFAULT_BACKBONE, backbone_names
 from grim_studio.commands._common import GrimCommand, echo_json, memory_option, progress_enabled
+
+if TYPE_CHECKING:
+    from grim.types import RGBDView
 
 backbone_option = click.option(
     "--backbone",
@@ -64,7 +67,9 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_write(path, buf.getvalue())
 
 
-def _real_views(views_dir: Path, intrinsics: Path | None) -> tuple[list[Any], list[dict], str]:
+def _real_views(
+    views_dir: Path, intrinsics: Path | None
+) -> tuple[list[RGBDView], list[dict[str, Any]], str]:
     """``(views, pose summaries, the frame they are posed in)`` for ``--views-from``.
 
     Stored camera poses (``{i}_camera_pose.npy``, camera-to-world) are used as they are; without
@@ -171,11 +176,11 @@ def featurize(
     if intrinsics_path is not None and views_dir is None:
         raise InputError("--intrinsics: only with --views-from (rendered views need none)")
     cloud = load_cloud(cloud_path)
+    model = get_backbone(backbone, device=device)
     poses: list[dict[str, Any]] = []
     views, frame = None, None
     if views_dir is not None:
         views, poses, frame = _real_views(views_dir, intrinsics_path)
-    model = get_backbone(backbone, device=device)
     res = lift_cloud(cloud, model, views=views, n_virtual_views=n_views, image_size=image_size)
     n_used = n_views if views is None else len(views)
     if views_dir is not None and frame is not None and res.seen_share < 0.05:
