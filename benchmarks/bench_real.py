@@ -24,8 +24,14 @@ the field exists -- the output says which) and ``G_S alone`` (``GrimConfig(refin
 Targets: the chosen grasp right at least as often as ``G_S`` on every group, and right on at
 least 90 % of all cases.
 
-Usage: ``python benchmarks/bench_real.py [--quick] [--memory DIR] [--points N] [--json]
-[--write-doc]``. ``--quick``: one view per group. ``--write-doc`` also writes
+The alignment's coarse search draws its points at random (``AlignConfig.seed``), and on these
+cross-instance pairs a different draw often picks another of several near-equal poses, so one run
+of 16 cases moves by one or two either way. ``--seeds 0,1,2,3`` therefore also runs the default
+method with each alignment seed, for the shipped ``coarse_points`` and for the 128 points it had
+before (the section "Alignment seeds" of the page).
+
+Usage: ``python benchmarks/bench_real.py [--quick] [--memory DIR] [--points N] [--seeds LIST]
+[--json] [--write-doc]``. ``--quick``: one view per group. ``--write-doc`` also writes
 ``docs/benchmarks/real.md`` and a picture of each labelled view in ``docs/benchmarks/real/``.
 """
 
@@ -468,6 +474,8 @@ points between the grasp's pads (with none, the part is that of the point neares
 
 {cases}
 
+{sweep}
+
 ## The labelled views
 
 Parts as labelled; the default method's grasps for each task (one marker shape per task, the
@@ -497,6 +505,7 @@ def write_doc(
     args: argparse.Namespace,
     argv: Sequence[str],
     times: tuple[float, float],
+    sweep: Sequence[dict[str, Any]] = (),
 ) -> None:
     """Write the page and the pictures (stale pictures of other views go)."""
     from grim.memory import MemoryStore
@@ -521,8 +530,75 @@ def write_doc(
         cases=md_table(*case_table(records)),
         labels=md_table(*labels_table(scenes)),
         pictures=pictures,
+        sweep=sweep_section(sweep),
     )
     DOC.write_text(page, encoding="utf-8")
+
+
+# ---- alignment seeds -------------------------------------------------------------------------
+
+OLD_COARSE_POINTS = 128
+"""``AlignConfig.coarse_points`` before it was raised (the sweep's baseline)."""
+
+
+def seed_sweep(
+    scenes: Sequence[Scene], memory: Path, backbone: Any, seeds: Sequence[int]
+) -> list[dict[str, Any]]:
+    """The default method's counts of right ``G_S`` and chosen grasps for each alignment seed,
+    with the shipped ``coarse_points`` and with :data:`OLD_COARSE_POINTS`."""
+    from grim.align import AlignConfig
+    from grim.features import get_text_encoder
+    from grim.memory import MemoryStore
+
+    store = MemoryStore(memory, create=False)
+    text = get_text_encoder("minilm")
+    out = []
+    for points in dict.fromkeys((AlignConfig().coarse_points, OLD_COARSE_POINTS)):
+        for seed in seeds:
+            cfg = GrimConfig(align=AlignConfig(coarse_points=points, seed=seed))
+            grim = Grim(store, backbone=backbone, text_encoder=text, config=cfg)
+            recs = [
+                run_case(grim, scene, task, "default", None)
+                for scene in scenes
+                for task in TASKS[scene.view.group]
+            ]
+            row = {
+                "coarse_points": points,
+                "seed": seed,
+                "n": len(recs),
+                "gs": sum(bool(r["gs_ok"]) for r in recs),
+                "chosen": sum(bool(r["ok"]) for r in recs),
+            }
+            print(f"  coarse_points {points:4d} seed {seed}: G_S {row['gs']}/{row['n']}, "
+                  f"chosen {row['chosen']}/{row['n']}")  # fmt: skip
+            out.append(row)
+    return out
+
+
+def sweep_table(sweep: Sequence[dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """One row per ``coarse_points``: G_S / chosen right per seed and their mean."""
+    head = ["coarse_points"]
+    seeds = list(dict.fromkeys(r["seed"] for r in sweep))
+    head += [f"seed {s}: G_S / chosen" for s in seeds] + ["mean G_S / chosen"]
+    rows = []
+    for points in dict.fromkeys(r["coarse_points"] for r in sweep):
+        mine = [r for r in sweep if r["coarse_points"] == points]
+        cells = [f"{r['gs']}/{r['n']} / {r['chosen']}/{r['n']}" for r in mine]
+        gs = np.mean([r["gs"] for r in mine])
+        ch = np.mean([r["chosen"] for r in mine])
+        rows.append([str(points), *cells, f"{gs:.2f} / {ch:.2f} of {mine[0]['n']}"])
+    return head, rows
+
+
+def sweep_section(sweep: Sequence[dict[str, Any]]) -> str:
+    if not sweep:
+        return ""
+    return (
+        "## Alignment seeds\n\n"
+        "The default method again with each alignment seed (`AlignConfig.seed`), for the "
+        "shipped `coarse_points` and the 128 it had before: one run moves by a case or two "
+        "with the seed, the means say which setting is better.\n\n" + md_table(*sweep_table(sweep))
+    )
 
 
 def _shown(path: Path) -> str:
@@ -547,12 +623,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one view per group")
     ap.add_argument("--memory", type=Path, default=ROOT / "memory_store", help="memory folder")
     ap.add_argument("--points", type=int, default=10_000, help="points per view (subsampled)")
+    ap.add_argument(
+        "--seeds",
+        default="",
+        help="comma-separated alignment seeds for the seed sweep (e.g. 0,1,2,3; none: no sweep)",
+    )
     ap.add_argument("--json", action="store_true", help="print every record as JSON")
     ap.add_argument("--write-doc", action="store_true", help=f"write {DOC.relative_to(ROOT)}")
     given = list(sys.argv[1:] if argv is None else argv)
     args = ap.parse_args(given)
     if not real_views.available():
         print(f"real data not found at {real_views.DATA}", file=sys.stderr)
+        return 2
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        print(f"--seeds {args.seeds!r}: need comma-separated integers", file=sys.stderr)
         return 2
     if args.points < 1000:
         print(f"--points {args.points}: use at least 1000 points per view", file=sys.stderr)
@@ -574,10 +660,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(records, indent=1))
     print("\n" + text_table(*case_table(records)))
     print("\n" + text_table(*totals_table(records)))
+    sweep = []
+    if seeds:
+        print("\nalignment seeds:")
+        sweep = seed_sweep(scenes, args.memory, backbone, seeds)
+        print(text_table(*sweep_table(sweep)))
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     print(f"\nwall time {wall:.0f} s, CPU time {cpu:.0f} s (load average {_load()}); {note}")
     if args.write_doc:
-        write_doc(scenes, records, args, given, (wall, cpu))
+        write_doc(scenes, records, args, given, (wall, cpu), sweep)
         print(f"wrote {DOC.relative_to(ROOT)} and {len(scenes)} pictures")
     return 0
 

@@ -84,7 +84,9 @@ class AlignConfig:
             is the unbiased one for the cost and for ICP. ``"memory_to_scene"`` is the paper's
             wording taken literally. The candidate rotations and ``T_scene_from_memory`` are
             the same either way.
-        coarse_points: at most this many query points (seeded subsample) in the coarse search.
+        coarse_points: at most this many query points (seeded subsample) in the coarse search
+            (512: with 128, which pose of several near-equal ones won on real cross-instance
+            views depended on the seed; ``docs/benchmarks/real.md``, "Alignment seeds").
         target_points: at most this many points in the KD-tree cloud (seeded subsample).
         icp: ``False`` skips ICP (the result is the best coarse pose).
         icp_backend: ``"numpy"`` (all starts batched) or ``"open3d"`` (one open3d call per
@@ -131,7 +133,7 @@ class AlignConfig:
     dissimilarity: Dissimilarity = "cosine"
     normalization: Normalization = "scene_rms"
     direction: Direction = "scene_to_memory"
-    coarse_points: int = 128
+    coarse_points: int = 512
     target_points: int = 2048
     icp: bool = True
     icp_backend: IcpBackend = "numpy"
