@@ -30,12 +30,14 @@ import viser
 
 from grim import InputError, MemoryStore, MemoryStoreError
 from grim_studio._guard import AccessGuard, is_loopback, start_viser
+from grim_studio._resources import example_scenes
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-DEFAULT_EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples" / "scenes"
+DEFAULT_EXAMPLES_DIR = example_scenes()
+"""A checkout's ``examples/scenes``, else the scenes a wheel carries (:mod:`._resources`)."""
 
 
 @dataclass(frozen=True)
