@@ -205,7 +205,11 @@ def run_case(case: Case, grims: dict[str, Grim]) -> dict:
     local = preds["local"]
     same = np.array_equal(preds["paper"].transferred.pose, local.transferred.pose)
     found, _, cpu = _timed(
-        local_candidates, local.scene, local.transferred, viewpoint=case.viewpoint
+        local_candidates,
+        local.scene,
+        local.transferred,
+        viewpoint=case.viewpoint,
+        completion=local.aligned_memory_points,  # as the pipeline passes it
     )
     row = {
         "section": case.section,
@@ -234,7 +238,12 @@ def grid_row(case: Case, grim: Grim) -> dict:
     row: dict = {"case": case.name, "task": case.task, "gs_graspable": graspable(pred.scene, g_s)}
     for name, grid in GRIDS.items():
         found, _, cpu = _timed(
-            local_candidates, pred.scene, g_s, viewpoint=case.viewpoint, config=grid
+            local_candidates,
+            pred.scene,
+            g_s,
+            viewpoint=case.viewpoint,
+            config=grid,
+            completion=pred.aligned_memory_points,
         )
         grasps = found.grasps
         d = None

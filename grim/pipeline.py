@@ -229,6 +229,12 @@ class Prediction:
         return self.entry.id
 
     @property
+    def aligned_memory_points(self) -> np.ndarray:
+        """``(N, 3)`` the retrieved entry's cloud moved onto the scene by the alignment: what
+        the local candidates take for the scene object's unseen side."""
+        return _moved(self.entry.cloud.points, self.alignment.T_scene_from_memory)
+
+    @property
     def T_scene_from_memory(self) -> np.ndarray:
         return self.alignment.T_scene_from_memory
 

@@ -629,6 +629,7 @@ def test_on_a_real_mug_view_the_aligned_memory_fills_the_unseen_side_behind_the_
     assert br.part_of(scene, pred.transferred)[0] == "handle"
     T = pred.alignment.T_scene_from_memory
     memory_points = pred.entry.cloud.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(pred.aligned_memory_points, memory_points, atol=1e-9)
     bare = local_candidates(scene.cloud, pred.transferred, viewpoint=view.viewpoint)
     assert len(bare.grasps) == 0 and "space the camera did not see" in bare.summary()
     filled = local_candidates(
