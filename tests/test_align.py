@@ -398,7 +398,14 @@ def test_the_translation_search_scores_each_cheap_rotation_at_every_offset():
     memory = _object()
     T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.2, 0.9]).as_matrix(), [0.1, 0, 0])
     scene = memory.transformed(T_true)
-    cfg = AlignConfig(translation_search=1, translation_step=0.5, translation_rotations=20)
+    # every coarse query point in the offset search too, so its zero column is the centroid cost
+    points = AlignConfig().coarse_points
+    cfg = AlignConfig(
+        translation_search=1,
+        translation_step=0.5,
+        translation_rotations=20,
+        translation_points=points,
+    )
     tr = align(memory, scene, cfg).trace
     # the 208 rotations about the centroids are scored as before (the studio steps through them)
     plain = align(memory, scene, AlignConfig()).trace
