@@ -61,7 +61,7 @@ class LocalConfig:
     len(pitches_deg)`` frames, 90 by default. Turns about the approach go wide (to 90°): they
     find a closing direction whose two contacts the camera saw, where turns within ±30° do
     not. No closing shifts by default: the jaw fit centres the jaws along the closing axis
-    anyway; ±1 cm shifts reached ``G_S`` in 2 more of 34 cases at 1.2-1.5x the time
+    anyway; ±1 cm shifts reached ``G_S`` in no more of 34 cases at 1.3x the time
     (``docs/benchmarks/local_candidates.md``).
 
     Attributes:
