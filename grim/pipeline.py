@@ -83,7 +83,9 @@ class GrimConfig:
         w_task: re-ranking weight of ``S_task`` (paper: 0.95).
         w_geo: re-ranking weight of ``S_geo`` (paper: 0.05; 0 when candidates have no quality).
         n_candidates: candidates sampled on the scene when none are given (0: none, and no
-            local candidates either, so ``G_S`` is the answer).
+            local candidates either, so ``G_S`` is the answer). 200: on the real single views
+            the chosen grasps were the same as with 500 (the local candidates serve ``G_S``'s
+            neighbourhood), at two thirds of the query's CPU (``docs/benchmarks/query.md``).
         refine: ``False`` is the "w/o grasp refinement" ablation (module docstring).
         seed: seed of the candidate sampler (the alignment has its own, ``align.seed``).
         backbone: image backbone id, used when the scene must be featurized (and to build the
@@ -119,7 +121,7 @@ class GrimConfig:
     sigma: float = 0.02
     w_task: float = 0.95
     w_geo: float = 0.05
-    n_candidates: int = 500
+    n_candidates: int = 200
     refine: bool = True
     seed: int = 0
     backbone: str = DEFAULT_BACKBONE

@@ -369,7 +369,7 @@ def _config(
 @click.option(
     "--n-candidates",
     type=click.IntRange(min=0),
-    default=500,
+    default=200,  # GrimConfig.n_candidates (not imported here: --help stays light)
     show_default=True,
     help="Candidates to sample when --candidates is absent.",
 )
