@@ -9,9 +9,10 @@ score; :mod:`grim.eval.metrics` turns the scores and labels into both metric fam
   (geometry-only alignment) and ``no-refine`` run the GRIM pipeline (:mod:`grim.eval.scorers`).
 * Held-out settings: under ``o`` the memory holds no entry of the test object's class, under
   ``t`` none of the test task (:class:`~grim.eval.taskgrasp.HeldOut`); ``i`` uses all of it.
-* Work is split by object over worker processes (``concurrent.futures``, ``spawn``), with a
-  progress bar on stderr; each object's result is written as JSON to
-  ``<out>/cache/<method>/<split>/<fold>/<object>.json`` (atomically) as soon as it is done, so
+* Work is split by object over the workers of an executor (:mod:`grim.executor`: local
+  ``spawn`` processes, or Ray actors), with a progress bar on stderr; each object's result
+  comes back to this process, in job order, and is written as JSON to
+  ``<out>/cache/<method>/<split>/<fold>/<object>.json`` (atomically) as soon as it is back, so
   an interrupted run resumes where it stopped. A cached file is reused only when its scorer
   fingerprint and its pairs match the request.
 """
@@ -19,15 +20,12 @@ score; :mod:`grim.eval.metrics` turns the scores and labels into both metric fam
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
+from contextlib import closing
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +51,7 @@ from grim.eval.taskgrasp import (
     check_split,
     group_by_object,
 )
+from grim.executor import Executor, LocalExecutor, WorkerLostError
 
 CACHE_SCHEMA = 1
 
@@ -259,27 +258,9 @@ def _jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=lambda o: np.asarray(o).tolist()))
 
 
-# ---- the worker process ----------------------------------------------------------------------
-
-# State of a worker process of the pool: the scorer it built once in its initializer. One per
-# process by construction (concurrent.futures has no other place to keep per-worker state).
-_WORKER_SCORER: list[PairScorer] = []
-
-
-def _worker_init(factory: ScorerFactory, threads: int) -> None:
-    # Share the cores between the workers; set before torch is first imported here.
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    os.environ.setdefault("MKL_NUM_THREADS", str(threads))
-    _WORKER_SCORER[:] = [factory()]
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.set_num_threads(threads)
-
-
-def _worker_run(job: ObjectJob, cache_file: str) -> str:
-    record = score_object(job, _WORKER_SCORER[0])
-    write_json_atomic(Path(cache_file), record)
-    return cache_file
+def _score_task(scorer: PairScorer, job: ObjectJob) -> dict[str, Any]:
+    """A worker's task (:mod:`grim.executor`): :func:`score_object` with the scorer it built."""
+    return score_object(job, scorer)
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -380,6 +361,7 @@ def run_fold(
     workers: int = 2,
     progress: bool = True,
     dataset: TaskGraspDataset | None = None,
+    executor: Executor | None = None,
 ) -> FoldResult:
     """Score every accepted test pair of ``split``/``fold`` with ``method`` and evaluate.
 
@@ -392,9 +374,13 @@ def run_fold(
         factory: builds the scorer (in each worker); default: ``ScorerSpec(method,
             memory_dir).build``.
         memory_dir: the memory store folder (pipeline methods).
-        workers: worker processes (1 = run in this process).
+        workers: worker processes (1 = run in this process), when no ``executor`` is given.
         progress: show a tqdm bar on stderr.
         dataset: an already opened dataset (else ``root`` is opened).
+        executor: where the objects are scored (:mod:`grim.executor`; default a
+            :class:`~grim.executor.LocalExecutor` of ``workers``). Results come back to this
+            process in job order and are cached here, so workers need the dataset and the
+            memory but write nothing.
     """
     check_split(split, fold)
     if method not in METHODS:
@@ -410,8 +396,9 @@ def run_fold(
     # building one reads configuration and the memory index, never the models' weights).
     probe = factory()
     fingerprint = probe.fingerprint()
-    if not probe.needs_scan:
-        workers = 1  # nothing heavy to share out: starting processes would cost more
+    if executor is None or not probe.needs_scan:
+        # nothing heavy to share out without a scan: starting processes would cost more
+        executor = LocalExecutor(workers if probe.needs_scan else 1)
     records: dict[str, dict[str, Any]] = {}
     todo: list[ObjectJob] = []
     for job in jobs:
@@ -423,41 +410,19 @@ def run_fold(
     reused = len(records)
     bar = _progress(len(jobs), f"{method} {split}/{fold}", progress)
     bar.update(reused)
+    # In this process the probe is the scorer; elsewhere each worker builds its own.
+    in_process = isinstance(executor, LocalExecutor) and executor.workers == 1
+    setup: ScorerFactory = (lambda: probe) if in_process else factory
     try:
-        if todo and workers == 1:
-            scorer = probe
-            for job in todo:
-                path = _cache_path(out, method, split, fold, job.object_id)
-                rec = score_object(job, scorer)
-                write_json_atomic(path, rec)
-                records[job.object_id] = rec
-                bar.update(1)
-        elif todo:
-            threads = max(1, (os.cpu_count() or 2) // workers)
-            with ProcessPoolExecutor(
-                max_workers=min(workers, len(todo)),
-                mp_context=get_context("spawn"),
-                initializer=_worker_init,
-                initargs=(factory, threads),
-            ) as pool:
-                futures: dict[Future[str], ObjectJob] = {
-                    pool.submit(
-                        _worker_run,
-                        job,
-                        str(_cache_path(out, method, split, fold, job.object_id)),
-                    ): job
-                    for job in todo
-                }
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        path = Path(fut.result())
-                        records[futures[fut].object_id] = json.loads(path.read_text())
-                        bar.update(1)
-    except BrokenProcessPool as exc:
+        if todo:
+            with closing(executor.imap(setup, _score_task, todo)) as results:
+                for job, rec in zip(todo, results, strict=False):
+                    write_json_atomic(_cache_path(out, method, split, fold, job.object_id), rec)
+                    records[job.object_id] = rec
+                    bar.update(1)
+    except WorkerLostError as exc:
         raise PipelineError(
-            f"a worker process died while scoring {method} {split}/{fold} ({exc}); the "
+            f"a worker died while scoring {method} {split}/{fold} ({exc}); the "
             f"objects finished so far are cached under {out / 'cache'}: run again to resume"
         ) from exc
     finally:

@@ -7,7 +7,9 @@
       {"pairs": {"<object>": {"<task>": {"labels": [25 x 0/1], "<scores key>": [25 floats]}}}}
 
 * ``eval taskgrasp --root DIR`` scores every test pair of the shipped TaskGrasp splits with a
-  method, resumably, and writes JSON, Markdown and precision-recall plots under ``--out``.
+  method, resumably, and writes JSON, Markdown and precision-recall plots under ``--out``;
+  ``--executor ray`` (``--ray-address ADDR``) scores the objects on Ray actors instead of
+  local processes (each worker reads the dataset and the memory at the same paths).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from grim_studio.commands._common import (
     memory_option_with,
     progress_enabled,
 )
+from grim_studio.commands._executor import chosen_executor, executor_options
 
 
 @click.group("eval")
@@ -188,8 +191,9 @@ def metrics_cmd(pairs_path: Path, misc_path: Path, scores_key: str | None, as_js
     type=click.IntRange(1, 64),
     default=2,
     show_default=True,
-    help="Worker processes (objects are scored in parallel).",
+    help="Workers: processes (local) or Ray actors (ray); objects are scored in parallel.",
 )
+@executor_options(workers=False)
 @click.option(
     "--backbone",
     default=None,
@@ -218,6 +222,8 @@ def taskgrasp_cmd(
     memory_dir: Path,
     out_dir: Path,
     workers: int,
+    executor: str,
+    ray_address: str | None,
     backbone: str | None,
     views: int,
     image_size: int,
@@ -242,20 +248,22 @@ def taskgrasp_cmd(
             "cache_dir": str(out_dir / "features_cache"),
         }
         spec = ScorerSpec(method, str(memory_dir), options=options)
-    results = [
-        run_fold(
-            root,
-            split,
-            k,
-            method,
-            out_dir,
-            factory=spec.build,
-            workers=workers,
-            progress=progress_enabled(),
-            dataset=ds,
-        )
-        for k in folds
-    ]
+    with chosen_executor(executor, ray_address, workers) as ex:
+        results = [
+            run_fold(
+                root,
+                split,
+                k,
+                method,
+                out_dir,
+                factory=spec.build,
+                workers=workers,
+                progress=progress_enabled(),
+                dataset=ds,
+                executor=ex,
+            )
+            for k in folds
+        ]
     paths = write_run(results, out_dir, dataset=str(root))
     report = run_report(results, dataset=str(root))
     if as_json:

@@ -13,7 +13,9 @@ fused cloud, e.g. ``fused_pc_clean.npy``) -- a folder of one view needs no ``to_
 frame is the frame of its cloud.
 
 ``refeaturize`` (attached to the ``memory`` group by the CLI) re-featurizes every entry of a
-store whose features came from another backbone, one new revision per entry.
+store whose features came from another backbone, one new revision per entry, on the executor
+``--executor``/``--workers`` choose (:func:`grim.batch.refeaturize_with`; a rerun of an
+interrupted run redoes only the entries not yet re-featurized).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 from grim.errors import InputError, LoadError, PipelineError
 from grim.features import DEFAULT_BACKBONE, backbone_names
 from grim_studio.commands._common import GrimCommand, echo_json, memory_option, progress_enabled
+from grim_studio.commands._executor import chosen_executor, executor_options
 
 if TYPE_CHECKING:
     from grim.types import RGBDView
@@ -231,13 +234,22 @@ def featurize(
 @click.option("--force", is_flag=True, help="Also redo entries already featurized by the backbone.")
 @views_option("Virtual views rendered per entry.")
 @device_option
+@executor_options()
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary.")
 def refeaturize(
-    backbone: str, memory_dir: Path, force: bool, n_views: int, device: str, as_json: bool
+    backbone: str,
+    memory_dir: Path,
+    force: bool,
+    n_views: int,
+    device: str,
+    executor: str,
+    ray_address: str | None,
+    workers: int,
+    as_json: bool,
 ) -> None:
     """Re-featurize every memory entry with BACKBONE (a new revision per changed entry)."""
+    from grim.batch import ModelSpec, refeaturize_with
     from grim.features.backbones import get_backbone
-    from grim.features.integration import refeaturize_store
     from grim.memory import MemoryStore
 
     store = MemoryStore(memory_dir, create=False)
@@ -245,15 +257,24 @@ def refeaturize(
     total = len(store.ids())
     from tqdm import tqdm
 
-    with tqdm(
-        total=total,
-        desc=f"featurizing with {model.id}",
-        unit="entry",
-        file=sys.stderr,
-        disable=not progress_enabled(),  # a bar on a terminal only; silent in pipes and logs
-    ) as bar:
-        report = refeaturize_store(
-            store, model, force=force, n_virtual_views=n_views, on_entry=lambda _e: bar.update(1)
+    spec = ModelSpec(backbone=backbone, device=device, n_virtual_views=n_views)
+    with (
+        chosen_executor(executor, ray_address, workers) as ex,
+        tqdm(
+            total=total,
+            desc=f"featurizing with {model.id}",
+            unit="entry",
+            file=sys.stderr,
+            disable=not progress_enabled(),  # a bar on a terminal only; silent in pipes and logs
+        ) as bar,
+    ):
+        report = refeaturize_with(
+            store,
+            spec,
+            executor=ex,
+            force=force,
+            on_entry=lambda _e: bar.update(1),
+            model_id=str(model.id),
         )
     if as_json:
         echo_json(

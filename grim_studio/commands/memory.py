@@ -38,6 +38,7 @@ from grim_studio.commands._common import (
     input_file_option,
     memory_option,
 )
+from grim_studio.commands._executor import chosen_executor, executor_options
 
 
 def _open(memory_dir: Path, *, create: bool) -> MemoryStore:
@@ -156,9 +157,7 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
 
 
 @memory.command("add")
-@input_file_option(
-    "--cloud", "cloud_path", "Object point cloud (.ply, .pcd, .npy, .npz).", required=True
-)
+@input_file_option("--cloud", "cloud_path", "Object point cloud (.ply, .pcd, .npy, .npz).")
 @input_file_option(
     "--grasp", "grasp_path", "One grasp: a 4x4 .npy pose, or a graspnet row (17 floats)."
 )
@@ -168,8 +167,8 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
     "Instead of --grasp: 21 hand keypoints (MediaPipe/OpenPose order, metres, in the "
     "cloud's frame; .npy/.json/.txt) turned into a gripper pose as in the paper.",
 )
-@click.option("--task", required=True, help="Task text, e.g. 'pour'.")
-@click.option("--object", "object_name", required=True, help="Object name, e.g. 'mug'.")
+@click.option("--task", default=None, help="Task text, e.g. 'pour'.")
+@click.option("--object", "object_name", default=None, help="Object name, e.g. 'mug'.")
 @click.option(
     "--source",
     type=click.Choice(SOURCES),
@@ -187,24 +186,68 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
     help="Featurize the cloud and embed the task with the default models (takes seconds; "
     "with --no-features the entry is stored as loaded: run `memory refeaturize` later).",
 )
+@click.option(
+    "--from-folder",
+    "folder",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    default=None,
+    help="Instead of one entry: a folder of examples, one entry per row of its tasks.csv or "
+    "tasks.json (columns cloud, grasp, task, object; optional grasp_index, grasp_format, "
+    "source, provenance; see grim.batch). A rerun adds only the rows not yet in the memory.",
+)
+@click.option(
+    "--views",
+    "n_views",
+    type=click.IntRange(1, 64),
+    default=6,
+    show_default=True,
+    help="With --from-folder: rendered views per object cloud when featurizing.",
+)
+@executor_options()
 @memory_option
 @json_option
+@click.pass_context
 def add_cmd(
-    cloud_path: Path,
+    ctx: click.Context,
+    cloud_path: Path | None,
     grasp_path: Path | None,
     hand_path: Path | None,
-    task: str,
-    object_name: str,
+    task: str | None,
+    object_name: str | None,
     source: str,
     grasp_format: str,
     provenance: str | None,
     featurize: bool,
+    folder: Path | None,
+    n_views: int,
+    executor: str,
+    ray_address: str | None,
+    workers: int,
     memory_dir: Path,
     as_json: bool,
 ) -> None:
-    """Add an entry from a cloud file and a grasp (or hand keypoints) file; prints the new id."""
+    """Add an entry from a cloud file and a grasp (or hand keypoints) file; prints the new id.
+    With --from-folder, add every row of a folder of examples (prints each new id)."""
     from grim.io import load_cloud, load_grasps  # open3d is slow to import: only when needed
 
+    if folder is not None:
+        _check_folder_options(ctx)
+        _add_from_folder(
+            folder,
+            memory_dir,
+            featurize=featurize,
+            n_views=n_views,
+            options=(executor, ray_address, workers),
+            as_json=as_json,
+        )
+        return
+    for name, flag in (("n_views", "--views"), *_EXECUTOR_FLAGS):
+        if _given(ctx, name):
+            raise InputError(f"{flag}: only with --from-folder (or `memory refeaturize`)")
+    for value, flag in ((cloud_path, "--cloud"), (task, "--task"), (object_name, "--object")):
+        if value is None:
+            raise click.UsageError(f"Missing option '{flag}' (or give --from-folder DIR).")
+    assert cloud_path is not None and task is not None and object_name is not None
     if not task.strip() or not object_name.strip():
         raise InputError("--task and --object must not be empty")
     if (grasp_path is None) == (hand_path is None):
@@ -251,6 +294,79 @@ def add_cmd(
         echo_json(_entry_json(added, 1))
         return
     click.echo(added.id)
+
+
+_EXECUTOR_FLAGS = (
+    ("executor", "--executor"),
+    ("ray_address", "--ray-address"),
+    ("workers", "--workers"),
+)
+_SINGLE_FLAGS = (
+    ("cloud_path", "--cloud"),
+    ("grasp_path", "--grasp"),
+    ("hand_path", "--hand-keypoints"),
+    ("task", "--task"),
+    ("object_name", "--object"),
+    ("source", "--source"),
+    ("grasp_format", "--grasp-format"),
+    ("provenance", "--provenance"),
+)
+
+
+def _given(ctx: click.Context, name: str) -> bool:
+    return ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)
+
+
+def _check_folder_options(ctx: click.Context) -> None:
+    """``--from-folder`` takes every entry's values from the folder's rows."""
+    for name, flag in _SINGLE_FLAGS:
+        if _given(ctx, name):
+            raise InputError(
+                f"{flag}: not with --from-folder (each row of the folder's table gives its own)"
+            )
+
+
+def _add_from_folder(
+    folder: Path,
+    memory_dir: Path,
+    *,
+    featurize: bool,
+    n_views: int,
+    options: tuple[str, str | None, int],
+    as_json: bool,
+) -> None:
+    """``memory add --from-folder``: check every row, then featurize the missing ones on the
+    chosen executor and commit each here, in row order (grim.batch)."""
+    from grim.batch import ModelSpec, add_from_folder, read_folder
+
+    rows = read_folder(folder)  # checked before the store is even created
+    store = _open(memory_dir, create=True)
+    echo = None if as_json else (lambda e: click.echo(e.id))
+    with chosen_executor(*options) as ex:
+        report = add_from_folder(
+            store,
+            rows,
+            executor=ex,
+            models=ModelSpec(n_virtual_views=n_views),
+            featurize=featurize,
+            on_entry=echo,
+        )
+    if as_json:
+        echo_json(
+            {
+                "added": list(report.added),
+                "present": list(report.present),
+                "in_trash": list(report.in_trash),
+                "rows": report.rows,
+                "memory": str(memory_dir),
+            }
+        )
+        return
+    click.echo(
+        f"added {len(report.added)} of {report.rows} entries from {folder} to {memory_dir}"
+        f" ({len(report.present)} already there, {len(report.in_trash)} in the trash)",
+        err=True,
+    )
 
 
 def _view_from_scene(path: Path, feature_model: str | None) -> tuple[FeatureCloud, Any, str]:
