@@ -56,7 +56,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from grim.errors import GrimError, InputError, LoadError
+from grim.errors import GrimError, InputError, LoadError, MemoryStoreError
 from grim.features.backbones import DEFAULT_BACKBONE
 from grim.features.text import DEFAULT_TEXT_ENCODER
 from grim.types import SOURCES, FeatureCloud, Grasp, MemoryEntry, RGBDView
@@ -169,25 +169,26 @@ def _table(folder: Path) -> tuple[str, list[dict[str, Any]]]:
     else:
         try:
             reader = csv.DictReader(io.StringIO(text, newline=""), strict=True)
-            header = reader.fieldnames or []
+            header = [c.strip() for c in reader.fieldnames or []]
+            unknown = [c for c in header if c not in FOLDER_COLUMNS]
+            missing = [c for c in REQUIRED_COLUMNS if c not in header]
+            if unknown or missing:
+                raise LoadError(
+                    f"{path}: the header must name the columns {', '.join(REQUIRED_COLUMNS)} "
+                    f"(optional: {', '.join(FOLDER_COLUMNS[len(REQUIRED_COLUMNS) :])})"
+                    + (f"; missing {', '.join(missing)}" if missing else "")
+                    + (f"; {len(unknown)} unknown column(s)" if unknown else "")
+                )
+            reader.fieldnames = header
             rows = []
             for rec in reader:
                 if None in rec:
-                    raise LoadError(f"{path} row {len(rows) + 1}: more values than columns")
+                    raise LoadError(f"{name} row {len(rows) + 1}: more values than columns")
                 if all(not (v or "").strip() for v in rec.values()):
                     continue  # a blank line
                 rows.append(dict(rec))
         except csv.Error as exc:
             raise LoadError(f"{path}: not a readable CSV table (line {reader.line_num})") from exc
-        unknown = [c for c in header if c not in FOLDER_COLUMNS]
-        missing = [c for c in REQUIRED_COLUMNS if c not in header]
-        if unknown or missing:
-            raise LoadError(
-                f"{path}: the header must name the columns {', '.join(REQUIRED_COLUMNS)} "
-                f"(optional: {', '.join(FOLDER_COLUMNS[len(REQUIRED_COLUMNS) :])})"
-                + (f"; missing {', '.join(missing)}" if missing else "")
-                + (f"; {len(unknown)} unknown column(s)" if unknown else "")
-            )
     if not rows:
         raise LoadError(f"{path}: holds no entries")
     if len(rows) > MAX_ROWS:
@@ -459,7 +460,7 @@ def _default_executor() -> Executor:
 
 
 def add_from_folder(
-    store: MemoryStore,
+    store: MemoryStore | Path,
     rows: Sequence[FolderRow],
     *,
     executor: Executor | None = None,
@@ -469,22 +470,36 @@ def add_from_folder(
 ) -> FolderAddReport:
     """Add the entries of ``rows`` (:func:`read_folder`) that ``store`` lacks.
 
-    Every missing row is loaded and checked first (nothing is written when one is bad); then
+    ``store`` is a store, or the folder of one (created, when it holds none, only once every
+    row has passed its checks). Every missing row is loaded and checked first (nothing is
+    written when one is bad); then
     ``executor`` featurizes them (with ``models``; ``featurize=False`` stores them as loaded)
     and each comes back, in row order, to be committed here with :meth:`MemoryStore.add`
     -- one entry per commit, so a killed run keeps all it finished. ``on_entry`` is called
     after each commit.
     """
-    live, trash = set(store.ids()), set(store.deleted_ids())
+    from grim.memory import MemoryStore
+
+    opened: MemoryStore | None = None
+    if isinstance(store, MemoryStore):
+        opened = store
+    else:
+        try:
+            opened = MemoryStore(store, create=False)
+        except MemoryStoreError:
+            opened = None  # no store there yet: made below, after the checks
+    live = set() if opened is None else set(opened.ids())
+    trash = set() if opened is None else set(opened.deleted_ids())
     present = tuple(r.entry_id for r in rows if r.entry_id in live)
     in_trash = tuple(r.entry_id for r in rows if r.entry_id in trash)
     todo = [r for r in rows if r.entry_id not in live and r.entry_id not in trash]
     for row in todo:
         _load_row(row)  # check every row before the first is featurized or written
+    target = opened if opened is not None else MemoryStore(Path(store), create=True)  # type: ignore[arg-type]
     added: list[str] = []
 
     def commit(entry: MemoryEntry) -> None:
-        store.add(entry)
+        target.add(entry)
         added.append(entry.id)
         log.info("added %s (%d of %d to do)", entry.id, len(added), len(todo))
         if on_entry is not None:

@@ -89,6 +89,11 @@ def _check_workers(workers: object, window: object) -> tuple[int, int]:
 _LOCAL_WORKER: list[Any] = []
 
 
+def _env_threads() -> int | None:
+    raw = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return int(raw) if raw.isdigit() and int(raw) > 0 else None
+
+
 def _set_threads(threads: int) -> None:
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["MKL_NUM_THREADS"] = str(threads)
@@ -115,8 +120,13 @@ class LocalExecutor:
     Args:
         workers: worker processes; 1 runs every item here, in order.
         window: most items in flight or waiting to be handed back (default ``2 * workers``).
-        threads_per_worker: torch/OpenMP threads of each worker process (default: the cores
-            divided among the workers); ``workers=1`` leaves this process's setting alone.
+        threads_per_worker: torch/OpenMP threads of each worker process (default:
+            ``OMP_NUM_THREADS`` where it is set, else the cores divided among the workers);
+            ``workers=1`` leaves this process's setting alone.
+
+    Featurization is bit-identical between workers running the same number of threads (so a
+    local and a Ray run match exactly at one thread per worker); between thread counts the
+    float32 sums run in another order and features differ in the last bits (~5e-7).
     """
 
     name = "local"
@@ -125,8 +135,9 @@ class LocalExecutor:
         self, workers: int = 1, *, window: int | None = None, threads_per_worker: int | None = None
     ) -> None:
         self.workers, self.window = _check_workers(workers, window)
-        cores = os.cpu_count() or 1
-        self.threads_per_worker = threads_per_worker or max(1, cores // self.workers)
+        self.threads_per_worker = (
+            threads_per_worker or _env_threads() or max(1, (os.cpu_count() or 1) // self.workers)
+        )
 
     def __repr__(self) -> str:
         return f"LocalExecutor(workers={self.workers})"

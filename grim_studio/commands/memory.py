@@ -340,11 +340,10 @@ def _add_from_folder(
     from grim.batch import ModelSpec, add_from_folder, read_folder
 
     rows = read_folder(folder)  # checked before the store is even created
-    store = _open(memory_dir, create=True)
     echo = None if as_json else (lambda e: click.echo(e.id))
     with chosen_executor(*options) as ex:
         report = add_from_folder(
-            store,
+            memory_dir,
             rows,
             executor=ex,
             models=ModelSpec(n_virtual_views=n_views),
