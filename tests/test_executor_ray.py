@@ -100,9 +100,9 @@ def test_add_from_folder_on_a_joined_cluster_equals_the_local_run(ray_address, f
     args = ["memory", "add", "--from-folder", str(folder), "--views", VIEWS, "--workers", "2"]
     cli(*args, "--memory", str(local))
     # Another process joins this module's cluster, as a driver on a real cluster would.
+    joined = ["--memory", str(on_ray), "--json", "--executor", "ray", "--ray-address", ray_address]
     res = subprocess.run(
-        [sys.executable, "-m", "grim_studio.cli", *args, "--memory", str(on_ray), "--json",
-         "--executor", "ray", "--ray-address", ray_address],  # fmt: skip
+        [sys.executable, "-m", "grim_studio.cli", *args, *joined],
         capture_output=True,
         text=True,
         env=_env(),
