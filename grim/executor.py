@@ -12,9 +12,9 @@ Ray run of one batch write the same store.
   processes (``concurrent.futures``) sharing the cores (``OMP_NUM_THREADS`` and torch's thread
   count set to ``cores // workers`` in each).
 * :class:`RayExecutor` -- ``workers`` Ray actors of ``cpus_per_worker`` CPUs each, each holding
-  one ``state``; it joins the cluster at ``address`` (``"auto"``, ``"host:6379"``,
-  ``"ray://host:10001"``), or uses the Ray already initialised in this process, or starts a
-  local one. Ray is an optional extra (``pip install 'grim-studio[ray]'``), imported only when
+  one ``state``; it uses the Ray already initialised in this process, else joins the cluster
+  at ``address`` (``"auto"``, ``"host:6379"``, ``"ray://host:10001"``), else starts a local
+  one. Ray is an optional extra (``pip install 'grim-studio[ray]'``), imported only when
   a :class:`RayExecutor` first runs, so ``import grim`` and the local executor never need it.
 
 At most ``window`` items (default: twice the workers) are in flight or waiting to be handed
@@ -209,9 +209,9 @@ class RayExecutor:
     Args:
         workers: actors to start (each reserves ``cpus_per_worker`` CPUs of the cluster;
             actors that cannot be placed yet join when they start).
-        address: the cluster to join (``ray.init(address=...)``); ``None``: the Ray already
-            initialised in this process, else a new local instance with
-            ``max(cores, workers * cpus_per_worker)`` CPUs.
+        address: the cluster to join (``ray.init(address=...)``); ``None``: a new local
+            instance with ``max(cores, workers * cpus_per_worker)`` CPUs. A Ray already
+            initialised in this process is used as it is, whatever ``address`` says.
         cpus_per_worker: CPUs (and torch threads) per actor.
         window: most items in flight or waiting to be handed back (default ``2 * workers``).
 

@@ -2,7 +2,9 @@
 
 Sub-commands: ``list``, ``show``, ``add``, ``add-view``, ``export``, ``import``, ``verify``,
 ``revisions``, ``delete``, ``restore``. ``add`` featurizes new entries with
-:func:`grim.features.integration.featurize_entry_inputs` unless ``--no-features``. ``add-view``
+:func:`grim.features.integration.featurize_entry_inputs` unless ``--no-features``; ``add
+--from-folder DIR`` adds one entry per row of a folder's ``tasks.csv``/``tasks.json``
+(:mod:`grim.batch`), featurized on ``--executor local|ray`` and committed here, resumably. ``add-view``
 registers another view of an entry's object to it and merges it in
 (:meth:`grim.memory.MemoryStore.add_view`). Every error GRIM raises on purpose is one line on
 stderr and exit code 1.
@@ -193,7 +195,7 @@ def show_cmd(entry_id: str, memory_dir: Path, as_json: bool, revision: int | Non
     default=None,
     help="Instead of one entry: a folder of examples, one entry per row of its tasks.csv or "
     "tasks.json (columns cloud, grasp, task, object; optional grasp_index, grasp_format, "
-    "source, provenance; see grim.batch). A rerun adds only the rows not yet in the memory.",
+    "source, provenance; docs/architecture.md). A rerun adds only the rows not yet in the memory.",
 )
 @click.option(
     "--views",
