@@ -125,3 +125,21 @@ def test_without_ray_installed_the_ray_executor_says_how_to_get_it() -> None:
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith(ModelUnavailableError.__name__), res.stdout
     assert "pip install 'grim-studio[ray]'" in res.stdout
+
+
+def test_the_batch_commands_refuse_a_ray_address_without_the_ray_executor(tmp_path) -> None:
+    from click.testing import CliRunner
+    from fixtures.memory import make_entry, tree_hash
+
+    from grim.memory import MemoryStore
+    from grim_studio.cli import main
+
+    MemoryStore(tmp_path / "mem").add(make_entry(1, n_points=50))
+    before = tree_hash(tmp_path / "mem")
+    args = ["memory", "refeaturize", "--memory", str(tmp_path / "mem"), "--ray-address", "auto"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert res.stderr.strip() == "Error: --ray-address: only with --executor ray"
+    assert tree_hash(tmp_path / "mem") == before
+    res = CliRunner().invoke(main, [*args[:4], "--executor", "dask"])
+    assert res.exit_code == 2 and "'local', 'ray'" in res.output
