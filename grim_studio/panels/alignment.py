@@ -18,7 +18,7 @@ import viser
 import viser.uplot as uplot
 
 from grim.errors import InputError
-from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.panels.base import QUERY_CLOUD_TABS, Panel, Services, setv
 from grim_studio.state import QueryResult
 
 if TYPE_CHECKING:
@@ -123,6 +123,8 @@ class AlignmentPanel(Panel):
     def on_query_changed(self, query: QueryResult | None) -> None:
         """Overlay the retrieved entry on the scene at GRIM's pose and load its trace."""
         if query is None or query.prediction is None:
+            if query is None and self.services.memory_view.owner == "query":
+                self.services.memory_view.hide()  # the query is dropped: so is its drawing
             self.clear()
             return
         pred = query.prediction
@@ -131,6 +133,8 @@ class AlignmentPanel(Panel):
             pred.T_scene_from_memory,
             colors=self.services.features.memory_colors(pred.entry),
             tint=True,
+            owner="query",
+            tabs=QUERY_CLOUD_TABS,
         )
         self.set_trace(pred.alignment.trace)
 

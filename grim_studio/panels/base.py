@@ -43,6 +43,18 @@ F = TypeVar("F", bound=Callable[..., Any])
 ALL = "(all)"
 """The filter choice that lets every value through."""
 
+# Which tabs show which 3D drawings (the scene cloud shows everywhere); docs/studio.md says so.
+QUERY_CLOUD_TABS = frozenset({"Query", "Align", "Grasps", "Features"})
+"""Tabs that show the query's memory cloud, aligned on the scene object."""
+BESIDE_CLOUD_TABS = frozenset({"Memory", "Features"})
+"""Tabs that show the entry the Memory tab put beside the scene."""
+GRASP_TABS = frozenset({"Query", "Grasps"})
+"""Tabs that show the candidate grippers, G_S and the chosen grasp."""
+TEACH_TABS = frozenset({"Teach"})
+"""Tabs that show the Teach gripper, its gizmo and the clicked point."""
+SCENE_TABS = frozenset({"Scene"})
+"""Tabs that show the Scene tab's crop box."""
+
 _ERROR_TITLES: tuple[tuple[type[GrimError], str], ...] = (
     (LoadError, "Could not load the file"),
     (BundleError, "Bundle refused"),
@@ -154,9 +166,11 @@ class Services(Protocol):
         scene_view: the scene cloud node.
         features: the target object's features and the clouds' colour mode.
         clicks: who listens to clicks in the 3D view.
+        active_tab: the title of the tab in use (the one whose control was touched last).
     """
 
     client: viser.ClientHandle
+    active_tab: str
     memory_view: MemoryView
     scene_view: SceneView
     features: SceneFeatures
@@ -235,6 +249,9 @@ class Panel:
 
     def on_click_mode(self, armed: bool) -> None:
         """A panel started (``True``) or stopped listening to clicks in the 3D view."""
+
+    def on_tab_changed(self, tab: str) -> None:
+        """Another tab is in use (its title): show or hide this panel's 3D drawings."""
 
     def close(self) -> None:
         """The tab is going away: stop background work."""

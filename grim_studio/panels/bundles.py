@@ -4,6 +4,7 @@ and the store is left unchanged)."""
 
 from __future__ import annotations
 
+import logging
 import re
 import tempfile
 from pathlib import Path
@@ -15,6 +16,8 @@ from grim import export_bundle, import_bundle
 from grim.errors import BundleError, InputError
 from grim_studio.panels.base import FilterDropdowns, Panel, Services
 from grim_studio.panels.services import refuse_uploads_over
+
+log = logging.getLogger(__name__)
 
 MAX_BUNDLE_UPLOAD_BYTES = 512 * 1024 * 1024
 
@@ -89,6 +92,13 @@ class BundlesPanel(Panel):
         self.last_export = data
         self.services.client.send_file_download(name, data, save_immediately=True)
         n = len(manifest.entries)
+        log.info(
+            "client %s: exported %d entries as %s (%d bytes)",
+            self.services.client.client_id,
+            n,
+            name,
+            len(data),
+        )
         self.services.notify(
             "Bundle exported", f"{name}: {n} entries, {len(data) / 1e6:.2f} MB", seconds=5
         )
@@ -116,7 +126,11 @@ class BundlesPanel(Panel):
             ids = self.services.memory.write(lambda s: import_bundle(s, file.content, name=name))
         except BundleError as exc:
             self.import_result.content = f"**Refused** `{name}`: {exc}"
+            log.info("client %s: refused the bundle %s", self.services.client.client_id, name)
             raise
+        log.info(
+            "client %s: imported %d entries from %s", self.services.client.client_id, len(ids), name
+        )
         self.import_result.content = f"Imported **{len(ids)}** entries from `{name}`: " + ", ".join(
             f"`{i}`" for i in ids[:10]
         )

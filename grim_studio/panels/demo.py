@@ -12,11 +12,17 @@ camera was (:func:`grim.memory.single_view`), and the tab says which side is mis
 scene object as a view* then registers another view of the same object, loaded as the scene, to
 a chosen entry and merges it in as a new revision (:func:`grim.memory.merge_view`); a view that
 does not register is refused and the entry stays as it was.
+
+A save cannot run twice: its button is disabled while it runs, and stays disabled until the
+gripper, its width, the task or the object name changes (a second click on the same gripper is
+refused, never a duplicate entry). The gripper, its gizmo and the clicked point show only while
+the Teach tab is in use (:data:`~grim_studio.panels.base.TEACH_TABS`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 from typing import Any
 
 import numpy as np
@@ -34,8 +40,10 @@ from grim_studio.draw import (
     pose_to_wxyz_position,
     wxyz_position_to_pose,
 )
-from grim_studio.panels.base import Panel, Services, entry_label, setv
+from grim_studio.panels.base import TEACH_TABS, Panel, Services, entry_label, setv
 from grim_studio.state import QueryResult, SceneState
+
+log = logging.getLogger(__name__)
 
 GIZMO_NODE = "/demo/gizmo"
 GRIPPER_NODE = "/demo/gizmo/gripper"
@@ -85,6 +93,10 @@ class DemoPanel(Panel):
         self._normals: tuple[int, np.ndarray] | None = None
         self._gizmo: viser.TransformControlsHandle | None = None
         self._gripper: viser.MeshHandle | None = None
+        self._marker: viser.IcosphereHandle | None = None
+        self._scene_cloud: Any = None  # the cloud of the scene the fields were filled for
+        self._saved_new_key: tuple[Any, ...] | None = None
+        self._saved_correction_key: tuple[Any, ...] | None = None
         gui = services.client.gui
         cb = services.callback
         ro = services.read_only
@@ -130,6 +142,8 @@ class DemoPanel(Panel):
         self.arm_button.on_click(cb(lambda _: self.set_armed(not self.armed)))
         self.width.on_update(cb(lambda _: self._redraw_gripper()))
         self.depth.on_update(cb(lambda _: self._apply_depth()))
+        self.task.on_update(cb(lambda _: self._update_save_buttons()))
+        self.object_name.on_update(cb(lambda _: self._update_save_buttons()))
         self.save_new.on_click(cb(lambda _: self.save_as_new()))
         self.save_correction.on_click(cb(lambda _: self.save_as_correction()))
         self.clear_button.on_click(cb(lambda _: self._clear()))
@@ -145,11 +159,29 @@ class DemoPanel(Panel):
         self._clear()
         self._normals = None
         self.arm_button.disabled = scene is None or self.services.read_only
-        if scene is not None and not self.object_name.value:
-            setv(self.object_name, scene.name.rsplit(".", 1)[0])
-        if scene is not None and scene.tasks and not self.task.value.strip():
-            setv(self.task, scene.tasks[0])  # the example scene's suggested task
+        if scene is not None and scene.cloud is not self._scene_cloud:
+            # The first scene fills empty fields; another scene's texts replace the old ones.
+            first = self._scene_cloud is None
+            if not first or not self.object_name.value:
+                setv(self.object_name, scene.name.rsplit(".", 1)[0])
+            if not first or not self.task.value.strip():
+                task = scene.tasks[0] if scene.tasks else self.services.config.task
+                if task or not first:
+                    setv(self.task, task)  # the example scene's suggested task
+            self._scene_cloud = scene.cloud
         self._update_add_view()
+
+    def on_tab_changed(self, tab: str) -> None:
+        self._apply_scope()
+
+    def in_scope(self) -> bool:
+        """Whether the tab in use shows the gripper (:data:`TEACH_TABS`)."""
+        return self.services.active_tab in TEACH_TABS
+
+    def _apply_scope(self) -> None:
+        for handle in (self._gizmo, self._marker):  # the gripper is the gizmo's child
+            if handle is not None:
+                handle.visible = self.in_scope()
 
     def on_memory_changed(self) -> None:
         if not self.services.read_only:
@@ -163,10 +195,43 @@ class DemoPanel(Panel):
                 setv(self.object_name, query.entry.object_name)
 
     def _update_correction(self) -> None:
-        """*Save correction* needs a placed gripper and a retrieved, aligned entry."""
+        self._update_save_buttons()
+
+    def _save_key(self) -> tuple[Any, ...] | None:
+        """What a save would store (the gripper, its width, the task, the object name), or
+        ``None`` without a gripper."""
+        if self.pose is None:
+            return None
+        return (
+            self.pose.tobytes(),
+            float(self.width.value),
+            self.task.value.strip(),
+            self.object_name.value.strip(),
+        )
+
+    def _correction_key(self) -> tuple[Any, ...] | None:
+        """What *Save correction* would store: :meth:`_save_key` and the entry it revises."""
+        key, q = self._save_key(), self.services.query
+        if key is None or q is None or q.entry is None:
+            return None
+        return (*key, q.entry.id, q.entry.revision)
+
+    def changed_since_save(self) -> bool:
+        """Whether the placed gripper (or its texts) differs from the last new entry saved."""
+        key = self._save_key()
+        return key is not None and key != self._saved_new_key
+
+    def _update_save_buttons(self) -> None:
+        """*Save as new entry* needs a placed gripper not saved as it is; *Save correction*
+        also a retrieved, aligned entry."""
+        key = self._save_key()
         q = self.services.query
         has_entry = q is not None and q.entry is not None and q.alignment is not None
-        self.save_correction.disabled = not (has_entry and self.pose is not None)
+        self.save_new.disabled = key is None or key == self._saved_new_key
+        correction = self._correction_key()
+        self.save_correction.disabled = (
+            not has_entry or correction is None or correction == self._saved_correction_key
+        )
 
     # ---- clicking --------------------------------------------------------------------------
 
@@ -251,7 +316,13 @@ class DemoPanel(Panel):
         wxyz, pos = pose_to_wxyz_position(self.pose)
         if self._gizmo is None:
             self._gizmo = scn.add_transform_controls(
-                GIZMO_NODE, scale=0.08, line_width=3.0, wxyz=wxyz, position=pos, depth_test=False
+                GIZMO_NODE,
+                scale=0.08,
+                line_width=3.0,
+                wxyz=wxyz,
+                position=pos,
+                depth_test=False,
+                visible=self.in_scope(),
             )
             self._gizmo.on_update(self.services.callback(self._on_gizmo))
         else:
@@ -260,12 +331,15 @@ class DemoPanel(Panel):
                 self._gizmo.position = pos
         self._redraw_gripper()
         if self.clicked_point is not None:
-            scn.add_icosphere(
-                MARKER_NODE, radius=0.003, color=(255, 255, 0), position=self.clicked_point
+            self._marker = scn.add_icosphere(
+                MARKER_NODE,
+                radius=0.003,
+                color=(255, 255, 0),
+                position=self.clicked_point,
+                visible=self.in_scope(),
             )
-        self.save_new.disabled = False
         self.clear_button.disabled = False
-        self._update_correction()
+        self._update_save_buttons()
 
     def _redraw_gripper(self) -> None:
         if self._gizmo is None:
@@ -274,11 +348,13 @@ class DemoPanel(Panel):
         self._gripper = self.services.client.scene.add_mesh_simple(
             GRIPPER_NODE, verts, faces, color=DEMO_COLOR, opacity=0.9
         )
+        self._update_save_buttons()
 
     def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         assert self._gizmo is not None
         self.pose = wxyz_position_to_pose(self._gizmo.wxyz, self._gizmo.position)
         self._update_info()
+        self._update_save_buttons()
 
     def _apply_depth(self) -> None:
         if self.pose is None or self.clicked_point is None:
@@ -304,9 +380,9 @@ class DemoPanel(Panel):
             self._gizmo.remove()
         self._gizmo = None
         self._gripper = None
-        handle = self.services.client.scene.get_handle_by_name(MARKER_NODE)
-        if handle is not None:
-            handle.remove()
+        if self._marker is not None:
+            self._marker.remove()
+        self._marker = None
         self.pose = None
         self.clicked_point = None
         self.clicked_index = None
@@ -330,9 +406,25 @@ class DemoPanel(Panel):
         return task, obj
 
     def save_as_new(self) -> MemoryEntry:
-        """Store the scene object (cloud + features) with the placed grasp as a new entry."""
-        services = self.services
+        """Store the scene object (cloud + features) with the placed grasp as a new entry
+        (refused when this gripper, with these texts, is already saved)."""
         grasp = self.current_grasp()
+        key = self._save_key()
+        if key == self._saved_new_key and self.saved:
+            raise InputError(
+                f"this gripper is already saved as {self.saved[-1].id}: move it, or change "
+                "its width, the task or the object name, to save another entry"
+            )
+        self.save_new.disabled = True  # while it runs
+        try:
+            saved = self._save_as_new(grasp)
+        finally:
+            self._update_save_buttons()
+        return saved
+
+    def _save_as_new(self, grasp: Grasp) -> MemoryEntry:
+        services = self.services
+        key = self._save_key()
         task, obj = self._texts()
         scene = services.scene
         assert scene is not None
@@ -362,6 +454,14 @@ class DemoPanel(Panel):
 
         saved = services.memory.write(add)
         self.saved.append(saved)
+        self._saved_new_key = key
+        log.info(
+            "client %s: saved a new entry %s (%s, task %r)",
+            services.client.client_id,
+            saved.id,
+            obj,
+            task,
+        )
         services.notify(
             "Demonstration saved", f"new entry {saved.id}: {obj} · {task}", color="green", seconds=5
         )
@@ -381,7 +481,18 @@ class DemoPanel(Panel):
         self.services.notify("Partial entry", text.replace("`", "").replace("*", ""), seconds=12)
 
     def save_as_correction(self) -> MemoryEntry:
-        """Store the placed grasp as a new revision of the retrieved entry (in its frame)."""
+        """Store the placed grasp as a new revision of the retrieved entry (in its frame);
+        refused when this gripper is already saved as that correction."""
+        key = self._correction_key()
+        if key is not None and key == self._saved_correction_key:
+            raise InputError("this correction is already saved: move the gripper to save another")
+        self.save_correction.disabled = True  # while it runs
+        try:
+            return self._save_as_correction()
+        finally:
+            self._update_save_buttons()
+
+    def _save_as_correction(self) -> MemoryEntry:
         services = self.services
         q = services.query
         if q is None or q.entry is None or q.alignment is None:
@@ -408,9 +519,16 @@ class DemoPanel(Panel):
             changes["text_model"] = enc.id
         saved = services.memory.write(lambda s: s.correct(entry.id, **changes))
         self.saved.append(saved)
+        log.info(
+            "client %s: saved a correction of %s (revision %d)",
+            services.client.client_id,
+            saved.id,
+            saved.revision,
+        )
         services.memory_changed()
         # Show GRIM's answer from the corrected entry (same query, same candidates).
         services.transfer_from(saved.id)
+        self._saved_correction_key = self._correction_key()  # this gripper on the new revision
         services.notify(
             "Correction saved",
             f"{saved.id} is now revision {saved.revision}",
@@ -473,6 +591,12 @@ class DemoPanel(Panel):
         )
         result = dataclasses.replace(merged, entry=saved)
         self.merges.append(result)
+        log.info(
+            "client %s: added a view to %s (revision %d)",
+            services.client.client_id,
+            saved.id,
+            saved.revision,
+        )
         reg = merged.registration
         self.views_info.content = (
             f"`{saved.id}` (revision {saved.revision}): {merged.views.describe()}. The view "

@@ -4,7 +4,12 @@ drawn distinctly, a click on a gripper shows its score components, and a top-k t
 
 When the chosen grasp lies far from G_S (:data:`DISAGREE_DISTANCE`, :data:`DISAGREE_ANGLE_DEG`)
 the re-ranking and the memory disagree, and one of them is wrong: a notice says so and offers to
-answer with G_S (fitted to the surface) or with the candidate the user clicked instead."""
+answer with G_S (fitted to the surface) or with the candidate the user clicked instead.
+
+Every score shown says its range, from the re-ranking's formula (:func:`grim.transfer.rerank`):
+S_task = approach·approach_S + exp(−‖t−t_S‖²/(2σ²)) lies in [−1, 2], S_geo in [0, 1], so
+S = 0.95·S_task + 0.05·S_geo lies in [−0.95, 1.95]. The grippers show only while the Query or
+the Grasps tab is in use (:data:`~grim_studio.panels.base.GRASP_TABS`)."""
 
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from grim.candidates import fit_grasps, symmetric_rotation_angle
+from grim.candidates import GRASP_KINDS, fit_grasps, symmetric_rotation_angle
 from grim.errors import InputError
 from grim.gripper import DEFAULT_GRIPPER
 from grim.types import Grasp
@@ -27,7 +32,7 @@ from grim_studio.draw import (
     rotations_to_wxyz,
     score_colors,
 )
-from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.panels.base import GRASP_TABS, Panel, Services, setv
 from grim_studio.state import QueryResult
 
 SCORES = {"S_final": "s_final", "S_task": "s_task", "S_geo": "s_geo"}
@@ -41,6 +46,58 @@ DISAGREE_ANGLE_DEG = 30.0
 """Degrees (jaw symmetry counted) between their rotations beyond which the notice shows."""
 WIDTH_BIN = 0.005
 """Candidates are drawn at their opening rounded to this (one batched mesh per bin)."""
+UNIT_TERMS = {
+    "s_orientation": "approach agreement with G_S",
+    "s_position": "closeness to G_S",
+    "antipodal": "antipodal contacts",
+    "support": "pad support",
+    "outside": "approach from outside",
+}
+"""Score terms in [0, 1] (the approach agreement in [−1, 1]) and the names a user reads."""
+
+
+def num(x: float) -> str:
+    """A range bound as text, with a real minus sign (``-0.95`` -> ``−0.95``)."""
+    return f"{x:.4g}".replace("-", "−")
+
+
+def score_ranges(w_task: float = 0.95, w_geo: float = 0.05) -> dict[str, str]:
+    """``"lo to hi"`` of each score for the re-ranking weights: S_task in [−1, 2] (an
+    approach dot product in [−1, 1] plus a Gaussian in (0, 1]), S_geo in [0, 1], S_final =
+    w_task·S_task + w_geo·S_geo."""
+    return {
+        "S_final": f"{num(-w_task)} to {num(2 * w_task + w_geo)}",
+        "S_task": "−1 to 2",
+        "S_geo": "0 to 1",
+    }
+
+
+def describe_terms(comps: dict[str, float]) -> str:
+    """The candidate's score terms in words, each with its unit or range (no raw field
+    names): ``antipodal contacts 0.42 (0-1) · 260 points between the fingers · ...``."""
+    parts = []
+    for key, label in UNIT_TERMS.items():
+        if key in comps:
+            lo = "−1" if key == "s_orientation" else "0"
+            parts.append(f"{label} {comps[key]:.2f} ({lo} to 1)")
+    if "points_between" in comps:
+        parts.append(f"{int(comps['points_between'])} points between the fingers")
+    if "clearance" in comps:
+        parts.append(f"clearance {1e3 * comps['clearance']:.1f} mm")
+    if "contact_distance" in comps:
+        parts.append(f"contact span {1e3 * comps['contact_distance']:.1f} mm")
+    if "one_sided" in comps:
+        parts.append(f"one finger touching: {'yes' if comps['one_sided'] > 0 else 'no'}")
+    if "collision_free" in comps:
+        parts.append(f"collision-free: {'yes' if comps['collision_free'] > 0 else 'no'}")
+    if "kind" in comps:
+        k = int(comps["kind"])
+        name = GRASP_KINDS[k] if 0 <= k < len(GRASP_KINDS) else f"code {k}"
+        parts.append(f"kind: {name.replace('_', ' ')}")
+    known = {*UNIT_TERMS, "points_between", "clearance", "contact_distance", "one_sided"}
+    known |= {"collision_free", "kind", *SCORES.values()}
+    parts += [f"{k.replace('_', ' ')} {v:.3g}" for k, v in comps.items() if k not in known]
+    return " · ".join(parts)
 
 
 class GraspsPanel(Panel):
@@ -114,9 +171,12 @@ class GraspsPanel(Panel):
             self.count.max = max(n, 2)
             setv(self.count, min(int(self.count.value), n))
             self.count.disabled = False
+            r = self.ranges()
+            w_task, w_geo = float(self.ranked.w_task), float(self.ranked.w_geo)
             self.info.content = (
-                f"**{n} candidates** re-ranked by S = 0.95·S_task + 0.05·S_geo "
-                f"(S_task = approach·approach_S + exp(−‖t−t_S‖²/(2σ²))). "
+                f"**{n} candidates** re-ranked by S = {w_task:g}·S_task + {w_geo:g}·S_geo, "
+                f"from {r['S_final']} (S_task = approach·approach_S + exp(−‖t−t_S‖²/(2σ²)), "
+                f"from {r['S_task']}; S_geo from {r['S_geo']}; higher is better). "
                 "Magenta: the transferred grasp G_S; red: the chosen grasp. Click a gripper for its scores."
             )
         self.answer = None
@@ -126,6 +186,19 @@ class GraspsPanel(Panel):
         self._table()
         self._show_disagreement()
         self.shown_query = q
+
+    def ranges(self) -> dict[str, str]:
+        """The range of each score for the current re-ranking's weights."""
+        if self.ranked is None:
+            return score_ranges()
+        return score_ranges(float(self.ranked.w_task), float(self.ranked.w_geo))
+
+    def in_scope(self) -> bool:
+        """Whether the tab in use shows the grippers (:data:`GRASP_TABS`)."""
+        return self.services.active_tab in GRASP_TABS
+
+    def on_tab_changed(self, tab: str) -> None:
+        self._visibility()
 
     def ranked_grasps(self) -> Any:
         """The candidates best first (a :class:`~grim.types.GraspSet` with score fields)."""
@@ -250,14 +323,17 @@ class GraspsPanel(Panel):
                 batched_positions=grasps.translations[members],
                 batched_colors=colors[bins == b],
                 opacity=opacity,
-                visible=bool(self.show_candidates.value),
+                visible=bool(self.show_candidates.value) and self.in_scope(),
                 cast_shadow=False,
                 receive_shadow=False,
             )
             handle.on_click(self.services.callback(self._click_handler(members)))
             self._nodes[f"candidates/w{int(b)}"] = handle
         self.colorbar.content = colorbar_html(
-            f"{self.score.value} of the {k} shown candidates", lo, hi
+            f"{self.score.value} of the {k} shown candidates "
+            f"(it ranges from {self.ranges()[str(self.score.value)]})",
+            lo,
+            hi,
         )
 
     def _click_handler(self, members: np.ndarray) -> Any:
@@ -312,7 +388,7 @@ class GraspsPanel(Panel):
                 position=pos,
                 opacity=opacity,
                 scale=scale,
-                visible=bool(box.value),
+                visible=bool(box.value) and self.in_scope(),
             )
 
     def show_candidates_now(self, visible: bool) -> None:
@@ -321,18 +397,19 @@ class GraspsPanel(Panel):
         self._visibility()
 
     def _visibility(self) -> None:
+        """Each drawing as its box says, and only while a tab of :data:`GRASP_TABS` is in use
+        (the memory cloud follows its own tabs)."""
+        scope = self.in_scope()
         for key, box in (
             ("transferred", self.show_transferred),
             ("chosen", self.show_chosen),
         ):
             if key in self._nodes:
-                self._nodes[key].visible = bool(box.value)
+                self._nodes[key].visible = bool(box.value) and scope
         for key, node in self._nodes.items():
             if key.startswith("candidates"):
-                node.visible = bool(self.show_candidates.value)
-        mv = self.services.memory_view
-        if mv.handle is not None:
-            mv.handle.visible = bool(self.show_memory.value)
+                node.visible = bool(self.show_candidates.value) and scope
+        self.services.memory_view.set_wanted(bool(self.show_memory.value))
 
     # ---- inspection ------------------------------------------------------------------------
 
@@ -346,10 +423,13 @@ class GraspsPanel(Panel):
         comps = {k: float(v[i]) for k, v in grasps.fields.items()}
         t = grasps.translations[i]
         d = float(np.linalg.norm(t - self.ranked.transferred.pose[:3, 3]))
+        r = self.ranges()
         main = " · ".join(
-            f"{label} **{comps[key]:.3f}**" for label, key in SCORES.items() if key in comps
+            f"{label} **{comps[key]:.3f}** ({r[label]})"
+            for label, key in SCORES.items()
+            if key in comps
         )
-        rest = ", ".join(f"{k} {v:.3g}" for k, v in comps.items() if k not in SCORES.values())
+        rest = describe_terms(comps)
         self.clicked_info.content = (
             f"Candidate **#{i + 1}** · {main}  \n"
             f"{1e3 * d:.1f} mm from the transferred grasp · width {1e3 * grasps.widths[i]:.1f} mm"
@@ -371,6 +451,7 @@ class GraspsPanel(Panel):
                     f"{1e3 * grasps.widths[i]:.0f}",
                 )
             )
+        r = self.ranges()
         self.table.content = html_table(
-            ("#", "S_final", "S_task", "S_geo", "mm to G_S", "width mm"), rows, highlight=0
+            ("#", *(f"{k} ({r[k]})" for k in SCORES), "mm to G_S", "width mm"), rows, highlight=0
         )

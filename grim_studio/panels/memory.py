@@ -1,9 +1,11 @@
 """Memory panel: browse and filter the entries, show one beside the scene with its grasp and the
 views its cloud was built from (partial entries say which side is missing), edit its task /
-object text (a new revision), delete (to the trash) and restore."""
+object text (a new revision), delete (to the trash) and restore. The entry shown beside the
+scene shows while the Memory or the Features tab is in use (:data:`BESIDE_CLOUD_TABS`)."""
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import numpy as np
@@ -13,7 +15,17 @@ from grim.errors import InputError
 from grim.memory import entry_views
 from grim.types import MemoryEntry
 from grim_studio.draw import html_table
-from grim_studio.panels.base import FilterDropdowns, Panel, Services, entry_label, setv
+from grim_studio.panels.base import (
+    BESIDE_CLOUD_TABS,
+    FilterDropdowns,
+    Panel,
+    Services,
+    entry_label,
+    setv,
+)
+from grim_studio.state import QueryResult
+
+log = logging.getLogger(__name__)
 
 NONE = "(memory is empty)"
 
@@ -71,6 +83,11 @@ class MemoryPanel(Panel):
 
     def on_memory_changed(self) -> None:
         self.refresh()
+
+    def on_query_changed(self, query: QueryResult | None) -> None:
+        if self.shown_id is not None and self.services.memory_view.owner != "memory":
+            self.shown_id = None  # the query's overlay took the memory cloud's place
+            self.hide_button.disabled = True
 
     def refresh(self) -> None:
         """Re-read the summaries (cheap: metadata only) and redraw the lists."""
@@ -163,7 +180,14 @@ class MemoryPanel(Panel):
         scene = self.services.scene
         T = beside_pose(entry, scene.object_cloud.points if scene else None, right)
         view = self.services.memory_view
-        view.show(entry, T, colors=self.services.features.memory_colors(entry))
+        view.set_wanted(True)
+        view.show(
+            entry,
+            T,
+            colors=self.services.features.memory_colors(entry),
+            owner="memory",
+            tabs=BESIDE_CLOUD_TABS,
+        )
         view.show_grasp(True)
         self.shown_id = entry.id
         self.hide_button.disabled = False
@@ -196,6 +220,12 @@ class MemoryPanel(Panel):
         if not changes:
             raise InputError("nothing changed: edit the object name or the task first")
         new = self.services.memory.write(lambda st: st.correct(s.id, **changes))
+        log.info(
+            "client %s: edited %s (revision %d)",
+            self.services.client.client_id,
+            new.id,
+            new.revision,
+        )
         self.services.notify("Entry updated", f"{new.id} is now revision {new.revision}", seconds=4)
         self.services.memory_changed()
 
@@ -204,6 +234,7 @@ class MemoryPanel(Panel):
         if s is None:
             raise InputError("choose an entry first")
         self.services.memory.write(lambda st: st.delete(s.id))
+        log.info("client %s: deleted %s (to the trash)", self.services.client.client_id, s.id)
         if self.shown_id == s.id:
             self._hide()
         self.services.notify(
@@ -218,6 +249,7 @@ class MemoryPanel(Panel):
         if eid not in self.deleted:
             raise InputError("choose a deleted entry first")
         self.services.memory.write(lambda st: st.restore(eid))
+        log.info("client %s: restored %s", self.services.client.client_id, eid)
         self.services.notify("Entry restored", eid, seconds=4)
         self.services.memory_changed()
 

@@ -3,6 +3,10 @@
 The cloud is sent once per entry at ``/memory/cloud``; its grasp is a child mesh, so moving the
 node (browsing beside the scene, stepping the alignment) moves both with one pose update and
 never re-sends the cloud.
+
+The node shows only in the tabs it belongs to (``tabs`` of :meth:`MemoryView.show`: the
+query's overlay in Query, Align, Grasps and Features; an entry shown beside the scene in Memory
+and Features), and only while the user wants it (the Grasps tab's *Memory cloud* box).
 """
 
 from __future__ import annotations
@@ -46,6 +50,13 @@ class MemoryView:
         self.pose = np.eye(4)
         self.tinted = False
         """Draw the cloud in flat orange instead of its own colours (overlaid on the scene)."""
+        self.owner: str | None = None
+        """Who drew the shown entry (``"query"``, ``"memory"``), ``None`` when none is shown."""
+        self.tabs: frozenset[str] | None = None
+        """The tabs the shown entry is drawn in (``None``: every tab)."""
+        self.active_tab = ""
+        self.wanted = True
+        """``False`` while the user has hidden the cloud (the Grasps tab's box)."""
 
     def _colors(self, colors: np.ndarray | None) -> np.ndarray:
         assert self.entry is not None
@@ -63,12 +74,17 @@ class MemoryView:
         colors: np.ndarray | None = None,
         *,
         tint: bool = False,
+        owner: str | None = None,
+        tabs: frozenset[str] | None = None,
     ) -> None:
-        """Draw ``entry`` at a pose (re-sends the cloud only when the entry changes).
+        """Draw ``entry`` at a pose (re-sends the cloud only when the entry changes), for
+        ``owner``, shown in the ``tabs`` (``None``: all).
 
         ``tint`` draws it flat orange (when overlaid on the scene) unless ``colors`` are given."""
         retint = tint != self.tinted
         self.tinted = tint
+        self.owner = owner
+        self.tabs = tabs
         if (
             self.entry is None
             or self.entry.id != entry.id
@@ -88,6 +104,7 @@ class MemoryView:
                 point_shape="circle",
                 wxyz=wxyz,
                 position=pos,
+                visible=self.wanted and self.in_scope,
             )
             verts, faces = gripper_mesh(entry.grasp.width)
             gw, gp = pose_to_wxyz_position(entry.grasp.pose)
@@ -105,7 +122,26 @@ class MemoryView:
             self.set_pose(T_world_from_memory)
             if retint or colors is not None:
                 self.recolor(colors)
-        self.handle.visible = True
+        self._apply_visibility()
+
+    @property
+    def in_scope(self) -> bool:
+        """Whether the tab in use is one the shown entry belongs to."""
+        return self.tabs is None or self.active_tab in self.tabs
+
+    def set_active_tab(self, tab: str) -> None:
+        """Another tab is in use: show the entry there or not."""
+        self.active_tab = tab
+        self._apply_visibility()
+
+    def set_wanted(self, wanted: bool) -> None:
+        """Show (in its tabs) or hide the entry, as the user asked."""
+        self.wanted = wanted
+        self._apply_visibility()
+
+    def _apply_visibility(self) -> None:
+        if self.handle is not None:
+            self.handle.visible = self.wanted and self.in_scope
 
     def set_pose(self, T_world_from_memory: np.ndarray) -> None:
         """Move the shown entry (one orientation + one position message; no cloud sent)."""
@@ -133,3 +169,5 @@ class MemoryView:
         self.handle = None
         self._grasp = None
         self.entry = None
+        self.owner = None
+        self.tabs = None

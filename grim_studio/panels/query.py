@@ -5,10 +5,15 @@ A query runs GRIM's pipeline (:meth:`grim.pipeline.Grim.predict`) on the featuri
 object -- the same code as ``grim-studio predict`` -- and keeps its :class:`Prediction` (the
 retrieval, the alignment trace, the transferred grasp, the ranked candidates) for the other
 panels. Choosing another entry re-runs it with ``entry_id`` and the same candidates.
+
+*Run query* is disabled while a query runs. The task field belongs to the scene: the first scene
+fills an empty field with its first suggested task, and every other scene replaces the old task
+with its own first suggestion (or ``--task``).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -19,6 +24,8 @@ from grim.errors import InputError
 from grim_studio.draw import html_table
 from grim_studio.panels.base import Panel, Services, setv
 from grim_studio.state import QueryResult, SceneState
+
+log = logging.getLogger(__name__)
 
 TABLE_ROWS = 10
 NO_CHOICE = ("(run a query first)",)
@@ -49,6 +56,7 @@ class QueryPanel(Panel):
         self.table = gui.add_html("")
         self.choice = gui.add_dropdown("Transfer from", NO_CHOICE, disabled=True)
         self.use_button = gui.add_button("Use this entry", disabled=True)
+        self._scene_cloud: Any = None  # the cloud of the scene the task was chosen for
         self.run_button.on_click(cb(lambda _: self.run_query()))
         self.use_button.on_click(cb(lambda _: self._use_choice()))
 
@@ -58,10 +66,16 @@ class QueryPanel(Panel):
         self.run_button.disabled = scene is None
         if scene is None:
             self.summary.content = "Load a scene, type a task and run the query."
-        elif scene.tasks or scene.description:
-            # An example scene suggests tasks: the first fills an empty task field.
-            if scene.tasks and not self.task.value.strip():
-                setv(self.task, scene.tasks[0])
+            return
+        if scene.cloud is not self._scene_cloud:
+            # The first scene fills an empty field; another scene replaces the old task.
+            first = self._scene_cloud is None
+            if not first or not self.task.value.strip():
+                task = scene.tasks[0] if scene.tasks else self.services.config.task
+                if task or not first:
+                    setv(self.task, task)
+            self._scene_cloud = scene.cloud
+        if scene.tasks or scene.description:
             hint = (
                 f"Suggested tasks: {', '.join(f'*{t}*' for t in scene.tasks)}."
                 if scene.tasks
@@ -85,7 +99,24 @@ class QueryPanel(Panel):
     # ---- running ---------------------------------------------------------------------------
 
     def run_query(self) -> QueryResult:
-        """Featurize the scene object (once) and embed the task, then run GRIM from the top hit."""
+        """Featurize the scene object (once) and embed the task, then run GRIM from the top hit
+        (the button is disabled meanwhile)."""
+        self.run_button.disabled = True
+        try:
+            result = self._run_query()
+        finally:
+            self.run_button.disabled = self.services.scene is None
+        pred = result.prediction
+        log.info(
+            "client %s: ran the query %r on %s: transferred from %s",
+            self.services.client.client_id,
+            result.task,
+            self.services.scene.name if self.services.scene is not None else "?",
+            pred.entry.id if pred is not None else "-",
+        )
+        return result
+
+    def _run_query(self) -> QueryResult:
         services = self.services
         task = self.task.value.strip()
         if not task:

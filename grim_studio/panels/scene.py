@@ -8,10 +8,13 @@ segmentation and of GRIM's candidate sampler (:func:`~grim_studio.panels.service
 
 The scene cloud is drawn at ``/scene/cloud`` in its own frame (the viewer's world frame). Clouds
 over ``max_display_points`` are drawn from a fixed subset; every computation uses all points.
+Loading one of the example scenes (by any route, ``--scene`` too) shows it in the *Example*
+dropdown; the crop box shows only while the Scene tab is in use.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +24,7 @@ import viser
 from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import pick_point, wxyz_position_to_pose
-from grim_studio.panels.base import Panel, Services, setv
+from grim_studio.panels.base import SCENE_TABS, Panel, Services, setv
 from grim_studio.panels.services import ServerPaths, refuse_uploads_over, scene_viewpoint
 from grim_studio.state import SceneState
 
@@ -32,6 +35,8 @@ MAX_UPLOAD_BYTES = 200 * 1024 * 1024
 """Largest cloud upload; refused as the browser announces it, before viser buffers it."""
 
 CROP_NODE = "/scene/crop"
+
+log = logging.getLogger(__name__)
 
 
 def list_examples(folder: Path) -> list[Path]:
@@ -156,6 +161,7 @@ class ScenePanel(Panel):
         path = self.server_paths.check(path)
         if not path.exists():
             raise LoadError(f"{path}: no such file or folder")
+        example = next((p.name for p in self.examples if p.resolve() == path), None)
         if path.is_dir():
             from grim.segmentation import select_target
 
@@ -173,6 +179,8 @@ class ScenePanel(Panel):
             )
         else:
             self.set_cloud(load_cloud(path), path.name)
+        if example is not None:  # the dropdown names the example in view
+            setv(self.example, example)
 
     def _refuse_upload(self, filename: str, size: int) -> None:
         """Called as the browser announces an upload over the limit (before any byte is kept)."""
@@ -242,6 +250,13 @@ class ScenePanel(Panel):
             description=description,
         )
         self.services.set_scene(scene)
+        log.info(
+            "client %s: loaded the scene %s (%d points, target object %d points)",
+            self.services.client.client_id,
+            name,
+            len(cloud),
+            len(index),
+        )
         found = (
             ""
             if len(index) == len(cloud)
@@ -261,6 +276,10 @@ class ScenePanel(Panel):
             h.disabled = scene is None
         self.pick_button.disabled = True
         self._update_info()
+
+    def on_tab_changed(self, tab: str) -> None:
+        if self._crop is not None:  # the box is the gizmo's child
+            self._crop.visible = tab in SCENE_TABS
 
     def _update_info(self) -> None:
         scene = self.services.scene

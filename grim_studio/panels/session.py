@@ -7,10 +7,16 @@ session (:class:`~grim_studio.panels.base.Services`), and the session tells ever
 its hooks. viser runs ``def`` callbacks on a thread pool; :meth:`ClientSession.callback` makes
 every callback of a tab run one at a time under the session's lock, and turns any exception into
 a notification in that tab and a log line -- a failing callback never takes the server down.
+
+viser does not tell the server which tab the browser shows, so the session keeps the tab *in
+use*: the tab of the last control the user touched (:attr:`ClientSession.active_tab`). Every
+panel hears of it (:meth:`~grim_studio.panels.base.Panel.on_tab_changed`) and shows its 3D
+drawings only in the tabs they belong to; the line under the status says what to do next.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -85,6 +91,9 @@ class ClientSession:
         self.closed = False
         self.notifications: list[tuple[str, str]] = []
         self._cloud_uploads: dict[str, int] = {}
+        self.active_tab: str = TABS[0].title
+        """The tab in use: the one whose control the user touched last (see the module doc)."""
+        self._building: str | None = None
 
     # ---- what panels read ------------------------------------------------------------------
 
@@ -128,11 +137,13 @@ class ClientSession:
         gui = self.client.gui
         with self.client.atomic():
             self.status = gui.add_markdown(self._status_text())
+            self.guide = gui.add_markdown(self._guide_text())
             # Featurizing runs from several tabs (Features, Query, Teach): its bar sits above them.
             progress = gui.add_progress_bar(0.0, visible=False, animated=True)
             self.memory_view = MemoryView(
                 self.client, self.add_cloud, self.app.config.max_display_points
             )
+            self.memory_view.set_active_tab(self.active_tab)
             self.features = SceneFeatures(
                 self.app.models,
                 busy=self.busy,
@@ -151,7 +162,11 @@ class ClientSession:
             panels = []
             for cls in TABS:
                 with tabs.add_tab(cls.title):
-                    panels.append(cls(self))
+                    self._building = cls.title  # the callbacks it wraps now belong to it
+                    try:
+                        panels.append(cls(self))
+                    finally:
+                        self._building = None
             self.panels = tuple(panels)
             self.tabs = tabs
         if self.app.config.scene is not None:
@@ -160,19 +175,50 @@ class ClientSession:
                     self.panel(ScenePanel).load_path(self.app.config.scene)
                 except GrimError as exc:
                     self.notify_error(error_title(exc), error_body(exc))
+        self.refresh_guide()
         self.ready = True
 
     def close(self) -> None:
-        """Stop background work of this tab (called on disconnect and server stop)."""
+        """Stop background work of this tab (called on disconnect and server stop; once)."""
+        if self.closed:
+            return
         self.closed = True
+        log.info("client %s disconnected", self.client.client_id)
         for p in self.panels:
             p.close()
 
     # ---- callbacks, notifications ----------------------------------------------------------
 
     def callback(self, fn: Callable[..., Any]) -> Callable[..., Any]:
-        """Decorator for every GUI callback of this tab (see :func:`guard`)."""
-        return guard(fn, lock=self.lock, notify=self.notify_error)
+        """Decorator for every GUI callback of this tab (see :func:`guard`).
+
+        A callback wrapped while a panel is being built is that panel's control: when the user
+        works it in the browser (the event names a client; a value the server sets does not),
+        the panel's tab becomes the one in use (:meth:`use_tab`). Every callback refreshes the
+        next-step line after it ran.
+        """
+        owner = self._building
+
+        @functools.wraps(fn)
+        def used(*args: Any, **kwargs: Any) -> Any:
+            if owner is not None and args and getattr(args[0], "client_id", None) is not None:
+                self.use_tab(owner)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.refresh_guide()
+
+        return guard(used, lock=self.lock, notify=self.notify_error)
+
+    def use_tab(self, title: str) -> None:
+        """Make ``title`` the tab in use: every panel shows or hides its drawings for it."""
+        if title == self.active_tab:
+            return
+        self.active_tab = title
+        with self.client.atomic():
+            self.memory_view.set_active_tab(title)
+            for p in self.panels:
+                p.on_tab_changed(title)
 
     def notify(
         self, title: str, body: str, *, color: Any = "blue", seconds: float | None = 6.0
@@ -243,6 +289,38 @@ class ClientSession:
             parts.append("read-only")
         return " · ".join(parts)
 
+    def _guide_text(self) -> str:
+        """The next-step line: scene -> query -> grasps -> teach -> saved."""
+        if self._scene is None:
+            return "**Next:** load a scene in the Scene tab (pick an example, press Load example)."
+        if self._query is None or self._query.prediction is None:
+            return "**Next:** type a task in the Query tab and press Run query."
+        demo = self.panel(DemoPanel) if self.panels else None
+        if self.read_only or demo is None:
+            return "**Next:** look at the grasps in the Grasps tab (red: GRIM's answer)."
+        if demo.saved and demo.pose is not None and not demo.changed_since_save():
+            return (
+                f"**Done:** saved {demo.saved[-1].id}. Next: run the query again, or load "
+                "another scene."
+            )
+        if demo.pose is not None:
+            return "**Next:** drag the gizmo to adjust the gripper, then press Save as new entry."
+        if self.active_tab in ("Grasps", "Teach"):
+            return (
+                "**Next:** if no grasp suits the task, teach one in the Teach tab (Click on the "
+                "object to place a gripper)."
+            )
+        return (
+            "**Next:** look at the grasps in the Grasps tab (red: GRIM's answer, magenta: the "
+            "grasp transferred from memory)."
+        )
+
+    def refresh_guide(self) -> None:
+        """Re-say the next step (sent only when it changed)."""
+        text = self._guide_text()
+        if self.guide.content != text:
+            self.guide.content = text
+
     def set_scene(self, scene: SceneState | None) -> None:
         """The scene or the target object changed: draw it, drop everything computed from the
         old one (features, query), and tell every panel."""
@@ -259,6 +337,7 @@ class ClientSession:
         self._query = query
         for p in self.panels:
             p.on_query_changed(query)
+        self.refresh_guide()
 
     def transfer_from(self, entry_id: str | None) -> QueryResult:
         """Run GRIM for the current query from entry ``entry_id`` (``None``: the top hit)."""
