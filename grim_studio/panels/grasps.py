@@ -149,7 +149,9 @@ class GraspsPanel(Panel):
             self.set_result(query)
 
     def on_click_mode(self, armed: bool) -> None:
-        if armed:  # the candidate grippers would hide the scene and catch the clicks
+        # Shown candidate grippers would hide the scene and catch the clicks. A click mode armed
+        # in another tab (Scene, Teach) already hides them, and the box stays as the user left it.
+        if armed and self.in_scope():
             self.show_candidates_now(False)
 
     # ---- results ---------------------------------------------------------------------------

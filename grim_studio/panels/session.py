@@ -316,7 +316,9 @@ class ClientSession:
         )
 
     def refresh_guide(self) -> None:
-        """Re-say the next step (sent only when it changed)."""
+        """Re-say the next step (sent only when it changed; nothing once the tab is gone)."""
+        if self.closed:
+            return
         text = self._guide_text()
         if self.guide.content != text:
             self.guide.content = text
