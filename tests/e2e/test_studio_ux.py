@@ -1,7 +1,7 @@
 """The studio as a new user meets it (issue 13), in a real headless Chromium: the first run
 (the loaded example in its dropdown, a "next step" line, buttons that cannot run twice, scores
 that say their range), overlays scoped to the tab in use, and a scene change that clears the
-old query's drawings and task."""
+old query's drawings and task (one query per test: queries are the slow part)."""
 
 from __future__ import annotations
 
@@ -140,9 +140,15 @@ def test_first_run_shows_the_example_guides_each_step_and_saves_once(
     expect(d.button("Save as new entry")).to_be_enabled(timeout=30_000)
 
 
-def test_overlays_show_only_in_the_tab_they_belong_to(studio: Any, examples_dir: Path) -> None:
+def test_overlays_show_in_their_tabs_and_a_scene_change_clears_them(
+    studio: Any, examples_dir: Path
+) -> None:
     [d] = studio("ux-tabs", scene=examples_dir / EXAMPLE)
     s = d.session
+    query_panel = s.panel(QueryPanel)
+    d.tab("Query")
+    d.fill("Task", "pour")
+    wait_until(lambda: query_panel.task.value == "pour", what="the typed task")
     run_query(d)
     assert drawn(s, "/grasps") and drawn(s, "/memory")  # the Query tab shows the answer
     demo = place_teach_gripper(d)
@@ -183,6 +189,8 @@ def test_overlays_show_only_in_the_tab_they_belong_to(studio: Any, examples_dir:
     d.select("Colour by", "S_geo")
     wait_until(lambda: grasps.score.value == "S_geo" and idle(s), what="the Grasps tab in use")
     assert shown() == (True, True, False), drawn(s, "/")
+    # all of them: arming the Teach click mode did not switch the candidates off for good
+    assert any(n.startswith("/grasps/candidates/") for n in drawn(s, "/grasps")), drawn(s, "/")
     d.sync()
     d.shot("grasps")
     d.tab("Teach")
@@ -192,21 +200,7 @@ def test_overlays_show_only_in_the_tab_they_belong_to(studio: Any, examples_dir:
     assert shown() == (False, False, True), drawn(s, "/")
     assert demo.pose is not None
 
-
-def test_a_scene_change_clears_the_old_query_and_its_task(studio: Any, examples_dir: Path) -> None:
-    [d] = studio("ux-scene-change", scene=examples_dir / EXAMPLE)
-    s = d.session
-    query_panel, demo = s.panel(QueryPanel), s.panel(DemoPanel)
-    d.tab("Query")
-    d.fill("Task", "pour")
-    wait_until(lambda: query_panel.task.value == "pour", what="the typed task")
-    run_query(d)
-    place_teach_gripper(d)
-    d.tab("Grasps")
-    d.select("Colour by", "S_task")  # the grippers in view
-    wait_until(lambda: drawn(s, "/grasps") and idle(s), what="the grippers drawn")
-    assert drawn(s, "/memory") and drawn(s, TEACH_PREFIX, visible_only=False)
-
+    # another scene: every drawing of the old query is gone, and so is its task
     d.tab("Scene")
     d.select("Example", OTHER)
     d.click("Load example")
