@@ -679,7 +679,7 @@ def test_a_reader_never_sees_a_half_written_entry(tmp_path):
 def test_a_write_failing_before_its_commit_leaves_no_staging_and_no_entry(tmp_path, monkeypatch):
     store = MemoryStore(tmp_path)
     store.add(make_entry(0))
-    real = store_module._write_synced
+    real = store_module._write_staged
     calls = [0]
 
     def disk_full_on_the_fourth_file(path, data):  # type: ignore[no-untyped-def]
@@ -688,7 +688,7 @@ def test_a_write_failing_before_its_commit_leaves_no_staging_and_no_entry(tmp_pa
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(path, data)
 
-    monkeypatch.setattr(store_module, "_write_synced", disk_full_on_the_fourth_file)
+    monkeypatch.setattr(store_module, "_write_staged", disk_full_on_the_fourth_file)
     with pytest.raises(OSError, match="No space left"):
         store.add_many([make_entry(1), make_entry(2)])
     monkeypatch.undo()

@@ -88,22 +88,28 @@ def global_visual(cloud: FeatureCloud) -> np.ndarray | None:
     return normalized(cloud.mean_feature())
 
 
-def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
-    """A deflated ``.npz`` of ``arrays`` (never pickled) whose bytes depend only on the arrays
-    (fixed member times), so equal entries have equal checksums."""
+def npz_bytes(arrays: Mapping[str, np.ndarray], *, compress: bool = True) -> bytes:
+    """A ``.npz`` of ``arrays`` (never pickled) whose bytes depend only on the arrays (fixed
+    member times), so equal entries have equal checksums. Deflated unless ``compress=False``
+    (the store's choice: deflate costs ~60 ms per 2,048 x 112 entry and saves ~10 % on float
+    features, which caps a bulk add far below 200 entries/s)."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+    with zipfile.ZipFile(buf, "w", method) as zf:
         for key in sorted(arrays):
             member = io.BytesIO()
             np.lib.format.write_array(member, np.ascontiguousarray(arrays[key]), allow_pickle=False)
             info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.external_attr = 0o644 << 16
-            zf.writestr(info, member.getvalue(), compress_type=zipfile.ZIP_DEFLATED)
+            zf.writestr(info, member.getvalue(), compress_type=method)
     return buf.getvalue()
 
 
-def encode_entry(entry: MemoryEntry, arrays_file: str) -> tuple[dict[str, Any], bytes]:
-    """The metadata dict and the ``.npz`` bytes of ``entry`` (arrays referenced as ``arrays_file``)."""
+def encode_entry(
+    entry: MemoryEntry, arrays_file: str, *, compress: bool = True
+) -> tuple[dict[str, Any], bytes]:
+    """The metadata dict and the ``.npz`` bytes of ``entry`` (arrays referenced as
+    ``arrays_file``; deflated unless ``compress=False``, see :func:`npz_bytes`)."""
     cloud = entry.cloud
     arrays: dict[str, np.ndarray] = {"points": cloud.points}
     for key in ("colors", "normals", "features", "feature_filled"):
@@ -115,7 +121,7 @@ def encode_entry(entry: MemoryEntry, arrays_file: str) -> tuple[dict[str, Any], 
         arrays["global_visual"] = gv
     if entry.task_embedding is not None:
         arrays["task_embedding"] = entry.task_embedding
-    data = npz_bytes(arrays)
+    data = npz_bytes(arrays, compress=compress)
     meta: dict[str, Any] = {
         "schema": ENTRY_SCHEMA,
         "version": ENTRY_VERSION,

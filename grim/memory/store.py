@@ -72,6 +72,7 @@ import shutil
 import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -101,6 +102,7 @@ from grim.memory.index import (
     IndexRow,
     assemble_index,
     index_from_arrays,
+    row_from_entry,
 )
 from grim.types import (
     SOURCES,
@@ -150,6 +152,36 @@ def _pause_point(point: str) -> None:
 
 
 # ---- atomic file helpers ---------------------------------------------------------------------
+
+
+def _write_staged(path: Path, data: bytes) -> None:
+    """Write a file of a staged entry; it is fsynced later with its batch (:func:`_fsync_all`),
+    before the batch commits."""
+    with open(path, "wb") as fh:
+        fh.write(data)
+
+
+def _fsync_one(path: Path) -> None:
+    if path.is_dir():
+        _fsync_dir(path)
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_all(paths: Sequence[Path]) -> None:
+    """fsync files and folders, several at once: concurrent fsyncs share the file system's
+    journal commits, so a batch of a few hundred files costs a few commits, not one each
+    (what capped a bulk add at ~60 entries/s)."""
+    if len(paths) <= 4:
+        for p in paths:
+            _fsync_one(p)
+        return
+    with ThreadPoolExecutor(max_workers=16) as pool:
+        list(pool.map(_fsync_one, paths))
 
 
 def _slug(text: str) -> str:
@@ -328,23 +360,158 @@ def _packed_index(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
+def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
+    """One packed text column as an object array of str; ValueError when it does not decode
+    to one valid UTF-8 string per row (``n_rows``: the expected count, ``None``: any)."""
+    blob, ends = npz[f"{key}_utf8"], npz[f"{key}_ends"]
+    if blob.dtype != np.uint8 or blob.ndim != 1 or ends.dtype.kind != "i" or ends.ndim != 1:
+        raise ValueError(f"{key}: not a packed text column")
+    n = len(ends) if n_rows is None else n_rows
+    starts = np.r_[0, ends[:-1]] if len(ends) else ends
+    if len(ends) != n or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
+        raise ValueError(f"{key}: offsets do not match its {n} rows")
+    data = blob.tobytes()
+    text = data.decode("utf-8")
+    col = np.empty(n, dtype=object)
+    if len(text) == len(data):  # ASCII: byte offsets are character offsets (one decode)
+        col[:] = [text[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
+    else:
+        col[:] = [
+            data[a:b].decode("utf-8") for a, b in zip(starts.tolist(), ends.tolist(), strict=True)
+        ]
+    return col
+
+
 def _unpacked_index(npz: Any) -> dict[str, np.ndarray]:
     """Index arrays from their on-disk form; ValueError when a text column does not decode
     to one valid UTF-8 string per row."""
     raw = {k: npz[k] for k in _INDEX_ARRAY_KEYS}
     n_rows = len(raw["revisions"])
     for key in _TEXT_KEYS:
-        blob, ends = npz[f"{key}_utf8"], npz[f"{key}_ends"]
-        if blob.dtype != np.uint8 or blob.ndim != 1 or ends.dtype.kind != "i" or ends.ndim != 1:
-            raise ValueError(f"{key}: not a packed text column")
-        starts = np.r_[0, ends[:-1]] if len(ends) else ends
-        if len(ends) != n_rows or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
-            raise ValueError(f"{key}: offsets do not match its {n_rows} rows")
-        data = blob.tobytes()
-        col = np.empty(n_rows, dtype=object)
-        col[:] = [data[a:b].decode("utf-8") for a, b in zip(starts, ends, strict=True)]
-        raw[key] = col
+        raw[key] = _unpack_text(npz, key, n_rows)
     return raw
+
+
+_BASE = "index.npz"
+_DELTA = "index-delta.npz"
+_DELTA_FILE_EXTRA = frozenset({"base_generation", "removed_utf8", "removed_ends"})
+
+APPEND_MIN_ROWS = 2048
+"""An index of at least this many rows takes writes as appends to ``index-delta.npz``; a
+smaller one is rewritten whole (cheap at that size, and one file is simpler to read)."""
+
+COMPACT_FRACTION = 0.125
+"""The delta is folded into the base (one rewrite) once its rows plus its removed ids exceed
+this fraction of the base's rows: reads then merge at most ~1/8 extra rows, and the base is
+rewritten once every ~N/8 changed entries, so appending stays O(batch) amortised."""
+
+_SCALAR_KEYS = ("generation", "visual_model", "text_model")
+
+
+def _new_row_columns(
+    like: dict[str, np.ndarray], new_rows: Sequence[IndexRow]
+) -> dict[str, np.ndarray] | None:
+    """The index columns of ``new_rows`` in the models and dimensions of ``like``, or
+    ``None`` when a row has a vector of another model or size (only a rebuild decides then)."""
+    add: dict[str, list[Any]] = {k: [] for k in like if k not in _SCALAR_KEYS}
+    for kind, model_attr in (("visual", "feature_model"), ("text", "text_model")):
+        model, dim = str(like[f"{kind}_model"]), like[kind].shape[1]
+        for r in new_rows:
+            vec = getattr(r, kind)
+            if vec is None:
+                add[kind].append(np.zeros(dim, dtype=np.float32))
+                add[f"{kind}_status"].append(ROW_ABSENT)
+                add[f"{kind}_row_models"].append("")
+                add[f"{kind}_row_dims"].append(0)
+            elif model and getattr(r, model_attr) == model and len(vec) == dim:
+                add[kind].append(vec.astype(np.float32))
+                add[f"{kind}_status"].append(ROW_OK)
+                add[f"{kind}_row_models"].append(model)
+                add[f"{kind}_row_dims"].append(dim)
+            else:
+                return None
+    for r in new_rows:
+        add["ids"].append(r.id)
+        add["object_names"].append(r.object_name)
+        add["tasks"].append(r.task)
+        add["sources"].append(r.source)
+        add["revisions"].append(r.revision)
+    out: dict[str, np.ndarray] = {}
+    for k, vals in add.items():
+        old = like[k]
+        if old.dtype == object:
+            col = np.empty(len(vals), dtype=object)
+            col[:] = vals
+        else:
+            col = np.array(vals, dtype=old.dtype)
+        out[k] = col.reshape(len(new_rows), *old.shape[1:])
+    return out
+
+
+def _take(raw: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: (v if k in _SCALAR_KEYS else v[keep]) for k, v in raw.items()}
+
+
+def _concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {
+        k: (v if k in _SCALAR_KEYS else np.concatenate([v, b[k]]).astype(v.dtype))
+        for k, v in a.items()
+        if k in _SCALAR_KEYS or k in b
+    }
+
+
+def _not_in(ids: np.ndarray, drop: set[str]) -> np.ndarray:
+    return np.fromiter((i not in drop for i in ids), dtype=bool, count=len(ids))
+
+
+def _merge(
+    base: dict[str, np.ndarray], delta: dict[str, np.ndarray], generation: int
+) -> dict[str, np.ndarray]:
+    """The index a base and its delta describe: base rows not removed or superseded by a delta
+    row, in base order (sorted by id), then the delta's rows (sorted by id)."""
+    drop = set(delta["ids"]) | set(delta["removed"])
+    kept = _take(base, _not_in(base["ids"], drop)) if drop else base
+    out = _concat(kept, {k: v for k, v in delta.items() if k not in _SCALAR_KEYS})
+    out["generation"] = np.array(generation, dtype=np.int64)
+    return out
+
+
+def _extend_delta(
+    base: dict[str, np.ndarray],
+    delta: dict[str, np.ndarray] | None,
+    changed: set[str],
+    removed: set[str],
+    new_rows: Sequence[IndexRow],
+    generation: int,
+) -> dict[str, np.ndarray] | None:
+    """The delta after a write (rows of ``changed`` replaced by ``new_rows``, ``removed``
+    dropped), or ``None`` when only a compaction can decide (a row of another model, or the
+    last row of the index's model possibly gone)."""
+    for kind in ("visual", "text"):
+        if np.any(base[f"{kind}_status"] == ROW_MISMATCH):
+            return None
+    new = _new_row_columns(base, new_rows)
+    if new is None:
+        return None
+    start = delta if delta is not None else _take(base, np.zeros(len(base["ids"]), dtype=bool))
+    gone = changed | removed
+    kept = _take(start, _not_in(start["ids"], gone)) if gone else start
+    out = _concat(kept, new)
+    order = np.argsort(out["ids"].astype(str), kind="stable")
+    out = {k: (v if k in _SCALAR_KEYS else v[order]) for k, v in out.items()}
+    out["generation"] = np.array(generation, dtype=np.int64)
+    out["base_generation"] = np.array(int(base["generation"]), dtype=np.int64)
+    prior = set() if delta is None else set(delta["removed"])
+    rem = np.empty(len(prior | removed), dtype=object)
+    rem[:] = sorted(prior | removed)
+    out["removed"] = rem
+    for kind in ("visual", "text"):
+        if not str(base[f"{kind}_model"]):
+            continue
+        left = int(np.count_nonzero(base[f"{kind}_status"] == ROW_OK)) - len(rem) - len(out["ids"])
+        if left <= 0 and not np.any(out[f"{kind}_status"] == ROW_OK):
+            return None  # the index's model might lose its last row: re-decide by compacting
+    return out
 
 
 # ---- the store ---------------------------------------------------------------------------------
@@ -375,6 +542,8 @@ class MemoryStore:
         self._lock_file: filelock.BaseFileLock | None = None
         self._lock_depth = 0
         self._index_cache: tuple[int, MemoryIndex, dict[str, np.ndarray]] | None = None
+        # (generation, base arrays, delta arrays or None): the index files as last read/written
+        self._parts: tuple[int, dict[str, np.ndarray], dict[str, np.ndarray] | None] | None = None
         self._open(create)
 
     def __repr__(self) -> str:
@@ -763,7 +932,9 @@ class MemoryStore:
                 )
             if not plan:
                 return []
-            encoded = [encode_entry(e, "rev-1.npz") for e in plan]  # fails before any change
+            encoded = [
+                encode_entry(e, "rev-1.npz", compress=False) for e in plan
+            ]  # fails before any change
             old_gen = self.generation()
             new_gen = self._bump_generation()
             _pause_point("after-generation")
@@ -773,15 +944,17 @@ class MemoryStore:
             stage.mkdir()
             committed = False
             try:
+                written: list[Path] = []
                 for e, (meta, data) in zip(plan, encoded, strict=True):
                     d = stage / e.id
                     d.mkdir()
-                    _write_synced(d / "rev-1.npz", data)
+                    _write_staged(d / "rev-1.npz", data)
                     _pause_point("after-arrays")
-                    _write_synced(d / "rev-1.json", dumps_meta(meta))
+                    _write_staged(d / "rev-1.json", dumps_meta(meta))
                     _pause_point("after-metadata")
-                    _write_synced(d / "HEAD", b"1\n")
-                    _fsync_dir(d)
+                    _write_staged(d / "HEAD", b"1\n")
+                    written += [d / "rev-1.npz", d / "rev-1.json", d / "HEAD", d]
+                _fsync_all(written)  # all durable before the commit below
                 _pause_point("before-commit")
                 if len(plan) > 1:  # several renames: a marker makes them one commit
                     _fsync_dir(stage)
@@ -799,7 +972,13 @@ class MemoryStore:
                     shutil.rmtree(stage, ignore_errors=True)
                 raise
             _pause_point("after-commit")
-            self._refresh_index(old_gen, new_gen, changed=[e.id for e in plan], removed=[])
+            self._refresh_index(
+                old_gen,
+                new_gen,
+                changed=[e.id for e in plan],
+                removed=[],
+                rows=[row_from_entry(e) for e in plan],  # as written: no need to read back
+            )
         return plan
 
     def correct(
@@ -859,7 +1038,7 @@ class MemoryStore:
                 raise InputError("correct: nothing to change (give at least one field)")
             new = dataclasses.replace(cur, **changes, revision=head + 1, created=utc_now())
             rev = head + 1
-            meta, data = encode_entry(new, f"rev-{rev}.npz")
+            meta, data = encode_entry(new, f"rev-{rev}.npz", compress=False)
             prev = self._read_meta(d, head)
             arrays_same = meta["arrays"]["sha256"] == prev["arrays"]["sha256"] or (
                 "cloud" not in changes and "task_embedding" not in changes
@@ -996,24 +1175,72 @@ class MemoryStore:
                 log.warning("index: skipping entry %s: %s", eid, exc)
         return rows
 
-    def _read_index_arrays(self, generation: int) -> dict[str, np.ndarray] | None:
-        path = self.root / "index.npz"
+    def _load_packed(self, name: str, *, delta: bool = False) -> dict[str, np.ndarray] | None:
+        """One index file (base or delta) unpacked, or ``None`` when missing or unreadable
+        (a damaged cache is rebuilt, never fatal)."""
+        path = self.root / name
         try:
             with np.load(path, allow_pickle=False) as npz:
-                if set(npz.files) != _INDEX_KEYS:
+                extra = _DELTA_FILE_EXTRA if delta else frozenset()
+                if set(npz.files) != _INDEX_KEYS | extra:
                     return None  # another layout (an older version): rebuilt
                 raw = _unpacked_index(npz)
+                if delta:
+                    raw["base_generation"] = npz["base_generation"]
+                    raw["removed"] = _unpack_text(npz, "removed", None)
         except FileNotFoundError:
             return None
-        except Exception as exc:  # a damaged cache is rebuilt, never fatal
-            log.warning("%s: unreadable index.npz (%s); rebuilding", self.root, exc)
+        except Exception as exc:
+            log.warning("%s: unreadable %s (%s); rebuilding", self.root, name, exc)
             return None
-        if int(raw["generation"]) != generation:
+        return raw
+
+    def _file_generation(self, name: str) -> int | None:
+        """The generation stamp of an index file, reading only that member."""
+        try:
+            with np.load(self.root / name, allow_pickle=False) as npz:
+                return int(npz["generation"])
+        except Exception:
             return None
+
+    def _index_parts(
+        self, generation: int
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None] | None:
+        """The base index and its delta (``None`` when the base alone is current) as of
+        ``generation``, or ``None`` when the files on disk are not fresh for it."""
+        if self._parts is not None and self._parts[0] == generation:
+            return self._parts[1], self._parts[2]
+        base_gen = self._file_generation(_BASE)
+        if base_gen is None:
+            return None
+        if self._parts is not None and int(self._parts[1]["generation"]) == base_gen:
+            base: dict[str, np.ndarray] | None = self._parts[1]  # unchanged since last read
+        else:
+            base = self._load_packed(_BASE)
+        if base is None or int(base["generation"]) != base_gen:
+            return None
+        delta = None
+        if base_gen != generation:
+            delta = self._load_packed(_DELTA, delta=True)
+            if (
+                delta is None
+                or int(delta["generation"]) != generation
+                or int(delta["base_generation"]) != base_gen
+            ):
+                return None
+        self._parts = (generation, base, delta)
+        return base, delta
+
+    def _read_index_arrays(self, generation: int) -> dict[str, np.ndarray] | None:
+        parts = self._index_parts(generation)
+        if parts is None:
+            return None
+        raw = parts[0] if parts[1] is None else _merge(parts[0], parts[1], generation)
         try:
             index_from_arrays(raw)
         except Exception as exc:
-            log.warning("%s: inconsistent index.npz (%s); rebuilding", self.root, exc)
+            log.warning("%s: inconsistent index (%s); rebuilding", self.root, exc)
+            self._parts = None
             return None
         return raw
 
@@ -1023,34 +1250,69 @@ class MemoryStore:
         return raw
 
     def _save_index(self, raw: dict[str, np.ndarray]) -> None:
+        """Write a compacted index: the base alone (any delta is dropped)."""
         buf = io.BytesIO()
         np.savez(buf, **_packed_index(raw))  # type: ignore[arg-type]
-        atomic_write(self.root / "index.npz", buf.getvalue(), durable=False)
+        atomic_write(self.root / _BASE, buf.getvalue(), durable=False)
         atomic_write(self.root / "index.json", dumps_meta(_index_summary(raw)), durable=False)
+        (self.root / _DELTA).unlink(missing_ok=True)  # stale now: its base stamp is gone
+        self._parts = (int(raw["generation"]), raw, None)
 
     def _refresh_index(
-        self, old_gen: int, new_gen: int, *, changed: Sequence[str], removed: Sequence[str]
+        self,
+        old_gen: int,
+        new_gen: int,
+        *,
+        changed: Sequence[str],
+        removed: Sequence[str],
+        rows: Sequence[IndexRow] | None = None,
     ) -> None:
-        """After a write (under lock): patch the index when it was fresh, else leave it stale."""
-        cache = self._index_cache
-        raw = cache[2] if cache is not None and cache[0] == old_gen else None
-        if raw is None:
-            raw = self._read_index_arrays(old_gen)
-        if raw is None:
+        """After a write (under lock): bring the index to ``new_gen`` when it was fresh at
+        ``old_gen``, else leave it stale. A large index appends to its delta (a batch costs its
+        own rows, not a rewrite of the whole index); a small one, or a delta past
+        :data:`COMPACT_FRACTION` of the base, is compacted into one base file. ``rows`` are the
+        new rows of ``changed`` when the caller has them (else they are read back)."""
+        parts = self._index_parts(old_gen)
+        if parts is None:
             return
+        base, delta = parts
         try:
-            new_rows = [self._row(eid) for eid in changed]
+            new_rows = list(rows) if rows is not None else [self._row(eid) for eid in changed]
         except (MemoryStoreError, OSError, ValueError):
             return
+        self._index_cache = None
+        n_base = len(base["ids"])
+        if n_base >= APPEND_MIN_ROWS:
+            grown = _extend_delta(base, delta, set(changed), set(removed), new_rows, new_gen)
+            if grown is not None:
+                size = len(grown["ids"]) + len(grown["removed"])
+                if size <= max(APPEND_MIN_ROWS // 4, int(n_base * COMPACT_FRACTION)):
+                    self._save_delta(grown)
+                    self._parts = (new_gen, base, grown)
+                    return
+        raw = base if delta is None else _merge(base, delta, old_gen)
         gone = set(changed) | set(removed)
         patched = _patch_arrays(raw, gone, new_rows, new_gen)
         if patched is None:
-            rows = _rows_from_arrays(raw)
-            if rows is None:
-                return
-            patched = _assemble([*(r for r in rows if r.id not in gone), *new_rows], new_gen)[0]
+            old_rows = _rows_from_arrays(raw)
+            if old_rows is None:
+                self._parts = None
+                (self.root / _DELTA).unlink(missing_ok=True)
+                return  # stale: the next index() rebuilds from the entries
+            patched = _assemble([*(r for r in old_rows if r.id not in gone), *new_rows], new_gen)[0]
         self._save_index(patched)
-        self._index_cache = (new_gen, index_from_arrays(patched), patched)
+
+    def _save_delta(self, delta: dict[str, np.ndarray]) -> None:
+        packed = _packed_index(
+            {k: v for k, v in delta.items() if k not in ("removed", "base_generation")}
+        )
+        enc = [str(s).encode("utf-8") for s in delta["removed"]]
+        packed["removed_utf8"] = np.frombuffer(b"".join(enc), dtype=np.uint8)
+        packed["removed_ends"] = np.cumsum([len(e) for e in enc], dtype=np.int64)
+        packed["base_generation"] = delta["base_generation"]
+        buf = io.BytesIO()
+        np.savez(buf, **packed)  # type: ignore[arg-type]
+        atomic_write(self.root / _DELTA, buf.getvalue(), durable=False)
 
     def index(self) -> MemoryIndex:
         """Global descriptors of all live entries (cached on disk, rebuilt only when stale)."""
