@@ -107,10 +107,10 @@ def assemble_index(
 def index_from_arrays(raw: dict[str, np.ndarray]) -> MemoryIndex:
     """The :class:`~grim.types.MemoryIndex` of assembled index arrays."""
     return MemoryIndex(
-        ids=tuple(str(s) for s in raw["ids"]),
-        object_names=tuple(str(s) for s in raw["object_names"]),
-        tasks=tuple(str(s) for s in raw["tasks"]),
-        sources=tuple(str(s) for s in raw["sources"]),
+        ids=tuple(map(str, raw["ids"].tolist())),  # tolist: one C loop (100k rows: ms)
+        object_names=tuple(map(str, raw["object_names"].tolist())),
+        tasks=tuple(map(str, raw["tasks"].tolist())),
+        sources=tuple(map(str, raw["sources"].tolist())),
         visual=raw["visual"],
         feature_model=str(raw["visual_model"]) or None,
         task_embeddings=raw["text"],

@@ -373,7 +373,16 @@ def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
     data = blob.tobytes()
     text = data.decode("utf-8")
     col = np.empty(n, dtype=object)
-    if len(text) == len(data):  # ASCII: byte offsets are character offsets (one decode)
+    lengths = ends - starts
+    width = int(lengths.max()) if n else 0
+    if len(text) == len(data) and 0 < width <= 64 and not np.any(blob == 0):
+        # short ASCII strings (ids, names, model ids): gather into a fixed-width block and let
+        # numpy make the str objects (a Python loop over 100k rows costs ~40 ms a column)
+        pos = starts[:, None] + np.arange(width)
+        inside = pos < ends[:, None]
+        block = np.where(inside, blob[np.minimum(pos, len(blob) - 1)], 0).astype(np.uint8)
+        col[:] = block.view(f"S{width}").ravel().astype(f"U{width}").tolist()
+    elif len(text) == len(data):  # ASCII: byte offsets are character offsets (one decode)
         col[:] = [text[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
     else:
         col[:] = [
@@ -382,10 +391,10 @@ def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
     return col
 
 
-def _unpacked_index(npz: Any) -> dict[str, np.ndarray]:
-    """Index arrays from their on-disk form; ValueError when a text column does not decode
-    to one valid UTF-8 string per row."""
-    raw = {k: npz[k] for k in _INDEX_ARRAY_KEYS}
+def _unpacked_index(npz: Any, *, external: bool = False) -> dict[str, np.ndarray]:
+    """Index arrays from their on-disk form (without the vector blocks when ``external``);
+    ValueError when a text column does not decode to one valid UTF-8 string per row."""
+    raw = {k: npz[k] for k in _INDEX_ARRAY_KEYS - (_VECTOR_KEYS if external else set())}
     n_rows = len(raw["revisions"])
     for key in _TEXT_KEYS:
         raw[key] = _unpack_text(npz, key, n_rows)
@@ -393,6 +402,8 @@ def _unpacked_index(npz: Any) -> dict[str, np.ndarray]:
 
 
 _BASE = "index.npz"
+_VECTOR_DIR = "index.d"
+_VECTOR_KEYS = frozenset({"visual", "text"})
 _DELTA = "index-delta.npz"
 _DELTA_FILE_EXTRA = frozenset({"base_generation", "removed_utf8", "removed_ends"})
 
@@ -1182,9 +1193,13 @@ class MemoryStore:
         try:
             with np.load(path, allow_pickle=False) as npz:
                 extra = _DELTA_FILE_EXTRA if delta else frozenset()
-                if set(npz.files) != _INDEX_KEYS | extra:
+                files = set(npz.files)
+                external = not delta and files == _INDEX_KEYS - _VECTOR_KEYS
+                if files != _INDEX_KEYS | extra and not external:
                     return None  # another layout (an older version): rebuilt
-                raw = _unpacked_index(npz)
+                raw = _unpacked_index(npz, external=external)
+                if external:
+                    raw.update(self._mapped_vectors(int(raw["generation"]), raw))
                 if delta:
                     raw["base_generation"] = npz["base_generation"]
                     raw["removed"] = _unpack_text(npz, "removed", None)
@@ -1194,6 +1209,23 @@ class MemoryStore:
             log.warning("%s: unreadable %s (%s); rebuilding", self.root, name, exc)
             return None
         return raw
+
+    def _vector_path(self, generation: int, kind: str) -> Path:
+        return self.root / _VECTOR_DIR / f"{kind}-{generation}.npy"
+
+    def _mapped_vectors(self, generation: int, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The vector blocks of a large base, memory-mapped read-only (ValueError when they do
+        not fit the base's rows and dimensions; FileNotFoundError when gone)."""
+        out = {}
+        for kind in _VECTOR_KEYS:
+            arr = np.load(self._vector_path(generation, kind), mmap_mode="r", allow_pickle=False)
+            dims = raw[f"{kind}_row_dims"]
+            ok = raw[f"{kind}_status"] == ROW_OK
+            want = int(dims[ok][0]) if ok.any() else arr.shape[-1]
+            if arr.dtype != np.float32 or arr.shape != (len(raw["revisions"]), want):
+                raise ValueError(f"{_VECTOR_DIR}/{kind}-{generation}.npy: wrong shape or dtype")
+            out[kind] = arr
+        return out
 
     def _file_generation(self, name: str) -> int | None:
         """The generation stamp of an index file, reading only that member."""
@@ -1236,10 +1268,9 @@ class MemoryStore:
         if parts is None:
             return None
         raw = parts[0] if parts[1] is None else _merge(parts[0], parts[1], generation)
-        try:
-            index_from_arrays(raw)
-        except Exception as exc:
-            log.warning("%s: inconsistent index (%s); rebuilding", self.root, exc)
+        n = len(raw["ids"])
+        if any(len(v) != n for k, v in raw.items() if k not in _SCALAR_KEYS):
+            log.warning("%s: inconsistent index (column lengths); rebuilding", self.root)
             self._parts = None
             return None
         return raw
@@ -1251,9 +1282,24 @@ class MemoryStore:
 
     def _save_index(self, raw: dict[str, np.ndarray]) -> None:
         """Write a compacted index: the base alone (any delta is dropped)."""
+        packed = _packed_index(raw)
+        gen = int(raw["generation"])
+        vec_dir = self.root / _VECTOR_DIR
+        if len(raw["ids"]) >= APPEND_MIN_ROWS:  # vectors beside, memory-mapped on read
+            vec_dir.mkdir(exist_ok=True)
+            for kind in _VECTOR_KEYS:
+                path = self._vector_path(gen, kind)
+                tmp = path.with_name(f"{_TMP_PREFIX}{os.getpid()}-{path.name}")
+                np.save(tmp, np.ascontiguousarray(packed.pop(kind), dtype=np.float32))
+                os.replace(tmp, path)
         buf = io.BytesIO()
-        np.savez(buf, **_packed_index(raw))  # type: ignore[arg-type]
+        np.savez(buf, **packed)  # type: ignore[arg-type]
         atomic_write(self.root / _BASE, buf.getvalue(), durable=False)
+        if vec_dir.is_dir():  # vectors of older bases (a reader still mapping one keeps it)
+            keep = {self._vector_path(gen, k).name for k in _VECTOR_KEYS}
+            for f in vec_dir.iterdir():
+                if f.name not in keep:
+                    f.unlink(missing_ok=True)
         atomic_write(self.root / "index.json", dumps_meta(_index_summary(raw)), durable=False)
         (self.root / _DELTA).unlink(missing_ok=True)  # stale now: its base stamp is gone
         self._parts = (int(raw["generation"]), raw, None)
@@ -1321,21 +1367,36 @@ class MemoryStore:
             if self._index_cache is not None and self._index_cache[0] == gen:
                 return self._index_cache[1]
             raw = self._read_index_arrays(gen)
-            if raw is None:
+            idx = self._checked_index(raw)
+            if raw is None or idx is None:
                 try:
                     with self._write_lock():
                         gen = self.generation()
                         raw = self._read_index_arrays(gen)
-                        if raw is None:
+                        idx = self._checked_index(raw)
+                        if raw is None or idx is None:
                             raw = self._write_index(self._rows(), gen)
+                            idx = index_from_arrays(raw)
                 except OSError as exc:  # a read-only store: build in memory only
                     if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
                         raise
                     gen = self.generation()
                     raw, _ = _assemble(self._rows(), gen)
-            idx = index_from_arrays(raw)
+                    idx = index_from_arrays(raw)
             self._index_cache = (gen, idx, raw)
             return idx
+
+    def _checked_index(self, raw: dict[str, np.ndarray] | None) -> MemoryIndex | None:
+        """The index of arrays read from disk, or ``None`` when they do not make a valid one
+        (non-finite vectors, ...): then it is rebuilt from the entries."""
+        if raw is None:
+            return None
+        try:
+            return index_from_arrays(raw)
+        except Exception as exc:
+            log.warning("%s: inconsistent index (%s); rebuilding", self.root, exc)
+            self._parts = None
+            return None
 
     def index_gaps(self) -> dict[str, dict[str, str]]:
         """Entries whose index row is zero, with the reason:
