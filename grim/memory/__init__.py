@@ -15,7 +15,7 @@ from grim.memory.bundle import (
     read_bundle,
 )
 from grim.memory.index import index_from_entries
-from grim.memory.store import ON_CONFLICT, MemoryStore
+from grim.memory.store import ON_CONFLICT, BulkAddReport, MemoryStore, content_id
 from grim.memory.views import (
     EntryViews,
     MergedView,
@@ -36,6 +36,7 @@ __all__ = [
     "BundleEntryInfo",
     "BundleFile",
     "BundleManifest",
+    "BulkAddReport",
     "EntrySummary",
     "EntryViews",
     "MemoryStore",
@@ -43,6 +44,7 @@ __all__ = [
     "ViewMergeConfig",
     "ViewRegistration",
     "camera_direction",
+    "content_id",
     "entry_views",
     "export_bundle",
     "import_bundle",

@@ -71,8 +71,9 @@ import secrets
 import shutil
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -102,6 +103,7 @@ from grim.memory.index import (
     IndexRow,
     assemble_index,
     index_from_arrays,
+    pick_model,
     row_from_entry,
 )
 from grim.types import (
@@ -135,7 +137,11 @@ _ALLOWED_IN_NEW_ROOT = re.compile(r"^(\..*|README.*)$")
 PAUSE_ENV = "GRIM_MEMORY_TEST_PAUSE"
 """Crash-test hook: ``"<point>:<marker file>"`` makes a writer create the marker file and sleep
 at ``<point>`` (``after-generation``, ``after-arrays``, ``after-metadata``, ``before-commit``,
-``mid-commit``, ``after-commit``), so a test can SIGKILL it there. Inert when unset."""
+``mid-commit``, ``after-commit``), so a test can SIGKILL it there; ``"<point>#<k>:<marker>"``
+pauses the k-th time the point is reached (inside the k-th entry or batch). Inert when unset."""
+
+
+_pause_counts: dict[str, int] = {}
 
 
 def _pause_point(point: str) -> None:
@@ -143,7 +149,11 @@ def _pause_point(point: str) -> None:
     if not spec:
         return
     want, _, marker = spec.partition(":")
+    want, _, nth = want.partition("#")  # "<point>#<k>": the k-th time the point is reached
     if want != point:
+        return
+    _pause_counts[point] = _pause_counts.get(point, 0) + 1
+    if nth and _pause_counts[point] != int(nth):
         return
     tmp = Path(f"{marker}.{os.getpid()}.tmp")
     tmp.write_text(str(os.getpid()))
@@ -523,6 +533,90 @@ def _extend_delta(
         if left <= 0 and not np.any(out[f"{kind}_status"] == ROW_OK):
             return None  # the index's model might lose its last row: re-decide by compacting
     return out
+
+
+@dataclass(frozen=True)
+class BulkAddReport:
+    """What :meth:`MemoryStore.add_batches` did.
+
+    Attributes:
+        added: ids stored, in order (fresh ids where ``on_conflict="new-id"`` renamed one).
+        skipped: ids left out because they were already used (``on_conflict="skip"``).
+        batches: commits made.
+    """
+
+    added: tuple[str, ...]
+    skipped: tuple[str, ...]
+    batches: int
+
+
+def content_id(entry: MemoryEntry) -> str:
+    """A stable id from an entry's content: ``"<object slug>-<12 hex>"``, the hex a sha256 of
+    its object, task, grasp and arrays. The same entry always gets the same id, so a bulk add
+    of entries keyed so is resumable without the caller keeping ids
+    (:meth:`MemoryStore.add_batches`)."""
+    e = dataclasses.replace(entry, revision=1)
+    meta, data = encode_entry(e, "rev-1.npz", compress=False)
+    key = [meta["object_name"], meta["task"], meta["source"], meta["grasp"], meta["text_model"]]
+    digest = sha256_hex(dumps_meta({"k": key}) + data)
+    return f"{_slug(entry.object_name)}-{digest[:12]}"
+
+
+class _IndexCheck:
+    """Compares an index with the live entries streamed one by one (:meth:`MemoryStore.verify`),
+    keeping only each entry's model key, not the entry."""
+
+    def __init__(self, idx: MemoryIndex | None) -> None:
+        self.idx = idx
+        self.pos = {} if idx is None else {eid: i for i, eid in enumerate(idx.ids)}
+        self.seen: set[str] = set()
+        self.visual_keys: list[tuple[str, int] | None] = []
+        self.out: list[str] = []
+
+    def add(self, e: MemoryEntry) -> None:
+        self.seen.add(e.id)
+        has = e.cloud.features is not None
+        self.visual_keys.append((str(e.feature_model), e.cloud.feature_dim) if has else None)
+        idx = self.idx
+        i = self.pos.get(e.id)
+        if idx is None or i is None:
+            return
+        eid = e.id
+        if (idx.object_names[i], idx.tasks[i], idx.sources[i]) != (
+            e.object_name,
+            e.task,
+            e.source,
+        ):
+            self.out.append(f"index: object/task/source of {eid} differ from the entry")
+        for kind, vec, model, mat, idx_model in (
+            (
+                "visual",
+                e.cloud.mean_feature() if has else None,
+                e.feature_model,
+                idx.visual,
+                idx.feature_model,
+            ),
+            ("task", e.task_embedding, e.text_model, idx.task_embeddings, idx.text_model),
+        ):
+            fits = vec is not None and model == idx_model and len(vec) == mat.shape[1]
+            expect = normalized(vec) if fits and vec is not None else np.zeros(mat.shape[1])
+            if not np.allclose(mat[i], expect, atol=1e-5):
+                self.out.append(f"index: {kind} descriptor of {eid} differs from its entry")
+
+    def finish(self, present: set[str]) -> list[str]:
+        """The problems found, after every live entry was added (``present``: the folder
+        names in ``entries/``; damaged entries are reported by the caller)."""
+        assert self.idx is not None
+        out = []
+        extra = sorted(set(self.idx.ids) - present)
+        lacking = sorted(self.seen - set(self.idx.ids))
+        if extra or lacking:
+            out.append(f"index: lists non-entries {extra[:5]} and lacks entries {lacking[:5]}")
+        out.extend(self.out)
+        chosen = pick_model(self.visual_keys)
+        if self.seen and (None if chosen is None else chosen[0]) != self.idx.feature_model:
+            out.append("index: feature_model is not the most common backbone of the entries")
+        return out
 
 
 # ---- the store ---------------------------------------------------------------------------------
@@ -992,6 +1086,53 @@ class MemoryStore:
             )
         return plan
 
+    def add_batches(
+        self,
+        entries: Iterable[MemoryEntry],
+        *,
+        batch_size: int = 256,
+        on_conflict: OnConflict = "skip",
+        progress: Callable[[int], None] | None = None,
+    ) -> BulkAddReport:
+        """Store a stream of entries in all-or-nothing batches of ``batch_size``, holding one
+        batch in memory at a time; returns what was added and skipped.
+
+        Resumable: with ``on_conflict="skip"`` (the default) an id already in the store is left
+        out, so a bulk add that was interrupted (killed, out of disk) and is run again with the
+        same ids stores only the entries whose batch had not committed -- nothing is encoded or
+        written twice. Give entries stable ids for that (a client-given id, or
+        :func:`content_id`). ``progress`` is called with the number of entries handled so far
+        after each batch.
+        """
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise InputError(f"batch_size: must be a positive integer, got {batch_size!r}")
+        added: list[str] = []
+        skipped: list[str] = []
+        batches = 0
+        seen = 0
+        batch: list[MemoryEntry] = []
+
+        def flush() -> None:
+            nonlocal batches
+            stored = self.add_many(batch, on_conflict=on_conflict)
+            renamed = {e.id for e in stored}
+            added.extend(e.id for e in stored)
+            if on_conflict == "skip":
+                skipped.extend(e.id for e in batch if e.id not in renamed)
+            batches += 1
+            batch.clear()
+            if progress is not None:
+                progress(seen)
+
+        for e in entries:
+            batch.append(e)
+            seen += 1
+            if len(batch) >= batch_size:
+                flush()
+        if batch:
+            flush()
+        return BulkAddReport(added=tuple(added), skipped=tuple(skipped), batches=batches)
+
     def correct(
         self,
         entry_id: str,
@@ -1386,6 +1527,29 @@ class MemoryStore:
             self._index_cache = (gen, idx, raw)
             return idx
 
+    def migrate(self) -> list[str]:
+        """Bring a store written by an older grim to the current layout; returns what was done
+        (empty: it was current already, nothing was written). Idempotent.
+
+        The entries' layout has not changed; what has is the retrieval index (packed text
+        columns, vectors beside a large base, the append delta). An old store keeps working
+        without this -- its index is only a cache and is rebuilt when it does not read -- but
+        the rebuild reads every entry, which a store of 100k entries should pay once, here,
+        not in the first retrieval of every read-only process.
+        """
+        with self._write_lock(recover=False):
+            notes = self.recover()
+            gen = self.generation()
+            self._parts = None
+            self._index_cache = None
+            if self._index_parts(gen) is None:
+                rows = self._rows()
+                self._write_index(rows, gen)
+                notes.append(
+                    f"rebuilt the retrieval index ({len(rows)} entries) in the current format"
+                )
+            return notes
+
     def _checked_index(self, raw: dict[str, np.ndarray] | None) -> MemoryIndex | None:
         """The index of arrays read from disk, or ``None`` when they do not make a valid one
         (non-finite vectors, ...): then it is rebuilt from the entries."""
@@ -1472,21 +1636,25 @@ class MemoryStore:
                         )
         return out
 
-    def verify(self, *, recover: bool = True) -> list[str]:
+    def verify(
+        self, *, recover: bool = True, progress: Callable[[int, int], None] | None = None
+    ) -> list[str]:
         """Check everything; an empty list means the store is consistent.
 
         Checks ``store.json``; every revision of every live and trashed entry (metadata schema,
         ids, HEAD, checksums, arrays, a valid :class:`MemoryEntry`); that no id is both live and
         in the trash; and that the index equals a recomputation from the entries' features.
         With ``recover`` (default) leftovers of killed writers are cleaned first (see
-        :meth:`recover`); without it, a committed but unfinished write is reported.
+        :meth:`recover`); without it, a committed but unfinished write is reported. Entries are
+        read one at a time (memory stays flat however large the store); ``progress`` is called
+        with ``(folders checked, folders in all)`` after each.
         """
         try:
             self._read_store_json()
         except MemoryStoreError as exc:
             return [str(exc)]
         with self._lock_unless_read_only():  # a writer mid-commit is not a problem
-            return self._verify(recover)
+            return self._verify(recover, progress)
 
     @contextlib.contextmanager
     def _lock_unless_read_only(self) -> Iterator[None]:
@@ -1504,7 +1672,9 @@ class MemoryStore:
         finally:
             cm.__exit__(None, None, None)
 
-    def _verify(self, recover: bool) -> list[str]:
+    def _verify(
+        self, recover: bool, progress: Callable[[int, int], None] | None = None
+    ) -> list[str]:
         problems: list[str] = []
         if recover:
             try:
@@ -1517,59 +1687,26 @@ class MemoryStore:
             for stage in sorted(self._staging.iterdir()):
                 if (stage / _COMMITTED).is_file():
                     problems.append(f"staging/{stage.name}: a committed write is unfinished")
-        live: dict[str, MemoryEntry] = {}
-        for base in (self._entries, self._trash):
-            if not base.is_dir():
-                continue
-            for d in sorted(base.iterdir()):
-                probs, cur = self._check_dir(d, all_revisions=True)
-                problems.extend(probs)
-                if cur is not None and base == self._entries:
-                    live[d.name] = cur
+        try:
+            idx: MemoryIndex | None = self.index()
+        except (MemoryStoreError, OSError) as exc:
+            problems.append(f"index: cannot be built ({exc})")
+            idx = None
+        check = _IndexCheck(idx)
+        dirs = [d for base in (self._entries, self._trash) if base.is_dir() for d in base.iterdir()]
+        dirs.sort(key=lambda d: (d.parent.name != "entries", d.name))
+        # one entry in memory at a time: a 100k-entry store does not fit in RAM as entries
+        for k, d in enumerate(dirs):
+            probs, cur = self._check_dir(d, all_revisions=True)
+            problems.extend(probs)
+            if cur is not None and d.parent == self._entries:
+                check.add(cur)
+            if progress is not None:
+                progress(k + 1, len(dirs))
         both = set(self.ids()) & set(self.deleted_ids())
         for eid in sorted(both):
             problems.append(f"{eid}: is both live and in the trash")
-        problems.extend(self._check_index(live))
+        if idx is not None:
+            present = {p.name for p in self._entries.iterdir()} if self._entries.is_dir() else set()
+            problems.extend(check.finish(present))
         return problems
-
-    def _check_index(self, live: dict[str, MemoryEntry]) -> list[str]:
-        """Compare the index with the readable live entries (``live``). Entries that cannot be
-        read are reported by the caller; the index may or may not still hold their rows."""
-        try:
-            idx = self.index()
-        except (MemoryStoreError, OSError) as exc:
-            return [f"index: cannot be built ({exc})"]
-        out = []
-        present = {p.name for p in self._entries.iterdir()} if self._entries.is_dir() else set()
-        extra = sorted(set(idx.ids) - present)  # damaged entries are reported by the caller
-        lacking = sorted(set(live) - set(idx.ids))
-        if extra or lacking:
-            out.append(f"index: lists non-entries {extra[:5]} and lacks entries {lacking[:5]}")
-        for i, eid in enumerate(idx.ids):
-            e = live.get(eid)
-            if e is None:
-                continue
-            if (idx.object_names[i], idx.tasks[i], idx.sources[i]) != (
-                e.object_name,
-                e.task,
-                e.source,
-            ):
-                out.append(f"index: object/task/source of {eid} differ from the entry")
-            for kind, vec, model, mat, idx_model in (
-                (
-                    "visual",
-                    e.cloud.mean_feature() if e.cloud.features is not None else None,
-                    e.feature_model,
-                    idx.visual,
-                    idx.feature_model,
-                ),
-                ("task", e.task_embedding, e.text_model, idx.task_embeddings, idx.text_model),
-            ):
-                fits = vec is not None and model == idx_model and len(vec) == mat.shape[1]
-                expect = normalized(vec) if fits and vec is not None else np.zeros(mat.shape[1])
-                if not np.allclose(mat[i], expect, atol=1e-5):
-                    out.append(f"index: {kind} descriptor of {eid} differs from its entry")
-        rows = [r for r in self._rows() if r.id in live]
-        if live and _assemble(rows, 0)[1]["visual_model"] != idx.feature_model:
-            out.append("index: feature_model is not the most common backbone of the entries")
-        return out
