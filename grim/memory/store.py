@@ -514,7 +514,10 @@ def _extend_delta(
     new = _new_row_columns(base, new_rows)
     if new is None:
         return None
-    start = delta if delta is not None else _take(base, np.zeros(len(base["ids"]), dtype=bool))
+    if delta is not None:
+        start = {k: v for k, v in delta.items() if k not in ("removed", "base_generation")}
+    else:
+        start = _take(base, np.zeros(len(base["ids"]), dtype=bool))
     gone = changed | removed
     kept = _take(start, _not_in(start["ids"], gone)) if gone else start
     out = _concat(kept, new)
@@ -927,13 +930,15 @@ class MemoryStore:
         object_name: str | None = None,
         task: str | None = None,
         source: str | None = None,
+        ids: Iterable[str] | None = None,
     ) -> list[EntrySummary]:
-        """Metadata of the live entries (no arrays read), filtered by exact object/task/source.
-        Unreadable entries are skipped (see :meth:`problems`)."""
+        """Metadata of the live entries (no arrays read), filtered by exact object/task/source
+        and, with ``ids``, of those entries only (read in that order: no listing of the whole
+        store). Unreadable or missing entries are skipped (see :meth:`problems`)."""
         if source is not None and source not in SOURCES:
             raise InputError(f"source: {source!r} is not one of {', '.join(SOURCES)}")
         out = []
-        for eid in self.ids():
+        for eid in self.ids() if ids is None else ids:
             try:
                 s = self._summary(self._live_dir(eid))
             except (MemoryStoreError, OSError) as exc:
@@ -946,6 +951,17 @@ class MemoryStore:
             ):
                 out.append(s)
         return out
+
+    def find(self, *, object_contains: str = "", task_contains: str = "") -> list[str]:
+        """Ids of the live entries whose object name and task contain the given texts (case-
+        insensitive; empty matches all), sorted, answered from the index (no entry is read)."""
+        idx = self.index()
+        obj, task = object_contains.casefold(), task_contains.casefold()
+        return sorted(
+            eid
+            for eid, o, t in zip(idx.ids, idx.object_names, idx.tasks, strict=True)
+            if obj in o.casefold() and task in t.casefold()
+        )
 
     def entries(
         self,
@@ -1647,7 +1663,7 @@ class MemoryStore:
         With ``recover`` (default) leftovers of killed writers are cleaned first (see
         :meth:`recover`); without it, a committed but unfinished write is reported. Entries are
         read one at a time (memory stays flat however large the store); ``progress`` is called
-        with ``(folders checked, folders in all)`` after each.
+        with ``(folders checked, folders in all)`` before the first and after each.
         """
         try:
             self._read_store_json()
@@ -1696,6 +1712,8 @@ class MemoryStore:
         dirs = [d for base in (self._entries, self._trash) if base.is_dir() for d in base.iterdir()]
         dirs.sort(key=lambda d: (d.parent.name != "entries", d.name))
         # one entry in memory at a time: a 100k-entry store does not fit in RAM as entries
+        if progress is not None:
+            progress(0, len(dirs))
         for k, d in enumerate(dirs):
             probs, cur = self._check_dir(d, all_revisions=True)
             problems.extend(probs)

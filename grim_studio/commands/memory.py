@@ -1,7 +1,7 @@
 """``grim-studio memory ...``: inspect and edit a memory store, and share bundles of it.
 
 Sub-commands: ``list``, ``show``, ``add``, ``add-view``, ``export``, ``import``, ``verify``,
-``revisions``, ``delete``, ``restore``. ``add`` featurizes new entries with
+``migrate``, ``revisions``, ``delete``, ``restore``. ``add`` featurizes new entries with
 :func:`grim.features.integration.featurize_entry_inputs` unless ``--no-features``. ``add-view``
 registers another view of an entry's object to it and merges it in
 (:meth:`grim.memory.MemoryStore.add_view`). Every error GRIM raises on purpose is one line on
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,7 @@ from grim_studio.commands._common import (
     grasp_format_option,
     input_file_option,
     memory_option,
+    progress_enabled,
 )
 
 
@@ -98,11 +100,17 @@ json_option = click.option("--json", "as_json", is_flag=True, help="Print JSON."
 @memory.command("list")
 @memory_option
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
-def list_cmd(memory_dir: Path, as_json: bool) -> None:
-    """List the entries of the memory."""
+@click.option("--object", "object_contains", default="", help="Only objects containing this.")
+@click.option("--task", "task_contains", default="", help="Only tasks containing this.")
+def list_cmd(memory_dir: Path, as_json: bool, object_contains: str, task_contains: str) -> None:
+    """List the entries of the memory (--object / --task: case-insensitive substrings)."""
     store = _open(memory_dir, create=False)
-    rows = store.summaries()
-    skipped = len(store.ids()) - len(rows)
+    if object_contains or task_contains:  # matched on the index: only matches are read
+        ids = store.find(object_contains=object_contains, task_contains=task_contains)
+    else:
+        ids = store.ids()
+    rows = store.summaries(ids=ids)
+    skipped = len(ids) - len(rows)
     if skipped:
         click.echo(f"warning: {skipped} unreadable entries skipped (run `memory verify`)", err=True)
     if as_json:
@@ -427,6 +435,47 @@ def import_cmd(
         click.echo(eid)
 
 
+def _verify_with_progress(store: MemoryStore) -> list[str]:
+    """``store.verify(recover=False)`` with a tqdm bar on stderr when it is a terminal (quiet
+    otherwise: logs and pipes get no bar)."""
+    from tqdm import tqdm
+
+    with tqdm(
+        desc="verify",
+        unit="entry",
+        file=sys.stderr,
+        disable=not progress_enabled(),  # a bar on a terminal only; silent in pipes and logs
+        leave=False,
+    ) as bar:
+
+        def step(done: int, total: int) -> None:
+            if bar.total != total:
+                bar.total = total
+                bar.refresh()
+            bar.update(done - bar.n)
+
+        return store.verify(recover=False, progress=step)
+
+
+@memory.command("migrate")
+@memory_option
+def migrate_cmd(memory_dir: Path) -> None:
+    """Bring a store written by an older grim to the current layout (idempotent).
+
+    An old store keeps working without it (its index is a cache, rebuilt when it does not
+    read); migrating pays that rebuild once instead of in the next process that retrieves.
+    """
+    store = _open(memory_dir, create=False)
+    notes = store.migrate()
+    for note in notes:
+        click.echo(f"done: {note}")
+    click.echo(
+        f"{memory_dir}: migrated ({len(notes)} change(s))"
+        if notes
+        else f"{memory_dir}: already in the current layout, nothing changed"
+    )
+
+
 @memory.command("verify")
 @memory_option
 @json_option
@@ -441,7 +490,7 @@ def verify_cmd(memory_dir: Path, as_json: bool) -> None:
         notes = ["read-only store: leftovers of interrupted writes were not cleaned"]
     for note in notes:
         click.echo(f"note: {note}", err=True)
-    problems = store.verify(recover=False)
+    problems = _verify_with_progress(store)
     if as_json:
         summaries = [] if problems else store.summaries()
         echo_json(
