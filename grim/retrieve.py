@@ -290,6 +290,9 @@ def retrieve(
             f"(objects {sorted(drop_obj)}, tasks {sorted(drop_task)})"
         )
 
+    if top_k is not None and not centre_visual and top_k * 8 < m:
+        return _retrieve_top_k(index, desc, emb, alpha, keep, top_k, excluded)
+
     # The two cosine similarities for the whole memory: one matrix-vector product each.
     if desc is None or index.visual.shape[1] == 0:
         visual = np.zeros(m)
@@ -315,6 +318,66 @@ def retrieve(
         joint=joint[order],
         visual=visual[order],
         task_scores=task[order],
+        excluded=excluded,
+        n_entries=m,
+        alpha=alpha,
+    )
+
+
+_FLOAT32_MARGIN = 1e-4
+"""How far below the k-th float32 joint score a row may lie and still be rescored exactly: the
+float32 error of a cosine of unit vectors is ~1e-6, so no row of the exact top k is missed."""
+
+
+def _scores64(
+    index: MemoryIndex, rows: np.ndarray, desc: np.ndarray | None, emb: np.ndarray, alpha: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(joint, visual, task) of ``rows`` in float64, as the full path computes them."""
+    if desc is None or index.visual.shape[1] == 0:
+        visual = np.zeros(len(rows))
+    else:
+        visual = np.clip(index.visual[rows].astype(np.float64) @ desc, -1.0, 1.0)
+    if index.task_embeddings.shape[1] == 0:
+        task = np.zeros(len(rows))
+    else:
+        task = np.clip(index.task_embeddings[rows].astype(np.float64) @ emb, -1.0, 1.0)
+    return alpha * visual + (1.0 - alpha) * task, visual, task
+
+
+def _retrieve_top_k(
+    index: MemoryIndex,
+    desc: np.ndarray | None,
+    emb: np.ndarray,
+    alpha: float,
+    keep: np.ndarray,
+    top_k: int,
+    excluded: int,
+) -> RetrievalResult:
+    """The ``top_k`` hits of a large memory, equal to the full float64 ranking: every row is
+    scored in float32 (no float64 copy of the index: at 100k rows that copy cost more than
+    the products), and only the rows within :data:`_FLOAT32_MARGIN` of the k-th score are
+    rescored in float64 and ranked (stable, by row order on ties, like the full path)."""
+    m = len(index)
+    joint32 = np.zeros(m, dtype=np.float32)
+    if desc is not None and index.visual.shape[1]:
+        desc = _unit(desc, "scene_descriptor")
+        joint32 += alpha * np.clip(index.visual @ desc.astype(np.float32), -1.0, 1.0)
+    if index.task_embeddings.shape[1]:
+        joint32 += (1.0 - alpha) * np.clip(
+            index.task_embeddings @ emb.astype(np.float32), -1.0, 1.0
+        )
+    joint32[~keep] = -np.inf
+    k = min(top_k, int(np.count_nonzero(keep)))
+    kth = np.partition(joint32, m - k)[m - k]
+    cand = np.flatnonzero((joint32 >= kth - _FLOAT32_MARGIN) & keep)
+    joint, visual, task = _scores64(index, cand, desc, emb, alpha)
+    best = np.argsort(-joint, kind="stable")[:top_k]
+    return RetrievalResult(
+        index=index,
+        rows=cand[best],
+        joint=joint[best],
+        visual=visual[best],
+        task_scores=task[best],
         excluded=excluded,
         n_entries=m,
         alpha=alpha,

@@ -362,3 +362,41 @@ def test_verify_shows_a_bar_on_a_terminal_and_nothing_in_a_pipe(tmp_path):
     os.close(leader)
     assert proc.returncode == 0 and "ok: 5 entries" in out
     assert b"verify:" in b"".join(seen) and b"/5 [" in b"".join(seen)  # "0/5 [00:00<?, ...]"
+
+
+# ---- retrieval at scale ------------------------------------------------------------------------
+
+
+def test_top_k_on_a_large_index_ranks_exactly_like_the_full_ranking():
+    """The float32 pre-selection of ``retrieve(top_k=...)`` on a large memory keeps the exact
+    float64 ranking, ties (duplicated rows) and exclusions included."""
+    from grim.retrieve import retrieve
+    from grim.types import MemoryIndex
+
+    rng = np.random.default_rng(3)
+    m = 3000
+    vis = rng.normal(size=(m, 16)).astype(np.float32)
+    txt = rng.normal(size=(m, 6)).astype(np.float32)
+    vis[1::7], txt[1::7] = vis[0], txt[0]  # many exact ties
+    vis /= np.linalg.norm(vis, axis=1, keepdims=True)
+    txt /= np.linalg.norm(txt, axis=1, keepdims=True)
+    idx = MemoryIndex(
+        ids=tuple(f"e-{i:05d}" for i in range(m)),
+        object_names=tuple(f"obj{i % 5}" for i in range(m)),
+        tasks=tuple(f"task {i % 3}" for i in range(m)),
+        sources=("expert_demo",) * m,
+        visual=vis,
+        feature_model="b",
+        task_embeddings=txt,
+        text_model="t",
+    )
+    for query, kw in [
+        ((vis[0] + 0.01, txt[0]), {}),
+        ((rng.normal(size=16), rng.normal(size=6)), {"exclude_objects": ["OBJ1"]}),
+        ((None, rng.normal(size=6)), {"alpha": 0.3}),
+    ]:
+        full = retrieve(idx, query[0], query[1], **kw)
+        top = retrieve(idx, query[0], query[1], top_k=10, **kw)
+        np.testing.assert_array_equal(top.rows, full.rows[:10])
+        np.testing.assert_array_equal(top.joint, full.joint[:10])
+        assert top.excluded == full.excluded and top.n_entries == m
