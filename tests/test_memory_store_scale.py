@@ -98,6 +98,9 @@ def test_a_large_index_appends_a_delta_and_stays_equal_to_a_rebuild(big):
     store.correct(small(10).id, task="wipe")  # drops its task embedding
     store.correct(small(N_BIG + 7).id, object_name="cup")
     store.restore(small(700).id)
+    store.purge(small(3).id)  # the trash is not indexed: the delta is only re-stamped
+    with np.load(big / "index-delta.npz", allow_pickle=False) as npz:
+        assert int(npz["generation"]) == store.generation()
     assert _base_generation(big) == base_gen
     assert_index_matches_entries(big)
     assert store.verify() == []

@@ -194,6 +194,19 @@ def _fsync_all(paths: Sequence[Path]) -> None:
         list(pool.map(_fsync_one, paths))
 
 
+def _encode_one(entry: MemoryEntry) -> tuple[dict[str, Any], bytes]:
+    return encode_entry(entry, "rev-1.npz", compress=False)
+
+
+def _encode_all(plan: Sequence[MemoryEntry]) -> list[tuple[dict[str, Any], bytes]]:
+    """Encode new entries, on several threads for a batch (sha256, the zip CRCs and the copies
+    release the GIL on large buffers)."""
+    if len(plan) < 4:
+        return [_encode_one(e) for e in plan]
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        return list(pool.map(_encode_one, plan))
+
+
 def _slug(text: str) -> str:
     s = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")[:40].strip("-")
     return s or "entry"
@@ -1053,9 +1066,7 @@ class MemoryStore:
                 )
             if not plan:
                 return []
-            encoded = [
-                encode_entry(e, "rev-1.npz", compress=False) for e in plan
-            ]  # fails before any change
+            encoded = _encode_all(plan)  # fails before any change
             old_gen = self.generation()
             new_gen = self._bump_generation()
             _pause_point("after-generation")
@@ -1298,12 +1309,16 @@ class MemoryStore:
             src = self._trash / entry_id
             if not src.is_dir():
                 raise MemoryStoreError(f"no entry {entry_id!r} in the trash of {self.root}")
-            self._bump_generation()
+            old_gen = self.generation()
+            new_gen = self._bump_generation()
             self._staging.mkdir(exist_ok=True)
             doomed = self._staging / f"purge-{secrets.token_hex(4)}"
             os.rename(src, doomed)
             _fsync_dir(self._trash)
             shutil.rmtree(doomed)
+            # the trash is not indexed: only the stamp moves (else a purge made the next
+            # index() rebuild from every entry)
+            self._refresh_index(old_gen, new_gen, changed=[], removed=[])
 
     # -- the index -----------------------------------------------------------------------------
 
