@@ -17,10 +17,15 @@ On-disk layout
                                  references the previous revision's .npz instead of copying it
         HEAD                     the current revision number ("3\\n")
       trash/<id>/                deleted entries, same layout (``restore`` moves them back)
-      index.npz                  cached global descriptors of the live entries (one read gives a
-                                 :class:`~grim.types.MemoryIndex`), stamped with the generation;
-                                 texts packed as UTF-8 bytes + offsets (no fixed-width padding)
-      index.json                 a human-readable summary of index.npz (never read back)
+      index.npz                  the base of the cached retrieval index (global descriptors of the
+                                 live entries, a :class:`~grim.types.MemoryIndex`), stamped with
+                                 the generation; texts packed as UTF-8 bytes + offsets. A base of
+                                 APPEND_MIN_ROWS rows or more keeps its two vector blocks in
+      index.d/<kind>-<gen>.npy   (visual, text), memory-mapped on read
+      index-delta.npz            rows appended or replaced since the base, and ids removed, stamped
+                                 with the generation and its base's; folded into a new base past
+                                 COMPACT_FRACTION of it (only a large index has one)
+      index.json                 a human-readable summary of the base (never read back)
       staging/<token>/           transient: where new entries are assembled before they move in
 
 Consistency rules
@@ -31,6 +36,8 @@ Consistency rules
 * Each write first bumps ``generation`` in ``store.json``, then changes entries, then refreshes the
   index stamped with the new generation. The index is fresh iff its stamp equals the store's
   generation, so an interrupted write can only leave it stale (it is rebuilt lazily), never wrong.
+  With a delta, the index is fresh iff the delta's stamp equals the store's generation and its
+  base stamp equals the base's.
   :meth:`MemoryStore.generation` lets a UI notice changes made by other processes.
 * Files are written atomically: a temp file in the same folder, fsync, ``os.replace``, fsync of
   the folder. New entries are assembled completely in ``staging/`` (arrays, then metadata, then
