@@ -17,10 +17,15 @@ On-disk layout
                                  references the previous revision's .npz instead of copying it
         HEAD                     the current revision number ("3\\n")
       trash/<id>/                deleted entries, same layout (``restore`` moves them back)
-      index.npz                  cached global descriptors of the live entries (one read gives a
-                                 :class:`~grim.types.MemoryIndex`), stamped with the generation;
-                                 texts packed as UTF-8 bytes + offsets (no fixed-width padding)
-      index.json                 a human-readable summary of index.npz (never read back)
+      index.npz                  the base of the cached retrieval index (global descriptors of the
+                                 live entries, a :class:`~grim.types.MemoryIndex`), stamped with
+                                 the generation; texts packed as UTF-8 bytes + offsets. A base of
+                                 APPEND_MIN_ROWS rows or more keeps its two vector blocks in
+      index.d/<kind>-<gen>.npy   (visual, text), memory-mapped on read
+      index-delta.npz            rows appended or replaced since the base, and ids removed, stamped
+                                 with the generation and its base's; folded into a new base past
+                                 COMPACT_FRACTION of it (only a large index has one)
+      index.json                 a human-readable summary of the base (never read back)
       staging/<token>/           transient: where new entries are assembled before they move in
 
 Consistency rules
@@ -31,6 +36,8 @@ Consistency rules
 * Each write first bumps ``generation`` in ``store.json``, then changes entries, then refreshes the
   index stamped with the new generation. The index is fresh iff its stamp equals the store's
   generation, so an interrupted write can only leave it stale (it is rebuilt lazily), never wrong.
+  With a delta, the index is fresh iff the delta's stamp equals the store's generation and its
+  base stamp equals the base's.
   :meth:`MemoryStore.generation` lets a UI notice changes made by other processes.
 * Files are written atomically: a temp file in the same folder, fsync, ``os.replace``, fsync of
   the folder. New entries are assembled completely in ``staging/`` (arrays, then metadata, then
@@ -71,7 +78,9 @@ import secrets
 import shutil
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -101,6 +110,8 @@ from grim.memory.index import (
     IndexRow,
     assemble_index,
     index_from_arrays,
+    pick_model,
+    row_from_entry,
 )
 from grim.types import (
     SOURCES,
@@ -133,7 +144,11 @@ _ALLOWED_IN_NEW_ROOT = re.compile(r"^(\..*|README.*)$")
 PAUSE_ENV = "GRIM_MEMORY_TEST_PAUSE"
 """Crash-test hook: ``"<point>:<marker file>"`` makes a writer create the marker file and sleep
 at ``<point>`` (``after-generation``, ``after-arrays``, ``after-metadata``, ``before-commit``,
-``mid-commit``, ``after-commit``), so a test can SIGKILL it there. Inert when unset."""
+``mid-commit``, ``after-commit``), so a test can SIGKILL it there; ``"<point>#<k>:<marker>"``
+pauses the k-th time the point is reached (inside the k-th entry or batch). Inert when unset."""
+
+
+_pause_counts: dict[str, int] = {}
 
 
 def _pause_point(point: str) -> None:
@@ -141,7 +156,11 @@ def _pause_point(point: str) -> None:
     if not spec:
         return
     want, _, marker = spec.partition(":")
+    want, _, nth = want.partition("#")  # "<point>#<k>": the k-th time the point is reached
     if want != point:
+        return
+    _pause_counts[point] = _pause_counts.get(point, 0) + 1
+    if nth and _pause_counts[point] != int(nth):
         return
     tmp = Path(f"{marker}.{os.getpid()}.tmp")
     tmp.write_text(str(os.getpid()))
@@ -150,6 +169,49 @@ def _pause_point(point: str) -> None:
 
 
 # ---- atomic file helpers ---------------------------------------------------------------------
+
+
+def _write_staged(path: Path, data: bytes) -> None:
+    """Write a file of a staged entry; it is fsynced later with its batch (:func:`_fsync_all`),
+    before the batch commits."""
+    with open(path, "wb") as fh:
+        fh.write(data)
+
+
+def _fsync_one(path: Path) -> None:
+    if path.is_dir():
+        _fsync_dir(path)
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_all(paths: Sequence[Path]) -> None:
+    """fsync files and folders, several at once: concurrent fsyncs share the file system's
+    journal commits, so a batch of a few hundred files costs a few commits, not one each
+    (what capped a bulk add at ~60 entries/s)."""
+    if len(paths) <= 4:
+        for p in paths:
+            _fsync_one(p)
+        return
+    with ThreadPoolExecutor(max_workers=16) as pool:
+        list(pool.map(_fsync_one, paths))
+
+
+def _encode_one(entry: MemoryEntry) -> tuple[dict[str, Any], bytes]:
+    return encode_entry(entry, "rev-1.npz", compress=False)
+
+
+def _encode_all(plan: Sequence[MemoryEntry]) -> list[tuple[dict[str, Any], bytes]]:
+    """Encode new entries, on several threads for a batch (sha256, the zip CRCs and the copies
+    release the GIL on large buffers)."""
+    if len(plan) < 4:
+        return [_encode_one(e) for e in plan]
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        return list(pool.map(_encode_one, plan))
 
 
 def _slug(text: str) -> str:
@@ -328,23 +390,256 @@ def _packed_index(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-def _unpacked_index(npz: Any) -> dict[str, np.ndarray]:
-    """Index arrays from their on-disk form; ValueError when a text column does not decode
-    to one valid UTF-8 string per row."""
-    raw = {k: npz[k] for k in _INDEX_ARRAY_KEYS}
+def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
+    """One packed text column as an object array of str; ValueError when it does not decode
+    to one valid UTF-8 string per row (``n_rows``: the expected count, ``None``: any)."""
+    blob, ends = npz[f"{key}_utf8"], npz[f"{key}_ends"]
+    if blob.dtype != np.uint8 or blob.ndim != 1 or ends.dtype.kind != "i" or ends.ndim != 1:
+        raise ValueError(f"{key}: not a packed text column")
+    n = len(ends) if n_rows is None else n_rows
+    starts = np.r_[0, ends[:-1]] if len(ends) else ends
+    if len(ends) != n or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
+        raise ValueError(f"{key}: offsets do not match its {n} rows")
+    data = blob.tobytes()
+    text = data.decode("utf-8")
+    col = np.empty(n, dtype=object)
+    lengths = ends - starts
+    width = int(lengths.max()) if n else 0
+    if len(text) == len(data) and 0 < width <= 64 and not np.any(blob == 0):
+        # short ASCII strings (ids, names, model ids): gather into a fixed-width block and let
+        # numpy make the str objects (a Python loop over 100k rows costs ~40 ms a column)
+        pos = starts[:, None] + np.arange(width)
+        inside = pos < ends[:, None]
+        block = np.where(inside, blob[np.minimum(pos, len(blob) - 1)], 0).astype(np.uint8)
+        col[:] = block.view(f"S{width}").ravel().astype(f"U{width}").tolist()
+    elif len(text) == len(data):  # ASCII: byte offsets are character offsets (one decode)
+        col[:] = [text[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
+    else:
+        col[:] = [
+            data[a:b].decode("utf-8") for a, b in zip(starts.tolist(), ends.tolist(), strict=True)
+        ]
+    return col
+
+
+def _unpacked_index(npz: Any, *, external: bool = False) -> dict[str, np.ndarray]:
+    """Index arrays from their on-disk form (without the vector blocks when ``external``);
+    ValueError when a text column does not decode to one valid UTF-8 string per row."""
+    raw = {k: npz[k] for k in _INDEX_ARRAY_KEYS - (_VECTOR_KEYS if external else set())}
     n_rows = len(raw["revisions"])
     for key in _TEXT_KEYS:
-        blob, ends = npz[f"{key}_utf8"], npz[f"{key}_ends"]
-        if blob.dtype != np.uint8 or blob.ndim != 1 or ends.dtype.kind != "i" or ends.ndim != 1:
-            raise ValueError(f"{key}: not a packed text column")
-        starts = np.r_[0, ends[:-1]] if len(ends) else ends
-        if len(ends) != n_rows or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
-            raise ValueError(f"{key}: offsets do not match its {n_rows} rows")
-        data = blob.tobytes()
-        col = np.empty(n_rows, dtype=object)
-        col[:] = [data[a:b].decode("utf-8") for a, b in zip(starts, ends, strict=True)]
-        raw[key] = col
+        raw[key] = _unpack_text(npz, key, n_rows)
     return raw
+
+
+_BASE = "index.npz"
+_VECTOR_DIR = "index.d"
+_VECTOR_KEYS = frozenset({"visual", "text"})
+_DELTA = "index-delta.npz"
+_DELTA_FILE_EXTRA = frozenset({"base_generation", "removed_utf8", "removed_ends"})
+
+APPEND_MIN_ROWS = 2048
+"""An index of at least this many rows takes writes as appends to ``index-delta.npz``; a
+smaller one is rewritten whole (cheap at that size, and one file is simpler to read)."""
+
+COMPACT_FRACTION = 0.125
+"""The delta is folded into the base (one rewrite) once its rows plus its removed ids exceed
+this fraction of the base's rows: reads then merge at most ~1/8 extra rows, and the base is
+rewritten once every ~N/8 changed entries, so appending stays O(batch) amortised."""
+
+_SCALAR_KEYS = ("generation", "visual_model", "text_model")
+
+
+def _new_row_columns(
+    like: dict[str, np.ndarray], new_rows: Sequence[IndexRow]
+) -> dict[str, np.ndarray] | None:
+    """The index columns of ``new_rows`` in the models and dimensions of ``like``, or
+    ``None`` when a row has a vector of another model or size (only a rebuild decides then)."""
+    add: dict[str, list[Any]] = {k: [] for k in like if k not in _SCALAR_KEYS}
+    for kind, model_attr in (("visual", "feature_model"), ("text", "text_model")):
+        model, dim = str(like[f"{kind}_model"]), like[kind].shape[1]
+        for r in new_rows:
+            vec = getattr(r, kind)
+            if vec is None:
+                add[kind].append(np.zeros(dim, dtype=np.float32))
+                add[f"{kind}_status"].append(ROW_ABSENT)
+                add[f"{kind}_row_models"].append("")
+                add[f"{kind}_row_dims"].append(0)
+            elif model and getattr(r, model_attr) == model and len(vec) == dim:
+                add[kind].append(vec.astype(np.float32))
+                add[f"{kind}_status"].append(ROW_OK)
+                add[f"{kind}_row_models"].append(model)
+                add[f"{kind}_row_dims"].append(dim)
+            else:
+                return None
+    for r in new_rows:
+        add["ids"].append(r.id)
+        add["object_names"].append(r.object_name)
+        add["tasks"].append(r.task)
+        add["sources"].append(r.source)
+        add["revisions"].append(r.revision)
+    out: dict[str, np.ndarray] = {}
+    for k, vals in add.items():
+        old = like[k]
+        if old.dtype == object:
+            col = np.empty(len(vals), dtype=object)
+            col[:] = vals
+        else:
+            col = np.array(vals, dtype=old.dtype)
+        out[k] = col.reshape(len(new_rows), *old.shape[1:])
+    return out
+
+
+def _take(raw: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: (v if k in _SCALAR_KEYS else v[keep]) for k, v in raw.items()}
+
+
+def _concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {
+        k: (v if k in _SCALAR_KEYS else np.concatenate([v, b[k]]).astype(v.dtype))
+        for k, v in a.items()
+        if k in _SCALAR_KEYS or k in b
+    }
+
+
+def _not_in(ids: np.ndarray, drop: set[str]) -> np.ndarray:
+    return np.fromiter((i not in drop for i in ids), dtype=bool, count=len(ids))
+
+
+def _merge(
+    base: dict[str, np.ndarray], delta: dict[str, np.ndarray], generation: int
+) -> dict[str, np.ndarray]:
+    """The index a base and its delta describe: base rows not removed or superseded by a delta
+    row, in base order (sorted by id), then the delta's rows (sorted by id)."""
+    drop = set(delta["ids"]) | set(delta["removed"])
+    kept = _take(base, _not_in(base["ids"], drop)) if drop else base
+    out = _concat(kept, {k: v for k, v in delta.items() if k not in _SCALAR_KEYS})
+    out["generation"] = np.array(generation, dtype=np.int64)
+    return out
+
+
+def _extend_delta(
+    base: dict[str, np.ndarray],
+    delta: dict[str, np.ndarray] | None,
+    changed: set[str],
+    removed: set[str],
+    new_rows: Sequence[IndexRow],
+    generation: int,
+) -> dict[str, np.ndarray] | None:
+    """The delta after a write (rows of ``changed`` replaced by ``new_rows``, ``removed``
+    dropped), or ``None`` when only a compaction can decide (a row of another model, or the
+    last row of the index's model possibly gone)."""
+    for kind in ("visual", "text"):
+        if np.any(base[f"{kind}_status"] == ROW_MISMATCH):
+            return None
+    new = _new_row_columns(base, new_rows)
+    if new is None:
+        return None
+    if delta is not None:
+        start = {k: v for k, v in delta.items() if k not in ("removed", "base_generation")}
+    else:
+        start = _take(base, np.zeros(len(base["ids"]), dtype=bool))
+    gone = changed | removed
+    kept = _take(start, _not_in(start["ids"], gone)) if gone else start
+    out = _concat(kept, new)
+    order = np.argsort(out["ids"].astype(str), kind="stable")
+    out = {k: (v if k in _SCALAR_KEYS else v[order]) for k, v in out.items()}
+    out["generation"] = np.array(generation, dtype=np.int64)
+    out["base_generation"] = np.array(int(base["generation"]), dtype=np.int64)
+    prior = set() if delta is None else set(delta["removed"])
+    rem = np.empty(len(prior | removed), dtype=object)
+    rem[:] = sorted(prior | removed)
+    out["removed"] = rem
+    for kind in ("visual", "text"):
+        if not str(base[f"{kind}_model"]):
+            continue
+        left = int(np.count_nonzero(base[f"{kind}_status"] == ROW_OK)) - len(rem) - len(out["ids"])
+        if left <= 0 and not np.any(out[f"{kind}_status"] == ROW_OK):
+            return None  # the index's model might lose its last row: re-decide by compacting
+    return out
+
+
+@dataclass(frozen=True)
+class BulkAddReport:
+    """What :meth:`MemoryStore.add_batches` did.
+
+    Attributes:
+        added: ids stored, in order (fresh ids where ``on_conflict="new-id"`` renamed one).
+        skipped: ids left out because they were already used (``on_conflict="skip"``).
+        batches: commits made.
+    """
+
+    added: tuple[str, ...]
+    skipped: tuple[str, ...]
+    batches: int
+
+
+def content_id(entry: MemoryEntry) -> str:
+    """A stable id from an entry's content: ``"<object slug>-<12 hex>"``, the hex a sha256 of
+    its object, task, grasp and arrays. The same entry always gets the same id, so a bulk add
+    of entries keyed so is resumable without the caller keeping ids
+    (:meth:`MemoryStore.add_batches`)."""
+    e = dataclasses.replace(entry, revision=1)
+    meta, data = encode_entry(e, "rev-1.npz", compress=False)
+    key = [meta["object_name"], meta["task"], meta["source"], meta["grasp"], meta["text_model"]]
+    digest = sha256_hex(dumps_meta({"k": key}) + data)
+    return f"{_slug(entry.object_name)}-{digest[:12]}"
+
+
+class _IndexCheck:
+    """Compares an index with the live entries streamed one by one (:meth:`MemoryStore.verify`),
+    keeping only each entry's model key, not the entry."""
+
+    def __init__(self, idx: MemoryIndex | None) -> None:
+        self.idx = idx
+        self.pos = {} if idx is None else {eid: i for i, eid in enumerate(idx.ids)}
+        self.seen: set[str] = set()
+        self.visual_keys: list[tuple[str, int] | None] = []
+        self.out: list[str] = []
+
+    def add(self, e: MemoryEntry) -> None:
+        self.seen.add(e.id)
+        has = e.cloud.features is not None
+        self.visual_keys.append((str(e.feature_model), e.cloud.feature_dim) if has else None)
+        idx = self.idx
+        i = self.pos.get(e.id)
+        if idx is None or i is None:
+            return
+        eid = e.id
+        if (idx.object_names[i], idx.tasks[i], idx.sources[i]) != (
+            e.object_name,
+            e.task,
+            e.source,
+        ):
+            self.out.append(f"index: object/task/source of {eid} differ from the entry")
+        for kind, vec, model, mat, idx_model in (
+            (
+                "visual",
+                e.cloud.mean_feature() if has else None,
+                e.feature_model,
+                idx.visual,
+                idx.feature_model,
+            ),
+            ("task", e.task_embedding, e.text_model, idx.task_embeddings, idx.text_model),
+        ):
+            fits = vec is not None and model == idx_model and len(vec) == mat.shape[1]
+            expect = normalized(vec) if fits and vec is not None else np.zeros(mat.shape[1])
+            if not np.allclose(mat[i], expect, atol=1e-5):
+                self.out.append(f"index: {kind} descriptor of {eid} differs from its entry")
+
+    def finish(self, present: set[str]) -> list[str]:
+        """The problems found, after every live entry was added (``present``: the folder
+        names in ``entries/``; damaged entries are reported by the caller)."""
+        assert self.idx is not None
+        out = []
+        extra = sorted(set(self.idx.ids) - present)
+        lacking = sorted(self.seen - set(self.idx.ids))
+        if extra or lacking:
+            out.append(f"index: lists non-entries {extra[:5]} and lacks entries {lacking[:5]}")
+        out.extend(self.out)
+        chosen = pick_model(self.visual_keys)
+        if self.seen and (None if chosen is None else chosen[0]) != self.idx.feature_model:
+            out.append("index: feature_model is not the most common backbone of the entries")
+        return out
 
 
 # ---- the store ---------------------------------------------------------------------------------
@@ -375,6 +670,8 @@ class MemoryStore:
         self._lock_file: filelock.BaseFileLock | None = None
         self._lock_depth = 0
         self._index_cache: tuple[int, MemoryIndex, dict[str, np.ndarray]] | None = None
+        # (generation, base arrays, delta arrays or None): the index files as last read/written
+        self._parts: tuple[int, dict[str, np.ndarray], dict[str, np.ndarray] | None] | None = None
         self._open(create)
 
     def __repr__(self) -> str:
@@ -653,13 +950,15 @@ class MemoryStore:
         object_name: str | None = None,
         task: str | None = None,
         source: str | None = None,
+        ids: Iterable[str] | None = None,
     ) -> list[EntrySummary]:
-        """Metadata of the live entries (no arrays read), filtered by exact object/task/source.
-        Unreadable entries are skipped (see :meth:`problems`)."""
+        """Metadata of the live entries (no arrays read), filtered by exact object/task/source
+        and, with ``ids``, of those entries only (read in that order: no listing of the whole
+        store). Unreadable or missing entries are skipped (see :meth:`problems`)."""
         if source is not None and source not in SOURCES:
             raise InputError(f"source: {source!r} is not one of {', '.join(SOURCES)}")
         out = []
-        for eid in self.ids():
+        for eid in self.ids() if ids is None else ids:
             try:
                 s = self._summary(self._live_dir(eid))
             except (MemoryStoreError, OSError) as exc:
@@ -672,6 +971,17 @@ class MemoryStore:
             ):
                 out.append(s)
         return out
+
+    def find(self, *, object_contains: str = "", task_contains: str = "") -> list[str]:
+        """Ids of the live entries whose object name and task contain the given texts (case-
+        insensitive; empty matches all), sorted, answered from the index (no entry is read)."""
+        idx = self.index()
+        obj, task = object_contains.casefold(), task_contains.casefold()
+        return sorted(
+            eid
+            for eid, o, t in zip(idx.ids, idx.object_names, idx.tasks, strict=True)
+            if obj in o.casefold() and task in t.casefold()
+        )
 
     def entries(
         self,
@@ -763,7 +1073,7 @@ class MemoryStore:
                 )
             if not plan:
                 return []
-            encoded = [encode_entry(e, "rev-1.npz") for e in plan]  # fails before any change
+            encoded = _encode_all(plan)  # fails before any change
             old_gen = self.generation()
             new_gen = self._bump_generation()
             _pause_point("after-generation")
@@ -773,15 +1083,17 @@ class MemoryStore:
             stage.mkdir()
             committed = False
             try:
+                written: list[Path] = []
                 for e, (meta, data) in zip(plan, encoded, strict=True):
                     d = stage / e.id
                     d.mkdir()
-                    _write_synced(d / "rev-1.npz", data)
+                    _write_staged(d / "rev-1.npz", data)
                     _pause_point("after-arrays")
-                    _write_synced(d / "rev-1.json", dumps_meta(meta))
+                    _write_staged(d / "rev-1.json", dumps_meta(meta))
                     _pause_point("after-metadata")
-                    _write_synced(d / "HEAD", b"1\n")
-                    _fsync_dir(d)
+                    _write_staged(d / "HEAD", b"1\n")
+                    written += [d / "rev-1.npz", d / "rev-1.json", d / "HEAD", d]
+                _fsync_all(written)  # all durable before the commit below
                 _pause_point("before-commit")
                 if len(plan) > 1:  # several renames: a marker makes them one commit
                     _fsync_dir(stage)
@@ -799,8 +1111,61 @@ class MemoryStore:
                     shutil.rmtree(stage, ignore_errors=True)
                 raise
             _pause_point("after-commit")
-            self._refresh_index(old_gen, new_gen, changed=[e.id for e in plan], removed=[])
+            self._refresh_index(
+                old_gen,
+                new_gen,
+                changed=[e.id for e in plan],
+                removed=[],
+                rows=[row_from_entry(e) for e in plan],  # as written: no need to read back
+            )
         return plan
+
+    def add_batches(
+        self,
+        entries: Iterable[MemoryEntry],
+        *,
+        batch_size: int = 256,
+        on_conflict: OnConflict = "skip",
+        progress: Callable[[int], None] | None = None,
+    ) -> BulkAddReport:
+        """Store a stream of entries in all-or-nothing batches of ``batch_size``, holding one
+        batch in memory at a time; returns what was added and skipped.
+
+        Resumable: with ``on_conflict="skip"`` (the default) an id already in the store is left
+        out, so a bulk add that was interrupted (killed, out of disk) and is run again with the
+        same ids stores only the entries whose batch had not committed -- nothing is encoded or
+        written twice. Give entries stable ids for that (a client-given id, or
+        :func:`content_id`). ``progress`` is called with the number of entries handled so far
+        after each batch.
+        """
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise InputError(f"batch_size: must be a positive integer, got {batch_size!r}")
+        added: list[str] = []
+        skipped: list[str] = []
+        batches = 0
+        seen = 0
+        batch: list[MemoryEntry] = []
+
+        def flush() -> None:
+            nonlocal batches
+            stored = self.add_many(batch, on_conflict=on_conflict)
+            renamed = {e.id for e in stored}
+            added.extend(e.id for e in stored)
+            if on_conflict == "skip":
+                skipped.extend(e.id for e in batch if e.id not in renamed)
+            batches += 1
+            batch.clear()
+            if progress is not None:
+                progress(seen)
+
+        for e in entries:
+            batch.append(e)
+            seen += 1
+            if len(batch) >= batch_size:
+                flush()
+        if batch:
+            flush()
+        return BulkAddReport(added=tuple(added), skipped=tuple(skipped), batches=batches)
 
     def correct(
         self,
@@ -859,7 +1224,7 @@ class MemoryStore:
                 raise InputError("correct: nothing to change (give at least one field)")
             new = dataclasses.replace(cur, **changes, revision=head + 1, created=utc_now())
             rev = head + 1
-            meta, data = encode_entry(new, f"rev-{rev}.npz")
+            meta, data = encode_entry(new, f"rev-{rev}.npz", compress=False)
             prev = self._read_meta(d, head)
             arrays_same = meta["arrays"]["sha256"] == prev["arrays"]["sha256"] or (
                 "cloud" not in changes and "task_embedding" not in changes
@@ -951,12 +1316,16 @@ class MemoryStore:
             src = self._trash / entry_id
             if not src.is_dir():
                 raise MemoryStoreError(f"no entry {entry_id!r} in the trash of {self.root}")
-            self._bump_generation()
+            old_gen = self.generation()
+            new_gen = self._bump_generation()
             self._staging.mkdir(exist_ok=True)
             doomed = self._staging / f"purge-{secrets.token_hex(4)}"
             os.rename(src, doomed)
             _fsync_dir(self._trash)
             shutil.rmtree(doomed)
+            # the trash is not indexed: only the stamp moves (else a purge made the next
+            # index() rebuild from every entry)
+            self._refresh_index(old_gen, new_gen, changed=[], removed=[])
 
     # -- the index -----------------------------------------------------------------------------
 
@@ -996,24 +1365,92 @@ class MemoryStore:
                 log.warning("index: skipping entry %s: %s", eid, exc)
         return rows
 
-    def _read_index_arrays(self, generation: int) -> dict[str, np.ndarray] | None:
-        path = self.root / "index.npz"
+    def _load_packed(self, name: str, *, delta: bool = False) -> dict[str, np.ndarray] | None:
+        """One index file (base or delta) unpacked, or ``None`` when missing or unreadable
+        (a damaged cache is rebuilt, never fatal)."""
+        path = self.root / name
         try:
             with np.load(path, allow_pickle=False) as npz:
-                if set(npz.files) != _INDEX_KEYS:
+                extra = _DELTA_FILE_EXTRA if delta else frozenset()
+                files = set(npz.files)
+                external = not delta and files == _INDEX_KEYS - _VECTOR_KEYS
+                if files != _INDEX_KEYS | extra and not external:
                     return None  # another layout (an older version): rebuilt
-                raw = _unpacked_index(npz)
+                raw = _unpacked_index(npz, external=external)
+                if external:
+                    raw.update(self._mapped_vectors(int(raw["generation"]), raw))
+                if delta:
+                    raw["base_generation"] = npz["base_generation"]
+                    raw["removed"] = _unpack_text(npz, "removed", None)
         except FileNotFoundError:
             return None
-        except Exception as exc:  # a damaged cache is rebuilt, never fatal
-            log.warning("%s: unreadable index.npz (%s); rebuilding", self.root, exc)
-            return None
-        if int(raw["generation"]) != generation:
-            return None
-        try:
-            index_from_arrays(raw)
         except Exception as exc:
-            log.warning("%s: inconsistent index.npz (%s); rebuilding", self.root, exc)
+            log.warning("%s: unreadable %s (%s); rebuilding", self.root, name, exc)
+            return None
+        return raw
+
+    def _vector_path(self, generation: int, kind: str) -> Path:
+        return self.root / _VECTOR_DIR / f"{kind}-{generation}.npy"
+
+    def _mapped_vectors(self, generation: int, raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The vector blocks of a large base, memory-mapped read-only (ValueError when they do
+        not fit the base's rows and dimensions; FileNotFoundError when gone)."""
+        out = {}
+        for kind in _VECTOR_KEYS:
+            arr = np.load(self._vector_path(generation, kind), mmap_mode="r", allow_pickle=False)
+            dims = raw[f"{kind}_row_dims"]
+            ok = raw[f"{kind}_status"] == ROW_OK
+            want = int(dims[ok][0]) if ok.any() else arr.shape[-1]
+            if arr.dtype != np.float32 or arr.shape != (len(raw["revisions"]), want):
+                raise ValueError(f"{_VECTOR_DIR}/{kind}-{generation}.npy: wrong shape or dtype")
+            out[kind] = arr
+        return out
+
+    def _file_generation(self, name: str) -> int | None:
+        """The generation stamp of an index file, reading only that member."""
+        try:
+            with np.load(self.root / name, allow_pickle=False) as npz:
+                return int(npz["generation"])
+        except Exception:
+            return None
+
+    def _index_parts(
+        self, generation: int
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None] | None:
+        """The base index and its delta (``None`` when the base alone is current) as of
+        ``generation``, or ``None`` when the files on disk are not fresh for it."""
+        if self._parts is not None and self._parts[0] == generation:
+            return self._parts[1], self._parts[2]
+        base_gen = self._file_generation(_BASE)
+        if base_gen is None:
+            return None
+        if self._parts is not None and int(self._parts[1]["generation"]) == base_gen:
+            base: dict[str, np.ndarray] | None = self._parts[1]  # unchanged since last read
+        else:
+            base = self._load_packed(_BASE)
+        if base is None or int(base["generation"]) != base_gen:
+            return None
+        delta = None
+        if base_gen != generation:
+            delta = self._load_packed(_DELTA, delta=True)
+            if (
+                delta is None
+                or int(delta["generation"]) != generation
+                or int(delta["base_generation"]) != base_gen
+            ):
+                return None
+        self._parts = (generation, base, delta)
+        return base, delta
+
+    def _read_index_arrays(self, generation: int) -> dict[str, np.ndarray] | None:
+        parts = self._index_parts(generation)
+        if parts is None:
+            return None
+        raw = parts[0] if parts[1] is None else _merge(parts[0], parts[1], generation)
+        n = len(raw["ids"])
+        if any(len(v) != n for k, v in raw.items() if k not in _SCALAR_KEYS):
+            log.warning("%s: inconsistent index (column lengths); rebuilding", self.root)
+            self._parts = None
             return None
         return raw
 
@@ -1023,34 +1460,84 @@ class MemoryStore:
         return raw
 
     def _save_index(self, raw: dict[str, np.ndarray]) -> None:
+        """Write a compacted index: the base alone (any delta is dropped)."""
+        packed = _packed_index(raw)
+        gen = int(raw["generation"])
+        vec_dir = self.root / _VECTOR_DIR
+        if len(raw["ids"]) >= APPEND_MIN_ROWS:  # vectors beside, memory-mapped on read
+            vec_dir.mkdir(exist_ok=True)
+            for kind in _VECTOR_KEYS:
+                path = self._vector_path(gen, kind)
+                tmp = path.with_name(f"{_TMP_PREFIX}{os.getpid()}-{path.name}")
+                np.save(tmp, np.ascontiguousarray(packed.pop(kind), dtype=np.float32))
+                os.replace(tmp, path)
         buf = io.BytesIO()
-        np.savez(buf, **_packed_index(raw))  # type: ignore[arg-type]
-        atomic_write(self.root / "index.npz", buf.getvalue(), durable=False)
+        np.savez(buf, **packed)  # type: ignore[arg-type]
+        atomic_write(self.root / _BASE, buf.getvalue(), durable=False)
+        if vec_dir.is_dir():  # vectors of older bases (a reader still mapping one keeps it)
+            keep = {self._vector_path(gen, k).name for k in _VECTOR_KEYS}
+            for f in vec_dir.iterdir():
+                if f.name not in keep:
+                    f.unlink(missing_ok=True)
         atomic_write(self.root / "index.json", dumps_meta(_index_summary(raw)), durable=False)
+        (self.root / _DELTA).unlink(missing_ok=True)  # stale now: its base stamp is gone
+        self._parts = (int(raw["generation"]), raw, None)
 
     def _refresh_index(
-        self, old_gen: int, new_gen: int, *, changed: Sequence[str], removed: Sequence[str]
+        self,
+        old_gen: int,
+        new_gen: int,
+        *,
+        changed: Sequence[str],
+        removed: Sequence[str],
+        rows: Sequence[IndexRow] | None = None,
     ) -> None:
-        """After a write (under lock): patch the index when it was fresh, else leave it stale."""
-        cache = self._index_cache
-        raw = cache[2] if cache is not None and cache[0] == old_gen else None
-        if raw is None:
-            raw = self._read_index_arrays(old_gen)
-        if raw is None:
+        """After a write (under lock): bring the index to ``new_gen`` when it was fresh at
+        ``old_gen``, else leave it stale. A large index appends to its delta (a batch costs its
+        own rows, not a rewrite of the whole index); a small one, or a delta past
+        :data:`COMPACT_FRACTION` of the base, is compacted into one base file. ``rows`` are the
+        new rows of ``changed`` when the caller has them (else they are read back)."""
+        parts = self._index_parts(old_gen)
+        if parts is None:
             return
+        base, delta = parts
         try:
-            new_rows = [self._row(eid) for eid in changed]
+            new_rows = list(rows) if rows is not None else [self._row(eid) for eid in changed]
         except (MemoryStoreError, OSError, ValueError):
             return
+        self._index_cache = None
+        n_base = len(base["ids"])
+        if n_base >= APPEND_MIN_ROWS:
+            grown = _extend_delta(base, delta, set(changed), set(removed), new_rows, new_gen)
+            if grown is not None:
+                size = len(grown["ids"]) + len(grown["removed"])
+                if size <= max(APPEND_MIN_ROWS // 4, int(n_base * COMPACT_FRACTION)):
+                    self._save_delta(grown)
+                    self._parts = (new_gen, base, grown)
+                    return
+        raw = base if delta is None else _merge(base, delta, old_gen)
         gone = set(changed) | set(removed)
         patched = _patch_arrays(raw, gone, new_rows, new_gen)
         if patched is None:
-            rows = _rows_from_arrays(raw)
-            if rows is None:
-                return
-            patched = _assemble([*(r for r in rows if r.id not in gone), *new_rows], new_gen)[0]
+            old_rows = _rows_from_arrays(raw)
+            if old_rows is None:
+                self._parts = None
+                (self.root / _DELTA).unlink(missing_ok=True)
+                return  # stale: the next index() rebuilds from the entries
+            patched = _assemble([*(r for r in old_rows if r.id not in gone), *new_rows], new_gen)[0]
         self._save_index(patched)
-        self._index_cache = (new_gen, index_from_arrays(patched), patched)
+
+    def _save_delta(self, delta: dict[str, np.ndarray]) -> None:
+        packed = _packed_index(
+            {k: v for k, v in delta.items() if k not in ("removed", "base_generation")}
+        )
+        enc = [str(s).encode("utf-8") for s in delta["removed"]]
+        packed["removed_utf8"] = np.frombuffer(b"".join(enc), dtype=np.uint8)
+        packed["removed_ends"] = np.cumsum([len(e) for e in enc], dtype=np.int64)
+        packed["base_generation"] = delta["base_generation"]
+        buf = io.BytesIO()
+        np.savez(buf, **packed)  # type: ignore[arg-type]
+        atomic_write(self.root / _DELTA, buf.getvalue(), durable=False)
 
     def index(self) -> MemoryIndex:
         """Global descriptors of all live entries (cached on disk, rebuilt only when stale)."""
@@ -1059,21 +1546,59 @@ class MemoryStore:
             if self._index_cache is not None and self._index_cache[0] == gen:
                 return self._index_cache[1]
             raw = self._read_index_arrays(gen)
-            if raw is None:
+            idx = self._checked_index(raw)
+            if raw is None or idx is None:
                 try:
                     with self._write_lock():
                         gen = self.generation()
                         raw = self._read_index_arrays(gen)
-                        if raw is None:
+                        idx = self._checked_index(raw)
+                        if raw is None or idx is None:
                             raw = self._write_index(self._rows(), gen)
+                            idx = index_from_arrays(raw)
                 except OSError as exc:  # a read-only store: build in memory only
                     if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
                         raise
                     gen = self.generation()
                     raw, _ = _assemble(self._rows(), gen)
-            idx = index_from_arrays(raw)
+                    idx = index_from_arrays(raw)
             self._index_cache = (gen, idx, raw)
             return idx
+
+    def migrate(self) -> list[str]:
+        """Bring a store written by an older grim to the current layout; returns what was done
+        (empty: it was current already, nothing was written). Idempotent.
+
+        The entries' layout has not changed; what has is the retrieval index (packed text
+        columns, vectors beside a large base, the append delta). An old store keeps working
+        without this -- its index is only a cache and is rebuilt when it does not read -- but
+        the rebuild reads every entry, which a store of 100k entries should pay once, here,
+        not in the first retrieval of every read-only process.
+        """
+        with self._write_lock(recover=False):
+            notes = self.recover()
+            gen = self.generation()
+            self._parts = None
+            self._index_cache = None
+            if self._index_parts(gen) is None:
+                rows = self._rows()
+                self._write_index(rows, gen)
+                notes.append(
+                    f"rebuilt the retrieval index ({len(rows)} entries) in the current format"
+                )
+            return notes
+
+    def _checked_index(self, raw: dict[str, np.ndarray] | None) -> MemoryIndex | None:
+        """The index of arrays read from disk, or ``None`` when they do not make a valid one
+        (non-finite vectors, ...): then it is rebuilt from the entries."""
+        if raw is None:
+            return None
+        try:
+            return index_from_arrays(raw)
+        except Exception as exc:
+            log.warning("%s: inconsistent index (%s); rebuilding", self.root, exc)
+            self._parts = None
+            return None
 
     def index_gaps(self) -> dict[str, dict[str, str]]:
         """Entries whose index row is zero, with the reason:
@@ -1149,21 +1674,25 @@ class MemoryStore:
                         )
         return out
 
-    def verify(self, *, recover: bool = True) -> list[str]:
+    def verify(
+        self, *, recover: bool = True, progress: Callable[[int, int], None] | None = None
+    ) -> list[str]:
         """Check everything; an empty list means the store is consistent.
 
         Checks ``store.json``; every revision of every live and trashed entry (metadata schema,
         ids, HEAD, checksums, arrays, a valid :class:`MemoryEntry`); that no id is both live and
         in the trash; and that the index equals a recomputation from the entries' features.
         With ``recover`` (default) leftovers of killed writers are cleaned first (see
-        :meth:`recover`); without it, a committed but unfinished write is reported.
+        :meth:`recover`); without it, a committed but unfinished write is reported. Entries are
+        read one at a time (memory stays flat however large the store); ``progress`` is called
+        with ``(folders checked, folders in all)`` before the first and after each.
         """
         try:
             self._read_store_json()
         except MemoryStoreError as exc:
             return [str(exc)]
         with self._lock_unless_read_only():  # a writer mid-commit is not a problem
-            return self._verify(recover)
+            return self._verify(recover, progress)
 
     @contextlib.contextmanager
     def _lock_unless_read_only(self) -> Iterator[None]:
@@ -1181,7 +1710,9 @@ class MemoryStore:
         finally:
             cm.__exit__(None, None, None)
 
-    def _verify(self, recover: bool) -> list[str]:
+    def _verify(
+        self, recover: bool, progress: Callable[[int, int], None] | None = None
+    ) -> list[str]:
         problems: list[str] = []
         if recover:
             try:
@@ -1194,59 +1725,28 @@ class MemoryStore:
             for stage in sorted(self._staging.iterdir()):
                 if (stage / _COMMITTED).is_file():
                     problems.append(f"staging/{stage.name}: a committed write is unfinished")
-        live: dict[str, MemoryEntry] = {}
-        for base in (self._entries, self._trash):
-            if not base.is_dir():
-                continue
-            for d in sorted(base.iterdir()):
-                probs, cur = self._check_dir(d, all_revisions=True)
-                problems.extend(probs)
-                if cur is not None and base == self._entries:
-                    live[d.name] = cur
+        try:
+            idx: MemoryIndex | None = self.index()
+        except (MemoryStoreError, OSError) as exc:
+            problems.append(f"index: cannot be built ({exc})")
+            idx = None
+        check = _IndexCheck(idx)
+        dirs = [d for base in (self._entries, self._trash) if base.is_dir() for d in base.iterdir()]
+        dirs.sort(key=lambda d: (d.parent.name != "entries", d.name))
+        # one entry in memory at a time: a 100k-entry store does not fit in RAM as entries
+        if progress is not None:
+            progress(0, len(dirs))
+        for k, d in enumerate(dirs):
+            probs, cur = self._check_dir(d, all_revisions=True)
+            problems.extend(probs)
+            if cur is not None and d.parent == self._entries:
+                check.add(cur)
+            if progress is not None:
+                progress(k + 1, len(dirs))
         both = set(self.ids()) & set(self.deleted_ids())
         for eid in sorted(both):
             problems.append(f"{eid}: is both live and in the trash")
-        problems.extend(self._check_index(live))
+        if idx is not None:
+            present = {p.name for p in self._entries.iterdir()} if self._entries.is_dir() else set()
+            problems.extend(check.finish(present))
         return problems
-
-    def _check_index(self, live: dict[str, MemoryEntry]) -> list[str]:
-        """Compare the index with the readable live entries (``live``). Entries that cannot be
-        read are reported by the caller; the index may or may not still hold their rows."""
-        try:
-            idx = self.index()
-        except (MemoryStoreError, OSError) as exc:
-            return [f"index: cannot be built ({exc})"]
-        out = []
-        present = {p.name for p in self._entries.iterdir()} if self._entries.is_dir() else set()
-        extra = sorted(set(idx.ids) - present)  # damaged entries are reported by the caller
-        lacking = sorted(set(live) - set(idx.ids))
-        if extra or lacking:
-            out.append(f"index: lists non-entries {extra[:5]} and lacks entries {lacking[:5]}")
-        for i, eid in enumerate(idx.ids):
-            e = live.get(eid)
-            if e is None:
-                continue
-            if (idx.object_names[i], idx.tasks[i], idx.sources[i]) != (
-                e.object_name,
-                e.task,
-                e.source,
-            ):
-                out.append(f"index: object/task/source of {eid} differ from the entry")
-            for kind, vec, model, mat, idx_model in (
-                (
-                    "visual",
-                    e.cloud.mean_feature() if e.cloud.features is not None else None,
-                    e.feature_model,
-                    idx.visual,
-                    idx.feature_model,
-                ),
-                ("task", e.task_embedding, e.text_model, idx.task_embeddings, idx.text_model),
-            ):
-                fits = vec is not None and model == idx_model and len(vec) == mat.shape[1]
-                expect = normalized(vec) if fits and vec is not None else np.zeros(mat.shape[1])
-                if not np.allclose(mat[i], expect, atol=1e-5):
-                    out.append(f"index: {kind} descriptor of {eid} differs from its entry")
-        rows = [r for r in self._rows() if r.id in live]
-        if live and _assemble(rows, 0)[1]["visual_model"] != idx.feature_model:
-            out.append("index: feature_model is not the most common backbone of the entries")
-        return out
