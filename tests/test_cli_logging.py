@@ -101,17 +101,13 @@ def _refeaturize(memory: Path) -> list[str]:
             str(memory), "--views", "2", "--json"]  # fmt: skip
 
 
-def test_refeaturize_draws_a_bar_on_a_terminal(small_store: Path):
-    """stderr is a real pseudo-terminal (sized like a window; a fresh one is 0 columns wide,
-    where a bar has no room): the bar counts the three entries to the end."""
+def _in_terminal(argv: list[str]) -> tuple[int, str, str]:
+    """Run ``argv`` with stderr on a real pseudo-terminal (sized like a window; a fresh one is
+    0 columns wide, where a bar has no room): ``(exit code, stdout, what the terminal got)``."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # 24 x 100 chars
     proc = subprocess.Popen(
-        _refeaturize(small_store),
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=slave,
-        env=_env(),
+        argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=slave, env=_env()
     )
     os.close(slave)
     drawn = b""
@@ -125,10 +121,61 @@ def test_refeaturize_draws_a_bar_on_a_terminal(small_store: Path):
         drawn += chunk
     os.close(master)
     stdout, _ = proc.communicate(timeout=300)
-    assert proc.returncode == 0, drawn.decode(errors="replace")
+    return proc.returncode, stdout.decode(), drawn.decode(errors="replace")
+
+
+def test_refeaturize_draws_a_bar_on_a_terminal(small_store: Path):
+    """The bar counts the three entries to the end."""
+    code, stdout, text = _in_terminal(_refeaturize(small_store))
+    assert code == 0, text
     assert len(json.loads(stdout)["changed"]) == 3
-    text = drawn.decode(errors="replace")
     assert "featurizing with efficientnet-lite0" in text and "3/3" in text, text
+
+
+def _featurize(tmp_path: Path) -> list[str]:
+    """``featurize`` of a shipped entry's cloud from three rendered views."""
+    from grim.io import save_cloud
+    from grim.types import FeatureCloud
+
+    entry = MemoryStore(SHIPPED_MEMORY, create=False).get("mug-drink")
+    save_cloud(tmp_path / "mug.ply", FeatureCloud(entry.cloud.points, colors=entry.cloud.colors))
+    return [sys.executable, "-m", "grim_studio.cli", "featurize", "--cloud",
+            str(tmp_path / "mug.ply"), "--views", "3", "--out", str(tmp_path / "f.npz"),
+            "--json"]  # fmt: skip
+
+
+def test_featurize_draws_a_bar_over_its_views_on_a_terminal_and_none_in_a_pipe(tmp_path):
+    code, stdout, text = _in_terminal(_featurize(tmp_path))
+    assert code == 0, text
+    assert json.loads(stdout)["views"] == 3
+    assert "featurizing with efficientnet-lite0" in text and "3/3" in text, text
+    res = subprocess.run(
+        _featurize(tmp_path), capture_output=True, text=True, env=_env(), timeout=300
+    )
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+
+
+@pytest.mark.realdata
+def test_add_from_folder_draws_a_bar_over_its_rows_on_a_terminal_and_none_in_a_pipe(
+    shared_data: Path, tmp_path: Path
+):
+    from fixtures.example_folder import build_example_folder
+
+    folder = build_example_folder(shared_data, tmp_path / "f", rows=2)
+
+    def add(memory: str) -> list[str]:
+        return [sys.executable, "-m", "grim_studio.cli", "memory", "add", "--from-folder",
+                str(folder), "--no-features", "--memory", str(tmp_path / memory)]  # fmt: skip
+
+    code, stdout, text = _in_terminal(add("a"))
+    assert code == 0, text
+    assert len(stdout.split()) == 2  # the two new ids
+    assert "adding entries" in text and "2/2" in text, text
+    res = subprocess.run(add("b"), capture_output=True, text=True, env=_env(), timeout=300)
+    assert res.returncode == 0 and len(res.stdout.split()) == 2
+    # in a pipe only the closing report line, no bar
+    assert "adding entries" not in res.stderr and "\r" not in res.stderr, res.stderr
+    assert res.stderr.startswith("added 2 of 2 entries"), res.stderr
 
 
 def test_refeaturize_without_a_terminal_is_silent(small_store: Path):

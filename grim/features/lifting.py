@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -198,6 +198,7 @@ def lift_features(
     crop_size: int | None = 448,
     crop_margin: float = 0.15,
     batch_size: int = 4,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> LiftResult:
     """Lift ``backbone`` features from ``views`` onto ``points``.
 
@@ -211,6 +212,8 @@ def lift_features(
             each whole image instead.
         crop_margin: margin around the visible points' bounding square, as a share of its side.
         batch_size: crops per backbone call.
+        on_progress: called ``(views done, views to do)`` after each backbone call (a CLI's
+            progress bar; the views that see no point are not counted).
 
     Raises :class:`PipelineError` when no view sees any point (the frames do not agree).
     """
@@ -268,13 +271,11 @@ def lift_features(
                 acc.index_add_(0, torch.from_numpy(idx), f)
                 count[idx] += 1
 
-    if crop_size is None:
-        for job in jobs:  # whole images may differ in size: one at a time
-            consume([job])
-    else:
-        step = max(1, int(batch_size))
-        for start in range(0, len(jobs), step):
-            consume(jobs[start : start + step])
+    step = 1 if crop_size is None else max(1, int(batch_size))  # whole images differ in size
+    for start in range(0, len(jobs), step):
+        consume(jobs[start : start + step])
+        if on_progress is not None:
+            on_progress(min(start + step, len(jobs)), len(jobs))
 
     seen = count > 0
     with torch.inference_mode():
@@ -512,8 +513,10 @@ def lift_cloud(
     n_virtual_views: int = 6,
     image_size: int = 448,
     depth_tolerance: float | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> LiftResult:
-    """Lift ``backbone`` features onto ``cloud``'s points (see :func:`featurize_cloud`)."""
+    """Lift ``backbone`` features onto ``cloud``'s points (see :func:`featurize_cloud`;
+    ``on_progress`` as in :func:`lift_features`)."""
     if not isinstance(cloud, FeatureCloud):
         raise InputError(f"cloud: expected a FeatureCloud, got {type(cloud).__name__}")
     pts = cloud.points.astype(np.float64)
@@ -529,7 +532,9 @@ def lift_cloud(
     else:
         vs = list(views)
         tol = 0.01 if depth_tolerance is None else float(depth_tolerance)
-    return lift_features(pts, vs, backbone, depth_tolerance=tol, crop_size=image_size)
+    return lift_features(
+        pts, vs, backbone, depth_tolerance=tol, crop_size=image_size, on_progress=on_progress
+    )
 
 
 def featurize_cloud(

@@ -189,7 +189,28 @@ def featurize(
     views, frame = None, None
     if views_dir is not None:
         views, poses, frame = _real_views(views_dir, intrinsics_path)
-    res = lift_cloud(cloud, model, views=views, n_virtual_views=n_views, image_size=image_size)
+    from tqdm import tqdm
+
+    with tqdm(
+        total=n_views if views is None else len(views),
+        desc=f"featurizing with {model.id}",
+        unit="view",
+        file=sys.stderr,
+        disable=not progress_enabled(),  # a bar on a terminal only; silent in pipes and logs
+    ) as bar:
+
+        def advance(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        res = lift_cloud(
+            cloud,
+            model,
+            views=views,
+            n_virtual_views=n_views,
+            image_size=image_size,
+            on_progress=advance,
+        )
     n_used = n_views if views is None else len(views)
     if views_dir is not None and frame is not None and res.seen_share < 0.05:
         raise PipelineError(

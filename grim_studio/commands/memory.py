@@ -347,19 +347,36 @@ def _add_from_folder(
 ) -> None:
     """``memory add --from-folder``: check every row, then featurize the missing ones on the
     chosen executor and commit each here, in row order (grim.batch)."""
+    from tqdm import tqdm
+
     from grim.batch import ModelSpec, add_from_folder, read_folder
 
     rows = read_folder(folder)  # checked before the store is even created
-    echo = None if as_json else (lambda e: click.echo(e.id))
-    with chosen_executor(*options) as ex:
+    with (
+        chosen_executor(*options) as ex,
+        tqdm(
+            total=len(rows),
+            desc="adding entries",
+            unit="entry",
+            file=sys.stderr,
+            disable=not progress_enabled(),  # a bar on a terminal only; silent in pipes and logs
+        ) as bar,
+    ):
+
+        def done(entry: MemoryEntry) -> None:
+            bar.update(1)
+            if not as_json:
+                click.echo(entry.id)
+
         report = add_from_folder(
             memory_dir,
             rows,
             executor=ex,
             models=ModelSpec(n_virtual_views=n_views),
             featurize=featurize,
-            on_entry=echo,
+            on_entry=done,
         )
+        bar.update(bar.total - bar.n)  # rows a rerun skipped (already in the memory)
     if as_json:
         echo_json(
             {
