@@ -187,7 +187,7 @@ def _read_doc(p: Path, label: str) -> dict[str, Any]:
     else:
         try:
             import yaml
-        except ImportError as exc:  # pragma: no cover - PyYAML comes with transformers
+        except ImportError as exc:  # pragma: no cover - a declared dependency
             raise LoadError(f"{label}: reading YAML intrinsics needs PyYAML") from exc
         doc = None
         try:  # stop at the first message: a later one may be cut short (Ctrl-C on the echo)
