@@ -56,6 +56,7 @@ class MemoryPanel(Panel):
             self.hide_button = gui.add_button("Hide", disabled=True)
             self.edit_object = gui.add_text("New object name", "", visible=not ro)
             self.edit_task = gui.add_text("New task", "", visible=not ro)
+            self._edit_for: tuple[str, int] | None = None  # the entry the edit fields hold
             self.save_edit = gui.add_button(
                 "Save edit (new revision)", disabled=True, visible=not ro
             )
@@ -155,8 +156,12 @@ class MemoryPanel(Panel):
             f"features {s.feature_model or 'none'} · text {s.text_model or 'none'} · {s.created}"
             f"  \n**Views:** {'not recorded' if views is None else views.describe()}"
         )
-        setv(self.edit_object, s.object_name)
-        setv(self.edit_task, s.task)
+        # Only a newly selected entry (or a new revision of it) refills the edit fields: a
+        # refresh from another tab's or process's write must not wipe what the user is typing.
+        if self._edit_for != (s.id, s.revision):
+            self._edit_for = (s.id, s.revision)
+            setv(self.edit_object, s.object_name)
+            setv(self.edit_task, s.task)
 
     # ---- showing ---------------------------------------------------------------------------
 
