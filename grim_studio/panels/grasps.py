@@ -376,8 +376,8 @@ class GraspsPanel(Panel):
                 1.08,
             ),
         ):
-            old = self._nodes.pop(key, None)
-            if old is not None:
+            old = self._nodes.get(key)  # kept in the dict until replaced: readers on other
+            if old is not None:  # threads never find the key missing
                 old.remove()
             verts, faces = gripper_mesh(width)
             wxyz, pos = pose_to_wxyz_position(pose)

@@ -78,10 +78,12 @@ def test_a_disagreement_is_shown_and_the_user_answers_with_g_s_or_a_candidate(
     moved = answer.pose[:3, 3] - gs[:3, 3]
     closing = gs[:3, 1]
     assert np.linalg.norm(moved - (moved @ closing) * closing) < 1e-6
-    wait_until(
-        lambda: np.allclose(grasps._nodes["chosen"].position, answer.pose[:3, 3], atol=1e-6),
-        what="the red gripper on G_S",
-    )
+
+    def red_on(pose: np.ndarray) -> bool:  # the panel redraws on its own thread
+        node = grasps._nodes.get("chosen")
+        return node is not None and np.allclose(node.position, pose[:3, 3], atol=1e-6)
+
+    wait_until(lambda: red_on(answer.pose), what="the red gripper on G_S")
     d.wait_text("Answer: the transferred grasp G_S")
 
     # the answer button for a candidate needs a clicked candidate; then it answers with it
