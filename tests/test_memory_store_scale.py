@@ -288,6 +288,9 @@ def test_migrate_brings_a_copy_of_the_shipped_memory_to_the_current_layout(tmp_p
     assert second.returncode == 0, second.stderr
     assert "already in the current layout, nothing changed" in second.stdout
     assert tree_hash(root) == snapshot
+    third = _cli("memory", "migrate", "--memory", str(root), "--json")
+    assert third.returncode == 0, third.stderr
+    assert json.loads(third.stdout) == {"memory": str(root), "changes": []}
 
 
 def test_a_store_of_the_old_layout_keeps_working_without_migrating(tmp_path):

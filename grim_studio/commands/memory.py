@@ -593,7 +593,8 @@ def _verify_with_progress(store: MemoryStore) -> list[str]:
 
 @memory.command("migrate")
 @memory_option
-def migrate_cmd(memory_dir: Path) -> None:
+@json_option
+def migrate_cmd(memory_dir: Path, as_json: bool) -> None:
     """Bring a store written by an older grim to the current layout (idempotent).
 
     An old store keeps working without it (its index is a cache, rebuilt when it does not
@@ -601,6 +602,9 @@ def migrate_cmd(memory_dir: Path) -> None:
     """
     store = _open(memory_dir, create=False)
     notes = store.migrate()
+    if as_json:
+        echo_json({"memory": str(memory_dir), "changes": list(notes)})
+        return
     for note in notes:
         click.echo(f"done: {note}")
     click.echo(
