@@ -52,6 +52,7 @@ from grim.align import AlignConfig, AlignmentResult, align
 from grim.errors import FeatureMismatchError, InputError, PipelineError
 from grim.features.backbones import DEFAULT_BACKBONE
 from grim.features.text import DEFAULT_TEXT_ENCODER
+from grim.geometry import transform_points
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
 from grim.memory.index import index_from_entries
 from grim.retrieve import RetrievalResult, retrieve
@@ -234,7 +235,7 @@ class Prediction:
     def aligned_memory_points(self) -> np.ndarray:
         """``(N, 3)`` the retrieved entry's cloud moved onto the scene by the alignment: what
         the local candidates take for the scene object's unseen side."""
-        return _moved(self.entry.cloud.points, self.alignment.T_scene_from_memory)
+        return transform_points(self.alignment.T_scene_from_memory, self.entry.cloud.points)
 
     @property
     def T_scene_from_memory(self) -> np.ndarray:
@@ -313,12 +314,6 @@ def _with_local(
         scene, transferred, gripper=gripper, viewpoint=viewpoint, completion=memory_points
     )
     return _joined(sampled, found.grasps), found.summary()
-
-
-def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """``points`` ``(N, 3)`` moved by the rigid transform ``T`` ``(4, 4)``."""
-    pts = np.asarray(points, dtype=np.float64)
-    return np.asarray(pts @ T[:3, :3].T + T[:3, 3])
 
 
 def _joined(first: GraspSet, then: GraspSet) -> GraspSet:
@@ -485,7 +480,7 @@ class Grim:
         with clock("transfer"):  # 5. transfer
             transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
         notes: list[str] = []
-        memory_points = _moved(entry.cloud.points, alignment.T_scene_from_memory)
+        memory_points = transform_points(alignment.T_scene_from_memory, entry.cloud.points)
         cands, estimate = self._candidates(  # 6. candidates
             scene, transferred, candidates, viewpoint, notes, clock, memory_points
         )
