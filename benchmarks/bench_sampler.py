@@ -23,8 +23,13 @@ Sections (``--sections``, default all):
 * ``real_views`` -- every real single view of ``benchmarks/real_views.py`` (TaskGrasp 018_mug
   views 0-2, RealSense mug_1 / pan_1 / spat_1, the TaskGrasp demo objects, the graspnet scene's
   objects), seeded-subsampled to ``--real-points`` (default 10,000): candidates with the true
-  camera (where known) and without one (the default, which estimates the camera), whether a
-  camera was estimated, its direction's angle from the true one's, and CPU s per call.
+  camera (where known), without one (the default, which estimates the camera) and with
+  contact pairs alone (``estimate_viewpoint`` off: what a bare cloud got before), whether a
+  camera was estimated, how much of the cloud it sees, its direction's angle from the true
+  one's, and CPU s per call. Where the true camera is known, ``free`` is the share of a
+  method's candidates whose fingers and palm stay out of the space that camera did not see
+  (``SeenSpace`` + ``hidden_frames``, the sampler's own test, built from the true camera): what
+  a wrong estimate costs.
 * ``scenes`` -- the target object of every example scene (``examples/scenes``; RGB-D, the
   target cut out with ``mask.png``): counts, candidates per part (:func:`grim.parts.part_of_point`
   with the object's pose from ``scene.json``), the share on a right part per task, and the
@@ -52,6 +57,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import re
 import shlex
 import statistics
@@ -78,6 +84,7 @@ from grim.candidates import (  # noqa: E402
     sample_candidates_with_view,
     symmetric_rotation_angle,
 )
+from grim.candidates.seen_space import SeenSpace, hidden_frames  # noqa: E402
 from grim.gripper import DEFAULT_GRIPPER, GripperModel, acronym_to_internal  # noqa: E402
 from grim.types import FeatureCloud, GraspSet  # noqa: E402
 
@@ -419,6 +426,24 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def _unseen_free(cloud: FeatureCloud, camera: np.ndarray | None) -> Callable[[GraspSet], float]:
+    """The share of a set's grasps that stay out of the space ``camera`` did not see (nan
+    without a camera or grasps)."""
+    if camera is None:
+        return lambda gs: float("nan")
+    cfg = SamplerConfig()
+    pts = cloud.points.astype(np.float64)
+    seen = SeenSpace.build(pts, camera, pts.mean(axis=0), cfg)
+
+    def free(gs: GraspSet) -> float:
+        if len(gs) == 0:
+            return float("nan")
+        hidden = hidden_frames(seen, gs.rotations, gs.translations, gs.widths, DEFAULT_GRIPPER, cfg)
+        return float(1.0 - hidden.mean())
+
+    return free
+
+
 def section_real_views(args: argparse.Namespace) -> dict:
     from tests.fixtures import load_script
 
@@ -430,16 +455,21 @@ def section_real_views(args: argparse.Namespace) -> dict:
             pick = np.random.default_rng(0).choice(len(cloud), args.real_points, replace=False)
             cloud = cloud.subset(np.sort(pick))
         row: dict = {"view": view.name, "points": len(cloud)}
+        free = _unseen_free(cloud, view.viewpoint)
         if view.viewpoint is not None:
             gs, t = timed(
                 lambda c=cloud, v=view: sample_candidates(
                     c, n_candidates=args.candidates, viewpoint=v.viewpoint
                 )
             )
-            row["with_camera"] = {"n": len(gs), "cpu_s": t}
+            row["with_camera"] = {"n": len(gs), "cpu_s": t, "free": free(gs)}
         t0 = time.process_time()
         gs, est = sample_candidates_with_view(cloud, n_candidates=args.candidates)
-        row["without"] = {"n": len(gs), "cpu_s": time.process_time() - t0}
+        row["without"] = {"n": len(gs), "cpu_s": time.process_time() - t0, "free": free(gs)}
+        gs, t = timed(
+            lambda c=cloud: sample_candidates(c, n_candidates=args.candidates, config=PAIRS_ONLY)
+        )
+        row["pairs"] = {"n": len(gs), "cpu_s": t, "free": free(gs)}
         row["estimated"] = est is not None
         if est is not None:
             row["visible"] = est.visible
@@ -556,6 +586,12 @@ def print_real(res: dict) -> None:
     print(f"fused cloud ({f['points']} points), default: {f['n']} candidates, {f['cpu_s']:.2f} s")
 
 
+def _free_cell(run: dict | None) -> str:
+    if run is None or not math.isfinite(run.get("free", float("nan"))):
+        return "-"
+    return f"{run['free']:.2f}"
+
+
 def _real_view_cells(r: dict) -> list[str]:
     cam = r.get("with_camera")
     return [
@@ -563,9 +599,14 @@ def _real_view_cells(r: dict) -> list[str]:
         str(r["points"]),
         "-" if cam is None else str(cam["n"]),
         "-" if cam is None else f"{cam['cpu_s']:.2f}",
+        _free_cell(cam),
         str(r["without"]["n"]),
         f"{r['without']['cpu_s']:.2f}",
+        _free_cell(r["without"]),
+        str(r["pairs"]["n"]),
+        _free_cell(r["pairs"]),
         "yes" if r["estimated"] else "no",
+        f"{r['visible']:.3f}" if "visible" in r else "-",
         f"{r['angle_deg']:.1f}" if "angle_deg" in r else "-",
     ]
 
@@ -575,9 +616,14 @@ REAL_VIEW_HEAD = [
     "points",
     "n, camera",
     "CPU s",
+    "free",
     "n, no camera",
     "CPU s",
+    "free",
+    "n, pairs only",
+    "free",
     "estimated",
+    "seen",
     "angle °",
 ]
 
@@ -588,7 +634,7 @@ def print_real_views(res: dict) -> None:
         "camera and without one (default: camera estimated); angle = estimated vs true "
         "viewing direction"
     )
-    widths = (24, 7, 10, 7, 13, 7, 10, 8)
+    widths = (24, 7, 10, 7, 6, 13, 7, 6, 14, 6, 10, 7, 8)
     print("".join(f"{h:<{w}}" for h, w in zip(REAL_VIEW_HEAD, widths, strict=True)))
     for r in res["views"]:
         cells = _real_view_cells(r)
@@ -603,9 +649,11 @@ def markdown_real_views(res: dict) -> str:
         f"Every real single view of `benchmarks/real_views.py`, subsampled to {res['points']} "
         "points (seeded), 500 candidates asked: with the true camera where it is known, and "
         "without one (the default then estimates the camera, `estimate_viewpoint`); angle = "
-        "the estimated viewing direction's angle from the true one's. A camera was estimated "
-        f"on {estimated} of {len(views)} views; {full} of {len(views)} give at least 300 "
-        "candidates without a camera."
+        "the estimated viewing direction's angle from the true one's; seen = the share of the "
+        "cloud the estimated camera sees (the threshold is 0.93); free = the share of the "
+        "candidates that stay out of the space the true camera did not see. A camera was "
+        f"estimated on {estimated} of {len(views)} views; {full} of {len(views)} give at least "
+        "300 candidates without a camera."
     )
     rows = [_real_view_cells(r) for r in views]
     return intro + "\n\n" + _md_table(REAL_VIEW_HEAD, rows)

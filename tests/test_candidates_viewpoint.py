@@ -1,9 +1,9 @@
 """grim/candidates/viewpoint.py: the camera of a single-view cloud, estimated from the cloud.
 
 On the real single views of ``../shared/data`` (``benchmarks/real_views.py``) the estimate
-lands near the true camera direction where that is known; on the fused TaskGrasp scan and on
-a complete sampled mesh there is none; and the sampler, given no viewpoint, fills the set on
-the views it finds a camera for. The views are subsampled (seeded) to keep the file quick.
+lands near the true camera direction where that is known; on clouds fused from views around
+an object (rendered ACRONYM views) and on a complete sampled mesh there is none; and the
+sampler, given no viewpoint, fills the set on the views it finds a camera for. The views are subsampled (seeded) to keep the file quick.
 """
 
 from __future__ import annotations
@@ -72,6 +72,8 @@ ESTIMATED = (
     "realsense/mug_1",
     "realsense/pan_1",
     "graspnet/object_1",
+    "graspnet/object_3",
+    "graspnet/object_9",
     "graspnet/object_39",
 )
 """Views whose true camera is known and whose estimate lands within ``MAX_ANGLE_DEG``."""
@@ -85,14 +87,50 @@ def test_the_estimate_points_at_the_true_camera(real_views: _Views, name: str) -
     assert est is not None, name
     centroid = cloud.points.mean(axis=0)
     assert _angle_deg(est.direction, view.viewpoint - centroid) < MAX_ANGLE_DEG
-    assert est.visible >= 0.99
+    assert est.visible >= 0.93
     assert _angle_deg(est.direction, est.centre - centroid) < 1.0
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_the_fused_scan_is_no_single_view(mug_scan: Any, seed: int) -> None:
-    fused = np.load(mug_scan / "fused_pc_clean.npy", allow_pickle=False)[:, :3]
+@pytest.fixture(scope="module")
+def acronym_views(shared_data: Any) -> dict[float, tuple[np.ndarray, np.ndarray]]:
+    """Rendered single views (points, camera centre) of the ACRONYM mug by azimuth."""
+    bench = load_script("benchmarks/bench_sampler.py")
+    mesh, _ = bench.load_acronym(shared_data / "acronym")
+    out = {}
+    for az in (0.0, 90.0, 120.0, 240.0):
+        cloud, camera = bench.rendered_view(mesh, az, 35.0)
+        out[az] = (cloud.points, camera)
+    return out
+
+
+@pytest.mark.parametrize("azimuths", [(0.0, 90.0), (0.0, 120.0, 240.0)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_views_fused_around_an_object_are_no_single_view(
+    acronym_views: dict, azimuths: tuple[float, ...], seed: int
+) -> None:
+    fused = np.concatenate([acronym_views[a][0] for a in azimuths])
     assert estimate_viewpoint(fused, seed=seed) is None
+
+
+def test_one_rendered_view_is_recognised_from_its_camera(acronym_views: dict) -> None:
+    pts, camera = acronym_views[0.0]
+    est = estimate_viewpoint(pts)
+    assert est is not None
+    assert _angle_deg(est.direction, camera - pts.mean(axis=0)) < MAX_ANGLE_DEG
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_one_sided_fused_scan_is_taken_for_one_view_and_fills_its_set(
+    mug_scan: Any, seed: int
+) -> None:
+    """TaskGrasp's 018_mug scan fuses three views from one side: 98 % of it is seen from one
+    camera. It counts as one view; its candidates then fill the set (without: ~100)."""
+    fused = np.load(mug_scan / "fused_pc_clean.npy", allow_pickle=False)[:, :3]
+    est = estimate_viewpoint(fused, seed=seed)
+    assert est is not None and est.visible < 0.99
+    if seed == 0:
+        grasps = sample_candidates(FeatureCloud(points=fused), n_candidates=500)
+        assert len(grasps) >= 300
 
 
 def test_a_complete_sampled_mesh_is_no_single_view() -> None:
@@ -113,7 +151,9 @@ def test_a_single_view_of_a_box_is_recognised_from_its_camera() -> None:
     assert _angle_deg(est.direction, camera - seen.mean(axis=0)) < MAX_ANGLE_DEG
 
 
-@pytest.mark.parametrize("name", ["taskgrasp/018_mug/1", "realsense/mug_1", "graspnet/object_39"])
+@pytest.mark.parametrize(
+    "name", ["taskgrasp/018_mug/1", "realsense/mug_1", "graspnet/object_9", "graspnet/object_39"]
+)
 def test_without_a_viewpoint_the_sampler_fills_a_real_view(real_views: _Views, name: str) -> None:
     cloud = _subsample(real_views[name].cloud)
     grasps, est = sample_candidates_with_view(cloud, n_candidates=500)

@@ -51,8 +51,11 @@ def test_predict_frame_is_predict_on_the_image_featurized_target_from_the_camera
     # the same answer as predict with the camera as viewpoint, which the sampler uses
     same = grim.predict(lifted, "drink", viewpoint=frame.viewpoint)
     assert np.allclose(same.chosen.pose, pred.chosen.pose)
+    # without the camera the sampler estimates one from the cloud: not the frame's camera
     blind = grim.predict(lifted, "drink")
-    assert blind.viewpoint is None and blind.candidates is not None
+    assert blind.candidates is not None and blind.viewpoint_estimate is not None
+    assert np.array_equal(blind.viewpoint, blind.viewpoint_estimate.centre)
+    assert not np.array_equal(blind.viewpoint, frame.viewpoint)
     assert pred.candidates is not None
     assert not np.array_equal(blind.candidates.translations, pred.candidates.translations)
     # the grasp is at the target, and the extra stages are timed inside the total

@@ -12,6 +12,10 @@ sees the whole cloud; their mean, the centre of that cone, is the estimated view
 An orthographic view cannot tell the camera's distance, and a real view is a perspective one:
 the centre is the one of a few typical RGB-D working distances along the cap's centre and its
 best directions from which (in perspective) most of the cloud is seen, and that share decides.
+The default threshold, 93 %, is what real single views need (flying pixels, grazing rims: the
+TaskGrasp demo pan is seen 94 % from its best camera); clouds fused from views 90 degrees or
+more apart stay below 89 %, and a cloud taken for one view by mistake only gains one-face
+grasps kept in front of its surfaces (docs/benchmarks/sampler.md).
 """
 
 from __future__ import annotations
@@ -122,7 +126,7 @@ def estimate_viewpoint(
     seed: int = 0,
     max_points: int = 3000,
     n_directions: int = 400,
-    min_visible: float = 0.99,
+    min_visible: float = 0.93,
     slack: float = 0.005,
     tolerance: float = 0.01,
     distances: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7),
