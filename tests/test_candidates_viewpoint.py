@@ -119,6 +119,37 @@ def test_one_rendered_view_is_recognised_from_its_camera(acronym_views: dict) ->
     assert _angle_deg(est.direction, camera - pts.mean(axis=0)) < MAX_ANGLE_DEG
 
 
+@pytest.mark.parametrize("name", ["graspnet/object_6", "graspnet/object_27", "graspnet/object_52"])
+def test_a_cloud_in_its_cameras_frame_gets_the_origin(real_views: _Views, name: str) -> None:
+    """GraspNet's objects are in the camera's frame. Searched over directions, objects 6 and
+    27 (thin shells, seen as whole from both sides) were given the back (170 and 161 degrees
+    off) and object 52 no camera; the origin is the true camera."""
+    view = real_views[name]
+    assert np.array_equal(view.viewpoint, np.zeros(3))
+    cloud = _subsample(view.cloud)
+    est = estimate_viewpoint(cloud.points)
+    assert est is not None and np.array_equal(est.centre, np.zeros(3))
+    assert "frame's origin" in est.reason
+    searched = estimate_viewpoint(cloud.points, prefer_origin=False)
+    assert searched is None or not np.array_equal(searched.centre, np.zeros(3))
+
+
+def test_the_origin_is_not_taken_from_inside_the_cloud_or_where_it_sees_too_little(
+    real_views: _Views,
+) -> None:
+    """A single view centred on the origin (the origin inside it) and a view in a robot's
+    frame (TaskGrasp: the origin 0.44 m away sees 81 % of it) get the searched camera."""
+    view = real_views["taskgrasp/018_mug/0"]
+    cloud = _subsample(view.cloud)
+    est = estimate_viewpoint(cloud.points)
+    assert est is not None and "frame's origin" not in est.reason
+    centred = cloud.points - cloud.points.mean(axis=0)
+    moved = estimate_viewpoint(centred)
+    assert moved is not None and "frame's origin" not in moved.reason
+    camera = view.viewpoint - cloud.points.mean(axis=0)
+    assert _angle_deg(moved.direction, camera) < MAX_ANGLE_DEG
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_the_one_sided_fused_scan_is_taken_for_one_view_and_fills_its_set(
     mug_scan: Any, seed: int
@@ -190,6 +221,7 @@ def test_the_estimate_is_deterministic_for_a_seed(real_views: _Views) -> None:
         ({"points": np.zeros((20, 3)), "distances": ()}, "distances"),
         ({"points": np.zeros((20, 3)), "seed": 1.5}, "seed"),
         ({"points": np.zeros((20, 3)), "n_directions": 3}, "n_directions"),
+        ({"points": np.zeros((20, 3)), "prefer_origin": 1}, "prefer_origin"),
     ],
 )
 def test_bad_inputs_are_refused_with_the_reason(kwargs: dict[str, Any], match: str) -> None:

@@ -16,6 +16,11 @@ The default threshold, 93 %, is what real single views need (flying pixels, graz
 TaskGrasp demo pan is seen 94 % from its best camera); clouds fused from views 90 degrees or
 more apart stay below 89 %, and a cloud taken for one view by mistake only gains one-face
 grasps kept in front of its surfaces (docs/benchmarks/sampler.md).
+
+A cloud straight from a depth camera is usually in that camera's frame (Open3D's RGB-D clouds,
+ROS optical frames, GraspNet's captures): when the frame's origin lies outside the cloud and
+sees at least as much of it as the threshold asks, the origin is the estimate. That also settles
+the one thing the directions cannot: from which of a thin shell's two sides it was seen.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ class ViewpointEstimate:
         visible: share in [0, 1] of the (subsampled) points that no nearer point hides when the
             cloud is seen from ``direction`` -- near 1 for a single view.
         cone_deg: half-angle (degrees) of the cone of directions that see the cloud as well as
-            the best one (up to the slack): how loosely the direction is pinned down.
+            the best one (up to the slack): how loosely the direction is pinned down; 0 when
+            the frame's origin was taken.
         reason: one line saying why the cloud was taken for a single view.
     """
 
@@ -131,6 +137,7 @@ def estimate_viewpoint(
     tolerance: float = 0.01,
     distances: tuple[float, ...] = (0.3, 0.4, 0.5, 0.7),
     n_refine: int = 8,
+    prefer_origin: bool = True,
 ) -> ViewpointEstimate | None:
     """The camera of ``points`` ``(N, 3)`` when they look like one depth view, else ``None``.
 
@@ -143,14 +150,19 @@ def estimate_viewpoint(
     grazing surfaces and flying pixels of one view stay within).
     Perspective cameras at each of ``distances`` (metres from the centroid, at least twice the
     cloud's radius) along the cap's centre and its ``n_refine`` best directions are then
-    tried; the best is the estimate when it sees at least ``min_visible`` of the points. The
-    same points and arguments give the same answer.
+    tried; the best is the estimate when it sees at least ``min_visible`` of the points.
+    With ``prefer_origin``, the frame's origin comes first: it is the estimate when it lies at
+    least twice the cloud's radius and at most ``ORIGIN_MAX_DISTANCE`` from the centroid and
+    sees at least ``min_visible`` of the points in perspective. The same points and arguments
+    give the same answer.
 
     Raises:
         InputError: ``points`` is not a finite ``(N, 3)`` array, or an argument is out of range.
     """
     pts = as_array(points, "points", shape=(None, 3))
     _check_arguments(seed, max_points, n_directions, min_visible, slack, tolerance, distances)
+    if not isinstance(prefer_origin, bool):
+        raise InputError(f"prefer_origin: must be True or False, got {prefer_origin!r}")
     if len(pts) < 10:
         return None
     if len(pts) > max_points:
@@ -162,6 +174,10 @@ def estimate_viewpoint(
     if spacing <= 0.0 or radius <= 0.0:
         return None
     cell = 2.0 * spacing
+    if prefer_origin:
+        at_origin = _origin_estimate(pts, radius, cell, tolerance, min_visible)
+        if at_origin is not None:
+            return at_origin
     dirs = _fibonacci_sphere(n_directions)
     shares = visible_shares(pts, dirs, cell, tolerance)
     lead = dirs[int(np.argmax(shares))]
@@ -195,6 +211,31 @@ def estimate_viewpoint(
         f"{slack:.1%} of the best share on its side"
     )
     return ViewpointEstimate(centre, direction, visible, cone, reason)
+
+
+ORIGIN_MAX_DISTANCE = 3.0
+"""Metres: the farthest the frame's origin may lie from the centroid to be taken for the camera
+(beyond any RGB-D working range)."""
+
+
+def _origin_estimate(
+    pts: np.ndarray, radius: float, cell: float, tolerance: float, min_visible: float
+) -> ViewpointEstimate | None:
+    """The frame's origin as the camera, when it lies outside the cloud at a camera's range
+    and sees at least ``min_visible`` of it in perspective; else ``None``."""
+    centroid = pts.mean(axis=0)
+    dist = float(np.linalg.norm(centroid))
+    if not 2.0 * radius <= dist <= ORIGIN_MAX_DISTANCE:
+        return None
+    share = float(perspective_shares(pts, np.zeros((1, 3)), cell, tolerance)[0])
+    if share < min_visible:
+        return None
+    reason = (
+        f"{share:.1%} of the cloud lies in front seen from the frame's origin, {dist:.2f} m "
+        f"away (single-view threshold {min_visible:.0%}): the cloud is taken to be in its "
+        "camera's frame"
+    )
+    return ViewpointEstimate(np.zeros(3), -centroid / dist, share, 0.0, reason)
 
 
 def _bulge(centred: np.ndarray, direction: np.ndarray) -> float:
