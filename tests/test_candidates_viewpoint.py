@@ -9,6 +9,7 @@ sampler, given no viewpoint, fills the set on the views it finds a camera for. T
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -63,14 +64,14 @@ def real_views(shared_data: object) -> _Views:
     return _Views()
 
 
-# Where the estimator finds a camera today (docs/benchmarks/sampler.md, real views): a view
-# missing here gets none and keeps the contact pairs only.
+# Where the estimator finds a camera today (docs/benchmarks/sampler.md, real views). Not here:
+# graspnet object 23 (55 degrees off), RealSense pan_1 and spat_1 (a pan seen from above is
+# concave and a whisk is wire: the rim test picks their back).
 ESTIMATED = (
     "taskgrasp/018_mug/0",
     "taskgrasp/018_mug/1",
     "taskgrasp/018_mug/2",
     "realsense/mug_1",
-    "realsense/pan_1",
     "graspnet/object_1",
     "graspnet/object_3",
     "graspnet/object_9",
@@ -121,9 +122,8 @@ def test_one_rendered_view_is_recognised_from_its_camera(acronym_views: dict) ->
 
 @pytest.mark.parametrize("name", ["graspnet/object_6", "graspnet/object_27", "graspnet/object_52"])
 def test_a_cloud_in_its_cameras_frame_gets_the_origin(real_views: _Views, name: str) -> None:
-    """GraspNet's objects are in the camera's frame. Searched over directions, objects 6 and
-    27 (thin shells, seen as whole from both sides) were given the back (170 and 161 degrees
-    off) and object 52 no camera; the origin is the true camera."""
+    """GraspNet's objects are in the camera's frame: the origin is the true camera (searched
+    over directions, object 52 flickers about the threshold, 91-95 %, with the subsample)."""
     view = real_views[name]
     assert np.array_equal(view.viewpoint, np.zeros(3))
     cloud = _subsample(view.cloud)
@@ -131,7 +131,33 @@ def test_a_cloud_in_its_cameras_frame_gets_the_origin(real_views: _Views, name: 
     assert est is not None and np.array_equal(est.centre, np.zeros(3))
     assert "frame's origin" in est.reason
     searched = estimate_viewpoint(cloud.points, prefer_origin=False)
-    assert searched is None or not np.array_equal(searched.centre, np.zeros(3))
+    assert searched is None or "frame's origin" not in searched.reason
+
+
+@pytest.mark.parametrize("scene", ["hammer_and_wrench", "mug_and_bowl", "power_drill"])
+def test_a_view_in_the_world_frame_is_seen_from_the_side_its_rim_turns_towards(
+    scene: str,
+) -> None:
+    """The example scenes' targets are in a world frame, their camera away from the origin.
+    Both sides of these views hide nothing; the depth-vs-radius correlation used before put
+    the camera behind the hammer, the mug and the drill (165-173 degrees off)."""
+    from grim.io import load_scene_folder
+
+    frame = load_scene_folder(Path(__file__).resolve().parents[1] / "examples" / "scenes" / scene)
+    pts = frame.target.points
+    est = estimate_viewpoint(pts)
+    assert est is not None and "frame's origin" not in est.reason
+    assert _angle_deg(est.direction, frame.viewpoint - pts.mean(axis=0)) < MAX_ANGLE_DEG
+
+
+@pytest.mark.parametrize("name", ["graspnet/object_6", "graspnet/object_27"])
+def test_without_the_origin_the_search_finds_the_camera_side_of_a_thin_shell(
+    real_views: _Views, name: str
+) -> None:
+    cloud = _subsample(real_views[name].cloud)
+    est = estimate_viewpoint(cloud.points, prefer_origin=False)
+    assert est is not None
+    assert _angle_deg(est.direction, -cloud.points.mean(axis=0)) < MAX_ANGLE_DEG
 
 
 def test_the_origin_is_not_taken_from_inside_the_cloud_or_where_it_sees_too_little(
