@@ -568,11 +568,12 @@ def test_asking_for_zero_candidates_adds_no_local_ones_either():
 
 
 @pytest.mark.slow
-def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candidates():
-    """The example scene's hammer, task "hammer", as the gallery asks it (shipped memory, real
-    models, features from the scene's own image, no viewpoint): G_S lands on the handle, but
-    the paper's candidates near it are few and the re-ranking picks one on the head, 25 cm
-    away. With the local candidates the chosen grasp is within 2 cm of G_S, on the handle."""
+def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_onto_the_handle():
+    """The example scene's hammer, task "hammer" (shipped memory, real models, features from
+    the scene's own image, no viewpoint): G_S lands on the handle, and so does the chosen
+    grasp, within 2 cm of it, with and without the local candidates. (While the estimated
+    camera sat behind the hammer, 166 degrees off, the paper's candidates near G_S were few
+    and its re-ranking picked one on the head, 25 cm away.)"""
     from fixtures.features import efficientnet, minilm
 
     from grim.features import featurize_cloud
@@ -595,10 +596,10 @@ def test_on_the_hammer_scene_the_chosen_grasp_follows_g_s_only_with_local_candid
     paper, local = preds[False], preds[True]
     np.testing.assert_array_equal(paper.transferred.pose, local.transferred.pose)
     assert part(local.transferred) == "handle"
-    dist = {on: grasp_error(p.chosen.pose, p.transferred.pose)[0] for on, p in preds.items()}
-    assert dist[False] > 0.02, "the paper's candidates should miss G_S here"
-    assert dist[True] < 0.02 and part(local.chosen) == "handle"
-    assert any("is a local candidate" in n for n in local.notes)
+    assert all("estimated the camera" in " ".join(p.notes) for p in preds.values())
+    for on, pred in preds.items():
+        assert grasp_error(pred.chosen.pose, pred.transferred.pose)[0] < 0.02, on
+        assert part(pred.chosen) == "handle", on
 
 
 @pytest.mark.slow
