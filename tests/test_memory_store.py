@@ -696,3 +696,75 @@ def test_a_write_failing_before_its_commit_leaves_no_staging_and_no_entry(tmp_pa
     staging = tmp_path / "staging"
     assert not staging.exists() or not any(staging.iterdir())
     assert store.verify(recover=False) == []
+
+
+# ---- the index's finiteness contract: checked when written, trusted when read ----------------
+
+
+def test_a_non_finite_vector_is_refused_when_it_would_be_written_to_the_index(tmp_path):
+    from grim.memory.index import IndexRow, assemble_index
+
+    nan = np.full(8, np.nan, dtype=np.float32)
+    row = IndexRow("a-1", "a", "t", "expert_demo", 1, "m", nan, None, None)
+    with pytest.raises(InputError, match="NaN or inf"):
+        assemble_index([row], 1)
+    store = MemoryStore(tmp_path)
+    store.add_many([make_entry(i) for i in range(3)])
+    raw = store_module.MemoryStore(tmp_path, create=False)._read_index_arrays(store.generation())
+    assert raw is not None
+    bad = dataclasses.replace(row, feature_model=str(raw["visual_model"]))
+    with pytest.raises(InputError, match="NaN or inf"):  # the append and patch paths
+        store_module._new_row_columns(raw, [bad])
+    with pytest.raises(InputError, match="NaN or inf"):
+        store_module._patch_arrays(raw, set(), [bad], 9)
+    # an entry whose stored vector is not finite is left out of a rebuilt index, with a warning
+    import hashlib
+    import io
+
+    d = tmp_path / "entries" / "mug-00000000"
+    with np.load(d / "rev-1.npz", allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    arrays["global_visual"] = np.full_like(arrays["global_visual"], np.inf)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    (d / "rev-1.npz").write_bytes(data)
+    meta = json.loads((d / "rev-1.json").read_text())
+    meta["arrays"].update(sha256=hashlib.sha256(data).hexdigest(), size=len(data))
+    (d / "rev-1.json").write_text(json.dumps(meta))
+    (tmp_path / "index.npz").unlink()
+    idx = MemoryStore(tmp_path, create=False).index()
+    assert "mug-00000000" not in idx.ids and len(idx) == 2
+    assert np.isfinite(idx.visual).all()
+
+
+def test_the_stored_index_skips_the_scan_but_a_callers_vectors_are_still_checked(
+    tmp_path, monkeypatch
+):
+    import grim.types
+    from grim.memory.index import StoredIndex
+
+    store = MemoryStore(tmp_path)
+    store.add_many([make_entry(i) for i in range(3)])
+    scans = []
+    real = grim.types.as_array
+    monkeypatch.setattr(grim.types, "as_array", lambda *a, **k: scans.append(a[1]) or real(*a, **k))
+    idx = MemoryStore(tmp_path, create=False).index()  # read back from index.npz
+    assert isinstance(idx, StoredIndex) and scans == []
+    assert not idx.visual.flags.writeable and not idx.task_embeddings.flags.writeable
+    nan = np.array(idx.visual, copy=True)
+    nan[0, 0] = np.nan
+    with pytest.raises(InputError, match="non-finite"):  # a writable array of the caller
+        dataclasses.replace(idx, visual=nan)
+    nan.flags.writeable = False
+    with pytest.raises(InputError, match="non-finite"):  # read-only float32 is no pass either
+        dataclasses.replace(idx, visual=nan)
+    with pytest.raises(InputError, match="non-finite"):
+        StoredIndex(**{**{f: getattr(idx, f) for f in idx.__dataclass_fields__}, "visual": nan})
+    from grim.memory.index import index_from_arrays
+
+    raw = store._read_index_arrays(store.generation())
+    assert raw is not None
+    with pytest.raises(InputError, match="non-finite"):  # unchecked arrays are scanned
+        index_from_arrays({**raw, "visual": nan})
+    assert "visual" in scans

@@ -9,6 +9,7 @@ stays usable and the odd entries are visible (:meth:`grim.memory.MemoryStore.ind
 
 from __future__ import annotations
 
+import threading
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,6 +20,15 @@ import numpy as np
 from grim.errors import InputError
 from grim.memory._codec import normalized
 from grim.types import MemoryEntry, MemoryIndex
+
+__all__ = [
+    "IndexRow",
+    "StoredIndex",
+    "assemble_index",
+    "check_finite_rows",
+    "index_from_arrays",
+    "index_from_entries",
+]
 
 ROW_OK, ROW_ABSENT, ROW_MISMATCH = 0, 1, 2
 """Per-row status of a vector in an assembled index: used, absent, or of another model."""
@@ -37,6 +47,47 @@ class IndexRow:
     visual: np.ndarray | None  # (D,) L2-normalised mean feature
     text_model: str | None
     text: np.ndarray | None  # (E,) L2-normalised task embedding
+
+
+_TRUST = threading.local()
+"""Set only while :func:`index_from_arrays` builds a :class:`StoredIndex` (per thread)."""
+
+
+class StoredIndex(MemoryIndex):
+    """A :class:`~grim.types.MemoryIndex` whose vectors were checked when they were written.
+
+    Every vector the store puts into an index file is checked finite and of the index's
+    dimension when it is written (:func:`assemble_index` and the store's append path call
+    :func:`check_finite_rows`), and a reader checks the files' shapes, dtypes and sizes, so the
+    index of a store is built without the finiteness scan of the
+    :class:`~grim.types.MemoryIndex` constructor: at 100k rows that scan reads the ~200 MB of
+    memory-mapped vectors, several times the cost of everything else a fresh process does.
+
+    The scan is skipped only for an index built by ``index_from_arrays(..., checked=True)``; any other
+    construction (a caller's ``StoredIndex(...)`` or ``dataclasses.replace``) gets the full
+    check of the base class, whatever arrays it is given.
+    """
+
+    def __post_init__(self) -> None:
+        if not getattr(_TRUST, "on", False):
+            super().__post_init__()
+            return
+        m = len(self.ids)
+        for name in ("object_names", "tasks", "sources"):
+            if len(getattr(self, name)) != m:
+                raise InputError(f"MemoryIndex.{name}: expected {m} items")
+        vis, emb = self.visual, self.task_embeddings
+        for what, a in (("visual", vis), ("task_embeddings", emb)):
+            if a.dtype != np.float32 or a.ndim != 2 or a.flags.writeable or a.shape[0] != m:
+                raise InputError(f"MemoryIndex.{what}: needs a read-only float32 ({m}, D) matrix")
+
+
+def check_finite_rows(mat: np.ndarray, what: str) -> None:
+    """Raise :class:`~grim.errors.InputError` when a vector about to enter an index is not
+    finite (the write-time half of :class:`StoredIndex`'s contract)."""
+    if mat.size and not np.isfinite(mat).all():
+        bad = int(np.count_nonzero(~np.isfinite(mat).all(axis=-1)))
+        raise InputError(f"index: {bad} {what} vector(s) hold NaN or inf")
 
 
 def row_from_entry(entry: MemoryEntry) -> IndexRow:
@@ -90,6 +141,7 @@ def assemble_index(
                 status[i] = ROW_OK
             elif k is not None:
                 status[i] = ROW_MISMATCH
+        check_finite_rows(mat, kind)
         out[kind] = mat
         out[f"{kind}_status"] = status
         out[f"{kind}_row_models"] = np.array([k[0] if k else "" for k in keys], dtype=str).reshape(
@@ -104,18 +156,45 @@ def assemble_index(
     return out, info
 
 
-def index_from_arrays(raw: dict[str, np.ndarray]) -> MemoryIndex:
-    """The :class:`~grim.types.MemoryIndex` of assembled index arrays."""
-    return MemoryIndex(
-        ids=tuple(map(str, raw["ids"].tolist())),  # tolist: one C loop (100k rows: ms)
-        object_names=tuple(map(str, raw["object_names"].tolist())),
-        tasks=tuple(map(str, raw["tasks"].tolist())),
-        sources=tuple(map(str, raw["sources"].tolist())),
-        visual=raw["visual"],
-        feature_model=str(raw["visual_model"]) or None,
-        task_embeddings=raw["text"],
-        text_model=str(raw["text_model"]) or None,
-    )
+def _readonly32(arr: np.ndarray) -> np.ndarray:
+    """``arr`` as a read-only float32 array: itself when it is one (a memory map), else a
+    private read-only copy (never a view of a buffer someone else may write)."""
+    if isinstance(arr, np.ndarray) and arr.dtype == np.float32 and not arr.flags.writeable:
+        return arr
+    out = np.array(arr, dtype=np.float32, copy=True)
+    out.flags.writeable = False
+    return out
+
+
+def _strings(col: np.ndarray) -> tuple[str, ...]:
+    return tuple(map(str, col.tolist()))  # tolist: one C loop (100k rows: ms)
+
+
+def index_from_arrays(raw: dict[str, np.ndarray], *, checked: bool = False) -> MemoryIndex:
+    """The :class:`StoredIndex` of assembled index arrays. ``checked=True`` says every vector
+    in them was checked finite when it was written (:func:`check_finite_rows`: the store's own
+    files, or :func:`assemble_index` just now), so the constructor's scan is skipped; by
+    default the vectors are scanned like any :class:`~grim.types.MemoryIndex`'s."""
+
+    def build() -> StoredIndex:
+        return StoredIndex(
+            ids=_strings(raw["ids"]),
+            object_names=_strings(raw["object_names"]),
+            tasks=_strings(raw["tasks"]),
+            sources=_strings(raw["sources"]),
+            visual=_readonly32(raw["visual"]),
+            feature_model=str(raw["visual_model"]) or None,
+            task_embeddings=_readonly32(raw["text"]),
+            text_model=str(raw["text_model"]) or None,
+        )
+
+    if not checked:
+        return build()
+    _TRUST.on = True
+    try:
+        return build()
+    finally:
+        _TRUST.on = False
 
 
 def index_from_entries(entries: Sequence[MemoryEntry]) -> MemoryIndex:
@@ -130,4 +209,4 @@ def index_from_entries(entries: Sequence[MemoryEntry]) -> MemoryIndex:
         dup = sorted({i for i in ids if ids.count(i) > 1})
         raise InputError(f"entries: duplicate ids {dup}")
     raw, _ = assemble_index([row_from_entry(e) for e in ents], 0)
-    return index_from_arrays(raw)
+    return index_from_arrays(raw, checked=True)  # assemble_index checked the vectors

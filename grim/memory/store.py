@@ -109,6 +109,7 @@ from grim.memory.index import (
     ROW_OK,
     IndexRow,
     assemble_index,
+    check_finite_rows,
     index_from_arrays,
     pick_model,
     row_from_entry,
@@ -226,8 +227,14 @@ def _assemble(
     rows: Sequence[IndexRow], generation: int
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """:func:`~grim.memory.index.assemble_index` with the rows sorted by id (``index.npz``
-    keeps them so, which :func:`_patch_arrays` relies on)."""
-    return assemble_index(sorted(rows, key=lambda r: r.id), generation)
+    keeps them so, which :func:`_patch_arrays` relies on), str columns as object arrays (like
+    those read back: a fixed-width column would truncate a longer string joined to it)."""
+    raw, info = assemble_index(sorted(rows, key=lambda r: r.id), generation)
+    for key in _TEXT_KEYS:
+        col = np.empty(len(raw[key]), dtype=object)
+        col[:] = raw[key].tolist()
+        raw[key] = col
+    return raw, info
 
 
 def _gaps(raw: dict[str, np.ndarray], kind: str) -> dict[str, str]:
@@ -298,56 +305,21 @@ def _patch_arrays(
     models; returns ``None`` otherwise (the caller then re-decides the majority from rows)."""
     if np.any(raw["visual_status"] == ROW_MISMATCH) or np.any(raw["text_status"] == ROW_MISMATCH):
         return None
-    keep = ~np.isin(raw["ids"], np.array(sorted(gone), dtype=str))
-    add: dict[str, list[Any]] = {k: [] for k in raw if k != "generation"}
-    for kind, model_attr, vec_attr in (
-        ("visual", "feature_model", "visual"),
-        ("text", "text_model", "text"),
-    ):
-        model, dim = str(raw[f"{kind}_model"]), raw[kind].shape[1]
-        for r in new_rows:
-            vec = getattr(r, vec_attr)
-            if vec is None:
-                add[kind].append(np.zeros(dim, dtype=np.float32))
-                add[f"{kind}_status"].append(ROW_ABSENT)
-                add[f"{kind}_row_models"].append("")
-                add[f"{kind}_row_dims"].append(0)
-            elif model and getattr(r, model_attr) == model and len(vec) == dim:
-                add[kind].append(vec.astype(np.float32))
-                add[f"{kind}_status"].append(ROW_OK)
-                add[f"{kind}_row_models"].append(model)
-                add[f"{kind}_row_dims"].append(dim)
-            else:
-                return None
-        add[f"{kind}_model"] = []
+    new = _new_row_columns(raw, new_rows)  # checks the new vectors finite
+    if new is None:
+        return None
+    keep = _not_in(raw["ids"], gone) if gone else np.ones(len(raw["ids"]), dtype=bool)
+    for kind in ("visual", "text"):
         if (
-            model
+            str(raw[f"{kind}_model"])
             and not np.any(raw[f"{kind}_status"][keep] == ROW_OK)
-            and not any(s == ROW_OK for s in add[f"{kind}_status"])
+            and not np.any(new[f"{kind}_status"] == ROW_OK)
         ):
             return None  # the last row of the index's model is gone
-    for r in new_rows:
-        add["ids"].append(r.id)
-        add["object_names"].append(r.object_name)
-        add["tasks"].append(r.task)
-        add["sources"].append(r.source)
-        add["revisions"].append(r.revision)
-    out: dict[str, np.ndarray] = {"generation": np.array(generation, dtype=np.int64)}
-    for k, old in raw.items():
-        if k in ("generation", "visual_model", "text_model"):
-            if k != "generation":
-                out[k] = old
-            continue
-        new = np.array(add[k], dtype=old.dtype if old.dtype.kind != "U" else str)
-        if old.ndim == 2:
-            new = new.reshape(len(new_rows), old.shape[1])
-        out[k] = np.concatenate([old[keep], new]) if len(new) else old[keep]
-        if out[k].dtype.kind == "U":
-            out[k] = out[k].astype(str)
+    out = _concat(_take(raw, keep), new)
     order = np.argsort(out["ids"], kind="stable")
-    for k in out:
-        if k not in ("generation", "visual_model", "text_model"):
-            out[k] = out[k][order]
+    out = {k: (v if k in _SCALAR_KEYS else v[order]) for k, v in out.items()}
+    out["generation"] = np.array(generation, dtype=np.int64)
     return out
 
 
@@ -480,12 +452,14 @@ def _new_row_columns(
     out: dict[str, np.ndarray] = {}
     for k, vals in add.items():
         old = like[k]
-        if old.dtype == object:
+        if old.dtype.kind in "OU":  # str columns: objects (a fixed width would truncate)
             col = np.empty(len(vals), dtype=object)
             col[:] = vals
         else:
             col = np.array(vals, dtype=old.dtype)
         out[k] = col.reshape(len(new_rows), *old.shape[1:])
+    for kind in ("visual", "text"):
+        check_finite_rows(out[kind], kind)  # the write-time half of StoredIndex's contract
     return out
 
 
@@ -494,11 +468,15 @@ def _take(raw: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]
 
 
 def _concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {
-        k: (v if k in _SCALAR_KEYS else np.concatenate([v, b[k]]).astype(v.dtype))
-        for k, v in a.items()
-        if k in _SCALAR_KEYS or k in b
-    }
+    out = {}
+    for k, v in a.items():
+        if k in _SCALAR_KEYS:
+            out[k] = v
+        elif k in b:
+            both = [v, b[k]]
+            text = any(x.dtype.kind in "OU" for x in both)  # str columns stay objects
+            out[k] = np.concatenate(both, dtype=object if text else v.dtype)
+    return out
 
 
 def _not_in(ids: np.ndarray, drop: set[str]) -> np.ndarray:
@@ -1344,6 +1322,8 @@ class MemoryStore:
         for name, arr in (("global_visual", vis), ("task_embedding", emb)):
             if arr is not None and (arr.ndim != 1 or arr.dtype.kind != "f" or not arr.size):
                 raise MemoryStoreError(f"{where}: {name} must be a non-empty float vector")
+            if arr is not None and not np.isfinite(arr).all():  # skipped, not indexed
+                raise MemoryStoreError(f"{where}: {name} holds NaN or inf")
         return IndexRow(
             id=entry_id,
             object_name=meta["object_name"],
@@ -1555,13 +1535,13 @@ class MemoryStore:
                         idx = self._checked_index(raw)
                         if raw is None or idx is None:
                             raw = self._write_index(self._rows(), gen)
-                            idx = index_from_arrays(raw)
+                            idx = index_from_arrays(raw, checked=True)
                 except OSError as exc:  # a read-only store: build in memory only
                     if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
                         raise
                     gen = self.generation()
                     raw, _ = _assemble(self._rows(), gen)
-                    idx = index_from_arrays(raw)
+                    idx = index_from_arrays(raw, checked=True)
             self._index_cache = (gen, idx, raw)
             return idx
 
@@ -1593,8 +1573,8 @@ class MemoryStore:
         (non-finite vectors, ...): then it is rebuilt from the entries."""
         if raw is None:
             return None
-        try:
-            return index_from_arrays(raw)
+        try:  # every vector in the index files was checked finite when it was written
+            return index_from_arrays(raw, checked=True)
         except Exception as exc:
             log.warning("%s: inconsistent index (%s); rebuilding", self.root, exc)
             self._parts = None
