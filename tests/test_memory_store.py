@@ -768,3 +768,25 @@ def test_the_stored_index_skips_the_scan_but_a_callers_vectors_are_still_checked
     with pytest.raises(InputError, match="non-finite"):  # unchecked arrays are scanned
         index_from_arrays({**raw, "visual": nan})
     assert "visual" in scans
+
+
+def test_packed_text_columns_unpack_exactly_and_refuse_bad_offsets():
+    def packed(strs, ends=None):
+        enc = [s.encode("utf-8") for s in strs]
+        blob = np.frombuffer(b"".join(enc), dtype=np.uint8)
+        return {"k_utf8": blob, "k_ends": np.cumsum([len(e) for e in enc], dtype=np.int64)}
+
+    cases = [[], [""], ["a", "", "é€ 杯", "", ""], ["mug-1", "pan-22"] * 500, ["x\x1fy", "z"]]
+    for strs in cases:
+        col = store_module._unpack_text(packed(strs), "k", len(strs))
+        assert col.dtype == object and col.tolist() == strs
+    split_char = packed(["é"])
+    split_char["k_ends"] = np.array([1, 2])  # an offset inside a two-byte character
+    with pytest.raises(ValueError):
+        store_module._unpack_text(split_char, "k", 2)
+    with pytest.raises(ValueError, match="offsets"):
+        store_module._unpack_text(packed(["ab", "c"]), "k", 3)
+    backwards = packed(["ab", "c"])
+    backwards["k_ends"] = np.array([3, 2])
+    with pytest.raises(ValueError, match="offsets"):
+        store_module._unpack_text(backwards, "k", 2)

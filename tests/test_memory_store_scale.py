@@ -406,3 +406,27 @@ def test_top_k_on_a_large_index_ranks_exactly_like_the_full_ranking():
         np.testing.assert_array_equal(top.rows, full.rows[:10])
         np.testing.assert_array_equal(top.joint, full.joint[:10])
         assert top.excluded == full.excluded and top.n_entries == m
+
+
+def test_find_with_a_delta_answers_from_the_name_columns_like_the_full_index(big):
+    store = MemoryStore(big, create=False)
+    store.add_many([small(i) for i in range(N_BIG, N_BIG + 30)])
+    store.delete(small(5).id)
+    store.correct(small(12).id, object_name="cup")
+    assert (big / "index-delta.npz").is_file()
+    fresh = MemoryStore(big, create=False)
+    got = fresh.find(object_contains="CU", task_contains="")
+    assert fresh._index_cache is None  # answered without building the index
+    idx = MemoryStore(big, create=False).index()
+    want = sorted(
+        eid for eid, o in zip(idx.ids, idx.object_names, strict=True) if "cu" in o.casefold()
+    )
+    assert got == want and small(12).id in got and small(5).id not in fresh.find()
+    assert fresh.find() == sorted(idx.ids) == store.ids()
+    assert fresh.find(object_contains="no such object") == []
+    # the merged index shares the store's vectors, read-only, instead of a second copy
+    raw = fresh._read_index_arrays(fresh.generation())
+    assert raw is not None and not raw["visual"].flags.writeable
+    full = fresh.index()
+    assert not full.visual.flags.writeable and not full.task_embeddings.flags.writeable
+    assert np.shares_memory(full.visual, fresh._index_cache[2]["visual"])  # type: ignore[index]

@@ -372,25 +372,26 @@ def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
     starts = np.r_[0, ends[:-1]] if len(ends) else ends
     if len(ends) != n or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
         raise ValueError(f"{key}: offsets do not match its {n} rows")
-    data = blob.tobytes()
-    text = data.decode("utf-8")
     col = np.empty(n, dtype=object)
-    lengths = ends - starts
-    width = int(lengths.max()) if n else 0
-    if len(text) == len(data) and 0 < width <= 64 and not np.any(blob == 0):
-        # short ASCII strings (ids, names, model ids): gather into a fixed-width block and let
-        # numpy make the str objects (a Python loop over 100k rows costs ~40 ms a column)
-        pos = starts[:, None] + np.arange(width)
-        inside = pos < ends[:, None]
-        block = np.where(inside, blob[np.minimum(pos, len(blob) - 1)], 0).astype(np.uint8)
-        col[:] = block.view(f"S{width}").ravel().astype(f"U{width}").tolist()
-    elif len(text) == len(data):  # ASCII: byte offsets are character offsets (one decode)
-        col[:] = [text[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
+    if not n:
+        return col
+    if not np.any(blob == _SEP):
+        # one separator byte between the rows, then one decode and one split, both in C (a
+        # Python loop over 100k rows costs ~40 ms a column). Text fields cannot hold control
+        # characters; were one there anyway, the loop below splits by the offsets instead.
+        # An offset inside a multi-byte character fails the decode, as a per-row decode would.
+        joined = np.insert(blob, ends[:-1], _SEP)
+        col[:] = joined.tobytes().decode("utf-8").split(chr(_SEP))
     else:
+        data = blob.tobytes()
         col[:] = [
             data[a:b].decode("utf-8") for a, b in zip(starts.tolist(), ends.tolist(), strict=True)
         ]
     return col
+
+
+_SEP = 0x1F
+"""The byte put between the rows of a packed text column to split it (ASCII unit separator)."""
 
 
 def _unpacked_index(npz: Any, *, external: bool = False) -> dict[str, np.ndarray]:
@@ -489,7 +490,8 @@ def _merge(
     """The index a base and its delta describe: base rows not removed or superseded by a delta
     row, in base order (sorted by id), then the delta's rows (sorted by id)."""
     drop = set(delta["ids"]) | set(delta["removed"])
-    kept = _take(base, _not_in(base["ids"], drop)) if drop else base
+    keep = _not_in(base["ids"], drop) if drop else None
+    kept = base if keep is None or keep.all() else _take(base, keep)  # appends: no copy
     out = _concat(kept, {k: v for k, v in delta.items() if k not in _SCALAR_KEYS})
     out["generation"] = np.array(generation, dtype=np.int64)
     return out
@@ -919,7 +921,12 @@ class MemoryStore:
         return isinstance(entry_id, str) and entry_id in self.ids()
 
     def _summary(self, d: Path, rev: int | None = None) -> EntrySummary:
-        head = self._head(d) if rev is None else rev
+        if rev is None:  # HEAD and the metadata are read, not looked up first (list: ~1k a call)
+            head = self._head_or_none(d)
+            if head is None:
+                raise MemoryStoreError(f"{d.parent.name}/{d.name}: no readable HEAD")
+        else:
+            head = rev
         return summary_from_meta(self._read_meta(d, head), f"{d.parent.name}/{d.name}")
 
     def summaries(
@@ -953,13 +960,35 @@ class MemoryStore:
     def find(self, *, object_contains: str = "", task_contains: str = "") -> list[str]:
         """Ids of the live entries whose object name and task contain the given texts (case-
         insensitive; empty matches all), sorted, answered from the index (no entry is read)."""
+        ids, objects, tasks = self._name_columns()
+        tests = []
+        for needle, col in (
+            (object_contains.casefold(), objects),
+            (task_contains.casefold(), tasks),
+        ):
+            if needle:  # one casefold per distinct name (a memory has few), then a lookup a row
+                hit = {v: needle in v.casefold() for v in set(col)}
+                tests.append(np.fromiter(map(hit.__getitem__, col), dtype=bool, count=len(col)))
+        keep = np.logical_and.reduce(tests) if tests else np.ones(len(ids), dtype=bool)
+        return sorted(ids[i] for i in np.flatnonzero(keep).tolist())
+
+    def _name_columns(self) -> tuple[Sequence[str], Sequence[str], Sequence[str]]:
+        """Ids, object names and tasks of the index rows, without its vectors when the index
+        is not in memory yet (a delta is then merged for these three columns only)."""
+        with self._rlock:
+            gen = self.generation()
+            cached = self._index_cache
+            if cached is None or cached[0] != gen:
+                parts = self._index_parts(gen)
+                if parts is not None:
+                    keys = ("ids", "object_names", "tasks")
+                    raw = {k: parts[0][k] for k in (*keys, "generation")}
+                    if parts[1] is not None:
+                        delta = {k: parts[1][k] for k in (*keys, "removed")}
+                        raw = _merge(raw, delta, gen)
+                    return raw["ids"].tolist(), raw["object_names"].tolist(), raw["tasks"].tolist()
         idx = self.index()
-        obj, task = object_contains.casefold(), task_contains.casefold()
-        return sorted(
-            eid
-            for eid, o, t in zip(idx.ids, idx.object_names, idx.tasks, strict=True)
-            if obj in o.casefold() and task in t.casefold()
-        )
+        return idx.ids, idx.object_names, idx.tasks
 
     def entries(
         self,
@@ -1427,6 +1456,8 @@ class MemoryStore:
         if parts is None:
             return None
         raw = parts[0] if parts[1] is None else _merge(parts[0], parts[1], generation)
+        for kind in _VECTOR_KEYS:  # ours alone: the index can share them (no read-only copy)
+            raw[kind].flags.writeable = False
         n = len(raw["ids"])
         if any(len(v) != n for k, v in raw.items() if k not in _SCALAR_KEYS):
             log.warning("%s: inconsistent index (column lengths); rebuilding", self.root)
