@@ -776,7 +776,8 @@ def test_packed_text_columns_unpack_exactly_and_refuse_bad_offsets():
         blob = np.frombuffer(b"".join(enc), dtype=np.uint8)
         return {"k_utf8": blob, "k_ends": np.cumsum([len(e) for e in enc], dtype=np.int64)}
 
-    cases = [[], [""], ["a", "", "é€ 杯", "", ""], ["mug-1", "pan-22"] * 500, ["x\x1fy", "z"]]
+    cases = [[], [""], ["", ""], ["a", "", "é€ 杯", "", ""], ["mug-1", "pan-22"] * 500]
+    cases += [["x\x1fy", "z"], ["bench-text"] * 300, ["é"] * 3, ["ab", "ab", "ac"], ["ab", "ba"]]
     for strs in cases:
         col = store_module._unpack_text(packed(strs), "k", len(strs))
         assert col.dtype == object and col.tolist() == strs

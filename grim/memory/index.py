@@ -166,7 +166,9 @@ def _readonly32(arr: np.ndarray) -> np.ndarray:
     return out
 
 
-def _strings(col: np.ndarray) -> tuple[str, ...]:
+def _strings(col: np.ndarray, checked: bool) -> tuple[str, ...]:
+    if checked and col.dtype == object:  # the store's columns hold str already
+        return tuple(col.tolist())
     return tuple(map(str, col.tolist()))  # tolist: one C loop (100k rows: ms)
 
 
@@ -178,10 +180,10 @@ def index_from_arrays(raw: dict[str, np.ndarray], *, checked: bool = False) -> M
 
     def build() -> StoredIndex:
         return StoredIndex(
-            ids=_strings(raw["ids"]),
-            object_names=_strings(raw["object_names"]),
-            tasks=_strings(raw["tasks"]),
-            sources=_strings(raw["sources"]),
+            ids=_strings(raw["ids"], checked),
+            object_names=_strings(raw["object_names"], checked),
+            tasks=_strings(raw["tasks"], checked),
+            sources=_strings(raw["sources"], checked),
             visual=_readonly32(raw["visual"]),
             feature_model=str(raw["visual_model"]) or None,
             task_embeddings=_readonly32(raw["text"]),

@@ -375,6 +375,10 @@ def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
     col = np.empty(n, dtype=object)
     if not n:
         return col
+    width = int(ends[0])
+    if width * n == len(blob) and (blob.reshape(n, width) == blob[:width]).all():
+        col[:] = blob[:width].tobytes().decode("utf-8")  # one value in every row (a source, a
+        return col  # model id): one str shared, no split
     if not np.any(blob == _SEP):
         # one separator byte between the rows, then one decode and one split, both in C (a
         # Python loop over 100k rows costs ~40 ms a column). Text fields cannot hold control
