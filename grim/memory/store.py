@@ -109,6 +109,7 @@ from grim.memory.index import (
     ROW_OK,
     IndexRow,
     assemble_index,
+    check_finite_rows,
     index_from_arrays,
     pick_model,
     row_from_entry,
@@ -226,8 +227,14 @@ def _assemble(
     rows: Sequence[IndexRow], generation: int
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """:func:`~grim.memory.index.assemble_index` with the rows sorted by id (``index.npz``
-    keeps them so, which :func:`_patch_arrays` relies on)."""
-    return assemble_index(sorted(rows, key=lambda r: r.id), generation)
+    keeps them so, which :func:`_patch_arrays` relies on), str columns as object arrays (like
+    those read back: a fixed-width column would truncate a longer string joined to it)."""
+    raw, info = assemble_index(sorted(rows, key=lambda r: r.id), generation)
+    for key in _TEXT_KEYS:
+        col = np.empty(len(raw[key]), dtype=object)
+        col[:] = raw[key].tolist()
+        raw[key] = col
+    return raw, info
 
 
 def _gaps(raw: dict[str, np.ndarray], kind: str) -> dict[str, str]:
@@ -298,56 +305,21 @@ def _patch_arrays(
     models; returns ``None`` otherwise (the caller then re-decides the majority from rows)."""
     if np.any(raw["visual_status"] == ROW_MISMATCH) or np.any(raw["text_status"] == ROW_MISMATCH):
         return None
-    keep = ~np.isin(raw["ids"], np.array(sorted(gone), dtype=str))
-    add: dict[str, list[Any]] = {k: [] for k in raw if k != "generation"}
-    for kind, model_attr, vec_attr in (
-        ("visual", "feature_model", "visual"),
-        ("text", "text_model", "text"),
-    ):
-        model, dim = str(raw[f"{kind}_model"]), raw[kind].shape[1]
-        for r in new_rows:
-            vec = getattr(r, vec_attr)
-            if vec is None:
-                add[kind].append(np.zeros(dim, dtype=np.float32))
-                add[f"{kind}_status"].append(ROW_ABSENT)
-                add[f"{kind}_row_models"].append("")
-                add[f"{kind}_row_dims"].append(0)
-            elif model and getattr(r, model_attr) == model and len(vec) == dim:
-                add[kind].append(vec.astype(np.float32))
-                add[f"{kind}_status"].append(ROW_OK)
-                add[f"{kind}_row_models"].append(model)
-                add[f"{kind}_row_dims"].append(dim)
-            else:
-                return None
-        add[f"{kind}_model"] = []
+    new = _new_row_columns(raw, new_rows)  # checks the new vectors finite
+    if new is None:
+        return None
+    keep = _not_in(raw["ids"], gone) if gone else np.ones(len(raw["ids"]), dtype=bool)
+    for kind in ("visual", "text"):
         if (
-            model
+            str(raw[f"{kind}_model"])
             and not np.any(raw[f"{kind}_status"][keep] == ROW_OK)
-            and not any(s == ROW_OK for s in add[f"{kind}_status"])
+            and not np.any(new[f"{kind}_status"] == ROW_OK)
         ):
             return None  # the last row of the index's model is gone
-    for r in new_rows:
-        add["ids"].append(r.id)
-        add["object_names"].append(r.object_name)
-        add["tasks"].append(r.task)
-        add["sources"].append(r.source)
-        add["revisions"].append(r.revision)
-    out: dict[str, np.ndarray] = {"generation": np.array(generation, dtype=np.int64)}
-    for k, old in raw.items():
-        if k in ("generation", "visual_model", "text_model"):
-            if k != "generation":
-                out[k] = old
-            continue
-        new = np.array(add[k], dtype=old.dtype if old.dtype.kind != "U" else str)
-        if old.ndim == 2:
-            new = new.reshape(len(new_rows), old.shape[1])
-        out[k] = np.concatenate([old[keep], new]) if len(new) else old[keep]
-        if out[k].dtype.kind == "U":
-            out[k] = out[k].astype(str)
+    out = _concat(_take(raw, keep), new)
     order = np.argsort(out["ids"], kind="stable")
-    for k in out:
-        if k not in ("generation", "visual_model", "text_model"):
-            out[k] = out[k][order]
+    out = {k: (v if k in _SCALAR_KEYS else v[order]) for k, v in out.items()}
+    out["generation"] = np.array(generation, dtype=np.int64)
     return out
 
 
@@ -400,25 +372,30 @@ def _unpack_text(npz: Any, key: str, n_rows: int | None) -> np.ndarray:
     starts = np.r_[0, ends[:-1]] if len(ends) else ends
     if len(ends) != n or np.any(ends < starts) or (len(ends) and ends[-1] != len(blob)):
         raise ValueError(f"{key}: offsets do not match its {n} rows")
-    data = blob.tobytes()
-    text = data.decode("utf-8")
     col = np.empty(n, dtype=object)
-    lengths = ends - starts
-    width = int(lengths.max()) if n else 0
-    if len(text) == len(data) and 0 < width <= 64 and not np.any(blob == 0):
-        # short ASCII strings (ids, names, model ids): gather into a fixed-width block and let
-        # numpy make the str objects (a Python loop over 100k rows costs ~40 ms a column)
-        pos = starts[:, None] + np.arange(width)
-        inside = pos < ends[:, None]
-        block = np.where(inside, blob[np.minimum(pos, len(blob) - 1)], 0).astype(np.uint8)
-        col[:] = block.view(f"S{width}").ravel().astype(f"U{width}").tolist()
-    elif len(text) == len(data):  # ASCII: byte offsets are character offsets (one decode)
-        col[:] = [text[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
+    if not n:
+        return col
+    width = int(ends[0])
+    if width * n == len(blob) and (blob.reshape(n, width) == blob[:width]).all():
+        col[:] = blob[:width].tobytes().decode("utf-8")  # one value in every row (a source, a
+        return col  # model id): one str shared, no split
+    if not np.any(blob == _SEP):
+        # one separator byte between the rows, then one decode and one split, both in C (a
+        # Python loop over 100k rows costs ~40 ms a column). Text fields cannot hold control
+        # characters; were one there anyway, the loop below splits by the offsets instead.
+        # An offset inside a multi-byte character fails the decode, as a per-row decode would.
+        joined = np.insert(blob, ends[:-1], _SEP)
+        col[:] = joined.tobytes().decode("utf-8").split(chr(_SEP))
     else:
+        data = blob.tobytes()
         col[:] = [
             data[a:b].decode("utf-8") for a, b in zip(starts.tolist(), ends.tolist(), strict=True)
         ]
     return col
+
+
+_SEP = 0x1F
+"""The byte put between the rows of a packed text column to split it (ASCII unit separator)."""
 
 
 def _unpacked_index(npz: Any, *, external: bool = False) -> dict[str, np.ndarray]:
@@ -480,12 +457,14 @@ def _new_row_columns(
     out: dict[str, np.ndarray] = {}
     for k, vals in add.items():
         old = like[k]
-        if old.dtype == object:
+        if old.dtype.kind in "OU":  # str columns: objects (a fixed width would truncate)
             col = np.empty(len(vals), dtype=object)
             col[:] = vals
         else:
             col = np.array(vals, dtype=old.dtype)
         out[k] = col.reshape(len(new_rows), *old.shape[1:])
+    for kind in ("visual", "text"):
+        check_finite_rows(out[kind], kind)  # the write-time half of StoredIndex's contract
     return out
 
 
@@ -494,11 +473,15 @@ def _take(raw: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]
 
 
 def _concat(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {
-        k: (v if k in _SCALAR_KEYS else np.concatenate([v, b[k]]).astype(v.dtype))
-        for k, v in a.items()
-        if k in _SCALAR_KEYS or k in b
-    }
+    out = {}
+    for k, v in a.items():
+        if k in _SCALAR_KEYS:
+            out[k] = v
+        elif k in b:
+            both = [v, b[k]]
+            text = any(x.dtype.kind in "OU" for x in both)  # str columns stay objects
+            out[k] = np.concatenate(both, dtype=object if text else v.dtype)
+    return out
 
 
 def _not_in(ids: np.ndarray, drop: set[str]) -> np.ndarray:
@@ -511,7 +494,8 @@ def _merge(
     """The index a base and its delta describe: base rows not removed or superseded by a delta
     row, in base order (sorted by id), then the delta's rows (sorted by id)."""
     drop = set(delta["ids"]) | set(delta["removed"])
-    kept = _take(base, _not_in(base["ids"], drop)) if drop else base
+    keep = _not_in(base["ids"], drop) if drop else None
+    kept = base if keep is None or keep.all() else _take(base, keep)  # appends: no copy
     out = _concat(kept, {k: v for k, v in delta.items() if k not in _SCALAR_KEYS})
     out["generation"] = np.array(generation, dtype=np.int64)
     return out
@@ -941,7 +925,12 @@ class MemoryStore:
         return isinstance(entry_id, str) and entry_id in self.ids()
 
     def _summary(self, d: Path, rev: int | None = None) -> EntrySummary:
-        head = self._head(d) if rev is None else rev
+        if rev is None:  # HEAD and the metadata are read, not looked up first (list: ~1k a call)
+            head = self._head_or_none(d)
+            if head is None:
+                raise MemoryStoreError(f"{d.parent.name}/{d.name}: no readable HEAD")
+        else:
+            head = rev
         return summary_from_meta(self._read_meta(d, head), f"{d.parent.name}/{d.name}")
 
     def summaries(
@@ -975,13 +964,35 @@ class MemoryStore:
     def find(self, *, object_contains: str = "", task_contains: str = "") -> list[str]:
         """Ids of the live entries whose object name and task contain the given texts (case-
         insensitive; empty matches all), sorted, answered from the index (no entry is read)."""
+        ids, objects, tasks = self._name_columns()
+        tests = []
+        for needle, col in (
+            (object_contains.casefold(), objects),
+            (task_contains.casefold(), tasks),
+        ):
+            if needle:  # one casefold per distinct name (a memory has few), then a lookup a row
+                hit = {v: needle in v.casefold() for v in set(col)}
+                tests.append(np.fromiter(map(hit.__getitem__, col), dtype=bool, count=len(col)))
+        keep = np.logical_and.reduce(tests) if tests else np.ones(len(ids), dtype=bool)
+        return sorted(ids[i] for i in np.flatnonzero(keep).tolist())
+
+    def _name_columns(self) -> tuple[Sequence[str], Sequence[str], Sequence[str]]:
+        """Ids, object names and tasks of the index rows, without its vectors when the index
+        is not in memory yet (a delta is then merged for these three columns only)."""
+        with self._rlock:
+            gen = self.generation()
+            cached = self._index_cache
+            if cached is None or cached[0] != gen:
+                parts = self._index_parts(gen)
+                if parts is not None:
+                    keys = ("ids", "object_names", "tasks")
+                    raw = {k: parts[0][k] for k in (*keys, "generation")}
+                    if parts[1] is not None:
+                        delta = {k: parts[1][k] for k in (*keys, "removed")}
+                        raw = _merge(raw, delta, gen)
+                    return raw["ids"].tolist(), raw["object_names"].tolist(), raw["tasks"].tolist()
         idx = self.index()
-        obj, task = object_contains.casefold(), task_contains.casefold()
-        return sorted(
-            eid
-            for eid, o, t in zip(idx.ids, idx.object_names, idx.tasks, strict=True)
-            if obj in o.casefold() and task in t.casefold()
-        )
+        return idx.ids, idx.object_names, idx.tasks
 
     def entries(
         self,
@@ -1344,6 +1355,8 @@ class MemoryStore:
         for name, arr in (("global_visual", vis), ("task_embedding", emb)):
             if arr is not None and (arr.ndim != 1 or arr.dtype.kind != "f" or not arr.size):
                 raise MemoryStoreError(f"{where}: {name} must be a non-empty float vector")
+            if arr is not None and not np.isfinite(arr).all():  # skipped, not indexed
+                raise MemoryStoreError(f"{where}: {name} holds NaN or inf")
         return IndexRow(
             id=entry_id,
             object_name=meta["object_name"],
@@ -1447,6 +1460,8 @@ class MemoryStore:
         if parts is None:
             return None
         raw = parts[0] if parts[1] is None else _merge(parts[0], parts[1], generation)
+        for kind in _VECTOR_KEYS:  # ours alone: the index can share them (no read-only copy)
+            raw[kind].flags.writeable = False
         n = len(raw["ids"])
         if any(len(v) != n for k, v in raw.items() if k not in _SCALAR_KEYS):
             log.warning("%s: inconsistent index (column lengths); rebuilding", self.root)
@@ -1555,13 +1570,13 @@ class MemoryStore:
                         idx = self._checked_index(raw)
                         if raw is None or idx is None:
                             raw = self._write_index(self._rows(), gen)
-                            idx = index_from_arrays(raw)
+                            idx = index_from_arrays(raw, checked=True)
                 except OSError as exc:  # a read-only store: build in memory only
                     if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
                         raise
                     gen = self.generation()
                     raw, _ = _assemble(self._rows(), gen)
-                    idx = index_from_arrays(raw)
+                    idx = index_from_arrays(raw, checked=True)
             self._index_cache = (gen, idx, raw)
             return idx
 
@@ -1593,8 +1608,8 @@ class MemoryStore:
         (non-finite vectors, ...): then it is rebuilt from the entries."""
         if raw is None:
             return None
-        try:
-            return index_from_arrays(raw)
+        try:  # every vector in the index files was checked finite when it was written
+            return index_from_arrays(raw, checked=True)
         except Exception as exc:
             log.warning("%s: inconsistent index (%s); rebuilding", self.root, exc)
             self._parts = None
