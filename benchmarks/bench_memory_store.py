@@ -236,7 +236,15 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         "write_store_mb": size / 1e6,
         "scale_store_mb": scale_size / 1e6,
         "rows": rows,
+        "load_average": list(os.getloadavg()),
     }
+
+
+def _verdict(value: float, target: str) -> str:
+    """``met`` or ``missed`` for a target written ``≥ N unit`` or ``≤ N unit``."""
+    op, number = target.split()[:2]
+    ok = value >= float(number) if op == "≥" else value <= float(number)
+    return "met" if ok else "missed"
 
 
 def write_doc(res: dict[str, object], cmd: str) -> None:
@@ -256,9 +264,17 @@ def write_doc(res: dict[str, object], cmd: str) -> None:
         "| | operation | value | unit | target |",
         "|---|---|---:|---|---|",
     ]
+    verdicts = []
     for section, name, value, unit, target in res["rows"]:  # type: ignore[attr-defined]
         lines.append(f"| {section} | {name} | {value:.2f} | {unit} | {target} |")
+        if target:
+            verdicts.append(f"{name}: {value:.2f} {unit} ({_verdict(value, target)} {target})")
+    load = ", ".join(f"{x:.1f}" for x in res.get("load_average", ()))  # type: ignore[attr-defined]
     lines += [
+        "",
+        f"Load average when the run ended: {load or 'unknown'}. Against the targets: "
+        + "; ".join(verdicts)
+        + ".",
         "",
         "What the rows show, and what they do not:",
         "",
