@@ -9,13 +9,12 @@ sampler, given no viewpoint, fills the set on the views it finds a camera for. T
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import trimesh
-from fixtures import load_script
+from fixtures import ROOT, load_script
 
 from grim.candidates import (
     SamplerConfig,
@@ -143,7 +142,7 @@ def test_a_view_in_the_world_frame_is_seen_from_the_side_its_rim_turns_towards(
     the camera behind the hammer, the mug and the drill (165-173 degrees off)."""
     from grim.io import load_scene_folder
 
-    frame = load_scene_folder(Path(__file__).resolve().parents[1] / "examples" / "scenes" / scene)
+    frame = load_scene_folder(ROOT / "examples" / "scenes" / scene)
     pts = frame.target.points
     est = estimate_viewpoint(pts)
     assert est is not None and "frame's origin" not in est.reason

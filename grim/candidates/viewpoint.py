@@ -168,7 +168,8 @@ def estimate_viewpoint(
     if len(pts) > max_points:
         pick = np.random.default_rng(seed).choice(len(pts), size=max_points, replace=False)
         pts = pts[np.sort(pick)]
-    spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
+    tree = cKDTree(pts)  # the spacing here, the rim's neighbours below
+    spacing = float(np.median(tree.query(pts, k=2)[0][:, 1]))
     centred = pts - pts.mean(axis=0)
     radius = float(np.max(np.linalg.norm(centred, axis=1)))
     if spacing <= 0.0 or radius <= 0.0:
@@ -186,7 +187,7 @@ def estimate_viewpoint(
     # which the cloud's rim turns (a camera sees the near side of convex objects).
     other = -lead
     gap = float(shares.max()) - float(visible_shares(pts, other[None], cell, tolerance)[0])
-    if gap <= slack and _rim_turn(centred, lead) < 0.0:
+    if gap <= slack and _rim_turn(pts, tree, lead) < 0.0:
         lead = other
     side = dirs @ lead > 0
     cap = dirs[side & (shares >= float(shares[side].max()) - slack)]
@@ -238,18 +239,19 @@ def _origin_estimate(
     return ViewpointEstimate(np.zeros(3), -centroid / dist, share, 0.0, reason)
 
 
-def _rim_turn(centred: np.ndarray, direction: np.ndarray, k: int = 16) -> float:
+def _rim_turn(pts: np.ndarray, tree: cKDTree, direction: np.ndarray, k: int = 16) -> float:
     """Mean offset along ``direction`` from each point to the centroid of its ``k`` nearest
-    neighbours: positive when the cloud's rim turns away from ``direction``.
+    neighbours (``tree`` holds ``pts``): positive when the cloud's rim turns away from
+    ``direction``.
 
     A camera sees the near side of a convex object and loses it where the surface turns away:
     at the rim of the view a point's neighbours lie nearer the camera than it (inside the view
-    the offset is second order). Of 23 real views with known cameras, the side this picks is
-    the camera's on 21 (a pan seen from above, concave, and a wire whisk are the misses; the
-    depth-vs-radius correlation used before was right on 17).
+    the offset is second order). Concave views (a pan seen from above) fool it; how often it
+    picks the camera's side, against the depth-vs-radius correlation used before, is in
+    docs/benchmarks/sampler.md.
     """
-    _, idx = cKDTree(centred).query(centred, k=min(k, len(centred)))
-    return float(((centred[idx].mean(axis=1) - centred) @ direction).mean())
+    _, idx = tree.query(pts, k=min(k, len(pts)))
+    return float(((pts[idx].mean(axis=1) - pts) @ direction).mean())
 
 
 def _check_arguments(
