@@ -105,6 +105,23 @@ def test_new_ids_are_unique_and_named_after_the_object(tmp_path):
     assert all(i.startswith("coffee-mug-") and len(i) == len("coffee-mug-") + 8 for i in ids)
 
 
+def test_new_ids_with_a_task_read_like_the_shipped_ones_and_count_up(tmp_path):
+    store = MemoryStore(tmp_path)
+    got = []
+    for k in range(3):
+        eid = store.new_id("Coffee Mug!", "drink from the mug")
+        store.add(make_entry(k, entry_id=eid))
+        got.append(eid)
+    assert got == [
+        "coffee-mug-drink-from-the-mug",
+        "coffee-mug-drink-from-the-mug-2",
+        "coffee-mug-drink-from-the-mug-3",
+    ]
+    store.delete(got[0])  # an id in the trash is not reused (a restore must not collide)
+    assert store.new_id("coffee mug", "Drink from the mug") == "coffee-mug-drink-from-the-mug-4"
+    assert store.new_id("mug", "   ").startswith("mug-")  # no task: the random form
+
+
 def test_summaries_and_entries_filter_by_object_task_and_source(tmp_path):
     store = MemoryStore(tmp_path)
     for i in range(8):

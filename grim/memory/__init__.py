@@ -1,7 +1,8 @@
 """The memory: entries on disk with revisions, a trash and a cached retrieval index
-(:class:`MemoryStore`), bundles to share a selection of entries (:func:`export_bundle`,
-:func:`import_bundle`), the index rule both the store and :func:`index_from_entries` use, and
-partial entries grown by more views of their object (:func:`merge_view`, :class:`EntryViews`)."""
+(:class:`MemoryStore`), a catalog of their names to search and page (:class:`MemoryCatalog`),
+bundles to share a selection of entries (:func:`export_bundle`, :func:`import_bundle`), the
+index rule both the store and :func:`index_from_entries` use, and partial entries grown by more
+views of their object (:func:`merge_view`, :class:`EntryViews`)."""
 
 from grim.memory._codec import EntrySummary
 from grim.memory.bundle import (
@@ -14,6 +15,7 @@ from grim.memory.bundle import (
     import_bundle,
     read_bundle,
 )
+from grim.memory.catalog import CatalogPage, CatalogQuery, CatalogRow, MemoryCatalog
 from grim.memory.index import index_from_entries
 from grim.memory.store import ON_CONFLICT, BulkAddReport, MemoryStore, content_id
 from grim.memory.views import (
@@ -37,8 +39,12 @@ __all__ = [
     "BundleFile",
     "BundleManifest",
     "BulkAddReport",
+    "CatalogPage",
+    "CatalogQuery",
+    "CatalogRow",
     "EntrySummary",
     "EntryViews",
+    "MemoryCatalog",
     "MemoryStore",
     "MergedView",
     "ViewMergeConfig",

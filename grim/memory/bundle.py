@@ -250,15 +250,15 @@ def export_bundle(
     out = Path(out_path)
     if not out.parent.is_dir():
         raise BundleError(f"cannot write bundle {out}: folder {out.parent} does not exist")
-    summaries = store.summaries(object_name=object_name, task=task, source=source)
-    if ids is not None:
+    if ids is not None:  # only the chosen entries' metadata is read
         wanted = list(dict.fromkeys(ids))
         live = set(store.ids())
         unknown = [i for i in wanted if i not in live]
         if unknown:
             raise BundleError(f"no such entries in {store.root}: {', '.join(unknown)}")
-        keep = set(wanted)
-        summaries = [s for s in summaries if s.id in keep]
+        summaries = store.summaries(object_name=object_name, task=task, source=source, ids=wanted)
+    else:
+        summaries = store.summaries(object_name=object_name, task=task, source=source)
     if not summaries:
         filters = ", ".join(
             f"{k}={v!r}"

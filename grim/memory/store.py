@@ -103,6 +103,7 @@ from grim.memory._codec import (
     sha256_hex,
     summary_from_meta,
 )
+from grim.memory.catalog import MemoryCatalog
 from grim.memory.index import (
     ROW_ABSENT,
     ROW_MISMATCH,
@@ -654,6 +655,7 @@ class MemoryStore:
         self._lock_file: filelock.BaseFileLock | None = None
         self._lock_depth = 0
         self._index_cache: tuple[int, MemoryIndex, dict[str, np.ndarray]] | None = None
+        self._catalog_cache: tuple[int, MemoryCatalog] | None = None
         # (generation, base arrays, delta arrays or None): the index files as last read/written
         self._parts: tuple[int, dict[str, np.ndarray], dict[str, np.ndarray] | None] | None = None
         self._open(create)
@@ -964,7 +966,7 @@ class MemoryStore:
     def find(self, *, object_contains: str = "", task_contains: str = "") -> list[str]:
         """Ids of the live entries whose object name and task contain the given texts (case-
         insensitive; empty matches all), sorted, answered from the index (no entry is read)."""
-        ids, objects, tasks = self._name_columns()
+        ids, objects, tasks, _ = self._name_columns()
         tests = []
         for needle, col in (
             (object_contains.casefold(), objects),
@@ -976,23 +978,36 @@ class MemoryStore:
         keep = np.logical_and.reduce(tests) if tests else np.ones(len(ids), dtype=bool)
         return sorted(ids[i] for i in np.flatnonzero(keep).tolist())
 
-    def _name_columns(self) -> tuple[Sequence[str], Sequence[str], Sequence[str]]:
-        """Ids, object names and tasks of the index rows, without its vectors when the index
-        is not in memory yet (a delta is then merged for these three columns only)."""
+    def _name_columns(
+        self,
+    ) -> tuple[Sequence[str], Sequence[str], Sequence[str], Sequence[str]]:
+        """Ids, object names, tasks and sources of the index rows, without its vectors when the
+        index is not in memory yet (a delta is then merged for these columns only)."""
         with self._rlock:
             gen = self.generation()
             cached = self._index_cache
             if cached is None or cached[0] != gen:
                 parts = self._index_parts(gen)
                 if parts is not None:
-                    keys = ("ids", "object_names", "tasks")
+                    keys = ("ids", "object_names", "tasks", "sources")
                     raw = {k: parts[0][k] for k in (*keys, "generation")}
                     if parts[1] is not None:
                         delta = {k: parts[1][k] for k in (*keys, "removed")}
                         raw = _merge(raw, delta, gen)
-                    return raw["ids"].tolist(), raw["object_names"].tolist(), raw["tasks"].tolist()
+                    return tuple(raw[k].tolist() for k in keys)  # type: ignore[return-value]
         idx = self.index()
-        return idx.ids, idx.object_names, idx.tasks
+        return idx.ids, idx.object_names, idx.tasks, idx.sources
+
+    def catalog(self) -> MemoryCatalog:
+        """The names of every live entry, to search and page through without reading an entry
+        (:class:`~grim.memory.catalog.MemoryCatalog`; cached until the next write)."""
+        with self._rlock:
+            gen = self.generation()
+            if self._catalog_cache is not None and self._catalog_cache[0] == gen:
+                return self._catalog_cache[1]
+            cat = MemoryCatalog(*self._name_columns())
+            self._catalog_cache = (gen, cat)
+            return cat
 
     def entries(
         self,
@@ -1027,8 +1042,16 @@ class MemoryStore:
         head = self._head(d)
         return [self._summary(d, k) for k in range(1, head + 1)]
 
-    def new_id(self, object_name: str) -> str:
-        """A fresh id like ``"mug-3f2a9c1b"`` (unused in entries and trash)."""
+    def new_id(self, object_name: str, task: str | None = None) -> str:
+        """A fresh id (unused in entries and trash): with a ``task``, one that reads like the
+        shipped ids, ``"mug-drink"``, then ``"mug-drink-2"``, ...; without, ``"mug-3f2a9c1b"``."""
+        if task is None or not task.strip():
+            return self._fresh_id(object_name, set())
+        base = f"{_slug(object_name)}-{_slug(task)}"[:70].strip("-")
+        for k in range(1, 1000):
+            candidate = base if k == 1 else f"{base}-{k}"
+            if not self._id_used(candidate):
+                return candidate
         return self._fresh_id(object_name, set())
 
     def _id_used(self, entry_id: str) -> bool:
