@@ -162,8 +162,7 @@ def screenshots(page: Any, session: Any, out: Path) -> list[Path]:
     )
     tab("Memory")
     memory_panel = session.panel(MemoryPanel)
-    if "mug" in memory_panel.filters.object.options:
-        session.callback(setv)(memory_panel.filters.object, "mug")
+    session.callback(setv)(memory_panel.search.object, "mug")
     session.callback(memory_panel.show_selected)()
     shot("memory")
     tab("Query")

@@ -123,10 +123,10 @@ def test_exporting_chosen_ids_reads_only_those_entries(tmp_path, caplog):
     # cup-z's metadata is now unreadable: an export of other ids must not touch it
     out = tmp_path / "b.zip"
     manifest = export_bundle(store, out, ids=["pan-a", "mug-b"])
-    assert [e.id for e in manifest.entries] == ["pan-a", "mug-b"]
+    assert [e.id for e in manifest.entries] == ["mug-b", "pan-a"]  # in id order
     bundle = read_bundle(out)
-    assert [e.id for e in bundle.entries] == ["pan-a", "mug-b"]
-    assert np.array_equal(bundle.entries[0].cloud.points, store.get("pan-a").cloud.points)
+    assert [e.id for e in bundle.entries] == ["mug-b", "pan-a"]
+    assert np.array_equal(bundle.entries[1].cloud.points, store.get("pan-a").cloud.points)
     assert "cup-z" not in caplog.text
     export_bundle(store, tmp_path / "all.zip")  # every entry: the damaged one is read, skipped
     assert "skipping entry cup-z" in caplog.text

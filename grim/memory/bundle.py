@@ -256,7 +256,9 @@ def export_bundle(
         unknown = [i for i in wanted if i not in live]
         if unknown:
             raise BundleError(f"no such entries in {store.root}: {', '.join(unknown)}")
-        summaries = store.summaries(object_name=object_name, task=task, source=source, ids=wanted)
+        summaries = store.summaries(
+            object_name=object_name, task=task, source=source, ids=sorted(wanted)
+        )  # in id order, as a whole-store export lists them
     else:
         summaries = store.summaries(object_name=object_name, task=task, source=source)
     if not summaries:

@@ -72,10 +72,26 @@ class CatalogPage:
         return max(1, -(-self.matches // self.page_size))
 
 
-def _contains(col: np.ndarray, needle: str) -> np.ndarray:
-    """``needle in value.casefold()`` per row, tested once per distinct value."""
-    hit = {v: needle in v.casefold() for v in set(col.tolist())}
-    return np.fromiter(map(hit.__getitem__, col.tolist()), dtype=bool, count=len(col))
+class _Column:
+    """A text column as codes into its distinct values, casefolded once: a substring test
+    costs one ``in`` per distinct value (names repeat; ids do not, and cost one per row)."""
+
+    def __init__(self, values: np.ndarray) -> None:
+        codes: dict[str, int] = {}
+        self.codes = np.fromiter(
+            (codes.setdefault(v, len(codes)) for v in values.tolist()),
+            dtype=np.int64,
+            count=len(values),
+        )
+        self.folded = [v.casefold() for v in codes]
+
+    def contains(self, needle: str) -> np.ndarray:
+        """``needle in value.casefold()`` per row (``needle`` already casefolded)."""
+        hit = np.fromiter((needle in v for v in self.folded), dtype=bool, count=len(self.folded))
+        return hit[self.codes]
+
+    def distinct(self) -> int:
+        return len(self.folded)
 
 
 class MemoryCatalog:
@@ -102,6 +118,11 @@ class MemoryCatalog:
         idx = np.asarray(order, dtype=np.int64)
         self.ids, self.object_names, self.tasks, self.sources = (c[idx] if n else c for c in cols)
         self._position = {eid: i for i, eid in enumerate(self.ids.tolist())}
+        self._cols = {
+            name: _Column(col)
+            for name, col in (("id", self.ids), ("object", self.object_names), ("task", self.tasks))
+        }
+        self._stats: tuple[int, int, dict[str, int]] | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -125,13 +146,17 @@ class MemoryCatalog:
         keep = np.ones(len(self), dtype=bool)
         if query.source:
             keep &= self.sources == query.source
+        cols = self._cols
         if query.object_contains.strip():
-            keep &= _contains(self.object_names, query.object_contains.strip().casefold())
+            keep &= cols["object"].contains(query.object_contains.strip().casefold())
         if query.task_contains.strip():
-            keep &= _contains(self.tasks, query.task_contains.strip().casefold())
+            keep &= cols["task"].contains(query.task_contains.strip().casefold())
         for word in query.text.casefold().split():
-            any_col = _contains(self.object_names, word) | _contains(self.tasks, word)
-            keep &= any_col | _contains(self.ids, word)
+            keep &= (
+                cols["object"].contains(word)
+                | cols["task"].contains(word)
+                | cols["id"].contains(word)
+            )
         return np.flatnonzero(keep)
 
     def page(self, matches: np.ndarray, offset: int = 0, page_size: int = 10) -> CatalogPage:
@@ -146,7 +171,14 @@ class MemoryCatalog:
         return CatalogPage(rows, start, n, len(self), page_size)
 
     def stats(self) -> tuple[int, int, dict[str, int]]:
-        """``(distinct objects, distinct tasks, entries per source)``."""
-        sources, counts = np.unique(self.sources.astype(str), return_counts=True)
-        by_source = {str(s): int(c) for s, c in zip(sources, counts, strict=True)}
-        return len(set(self.object_names.tolist())), len(set(self.tasks.tolist())), by_source
+        """``(distinct objects, distinct tasks, entries per source)`` (computed once)."""
+        if self._stats is None:
+            by_source: dict[str, int] = {}
+            for src in self.sources.tolist():
+                by_source[src] = by_source.get(src, 0) + 1
+            self._stats = (
+                self._cols["object"].distinct(),
+                self._cols["task"].distinct(),
+                dict(sorted(by_source.items())),
+            )
+        return self._stats

@@ -287,7 +287,7 @@ def add_cmd(
         )
     store = _open(memory_dir, create=True)
     entry = MemoryEntry(
-        id=store.new_id(object_name),
+        id=store.new_id(object_name, task),
         object_name=object_name,
         task=task,
         cloud=cloud,

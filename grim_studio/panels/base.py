@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 import logging
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeVar
 
@@ -29,6 +29,8 @@ from grim.errors import (
     ModelUnavailableError,
     PipelineError,
 )
+from grim.memory.catalog import CatalogQuery
+from grim.types import SOURCES
 from grim_studio.state import QueryResult, SceneState
 
 if TYPE_CHECKING:
@@ -115,44 +117,47 @@ def entry_label(summary: Any) -> str:
     return f"{summary.id} · {summary.object_name} · {summary.task}"
 
 
-class FilterDropdowns:
-    """Three dropdowns -- object, task, source -- that filter memory entry summaries (the memory
-    and bundles panels both filter the same way)."""
+def human_bytes(n: int) -> str:
+    """A size in the one unit every notice uses: ``"3.2 MB"`` (decimal; bytes below 1 kB)."""
+    if n < 1000:
+        return f"{n} bytes"
+    for unit, scale in (("kB", 1e3), ("MB", 1e6), ("GB", 1e9)):
+        if n < scale * 1000 or unit == "GB":
+            return f"{n / scale:.1f} {unit}"
+    raise AssertionError("unreachable")
 
-    KEYS = ("object_name", "task", "source")
+
+def over_limit(size: int, limit: int) -> str:
+    """The text of a size refusal, in the units of :func:`human_bytes`."""
+    return f"{human_bytes(size)} is over the {human_bytes(limit)} limit"
+
+
+class SearchFields:
+    """The fields that search the memory's catalog -- free text, object, task, source -- shared
+    by the memory and bundles tabs (a search reads the index's name columns, no entry)."""
 
     def __init__(self, gui: viser.GuiApi) -> None:
-        self.object = gui.add_dropdown("Object", (ALL,))
-        self.task = gui.add_dropdown("Task", (ALL,))
-        self.source = gui.add_dropdown("Source", (ALL,))
-        self._handles = (self.object, self.task, self.source)
+        self.text = gui.add_text(
+            "Search", "", hint="Words that must all appear in the id, object name or task"
+        )
+        self.object = gui.add_text("Object contains", "")
+        self.task = gui.add_text("Task contains", "")
+        self.source = gui.add_dropdown("Source", (ALL, *SOURCES))
+        self._handles = (self.text, self.object, self.task, self.source)
 
     def on_update(self, fn: Callable[[Any], None]) -> None:
-        """Call ``fn(event)`` when any of the three changes."""
+        """Call ``fn(event)`` when any field changes."""
         for h in self._handles:
             h.on_update(fn)
 
-    def set_summaries(self, summaries: Iterable[Any]) -> None:
-        """Offer the values found in ``summaries``, keeping each current choice that remains."""
-        summaries = list(summaries)
-        for handle, key in zip(self._handles, self.KEYS, strict=True):
-            options = (ALL, *sorted({getattr(s, key) for s in summaries}))
-            current = handle.value if handle.value in options else ALL
-            handle.options = options
-            setv(handle, current)
-
-    def values(self) -> tuple[str | None, str | None, str | None]:
-        """The chosen object, task and source (``None`` for :data:`ALL`)."""
-        object_name, task, source = (
-            None if h.value == ALL else str(h.value) for h in self._handles
-        )
-        return object_name, task, source
-
-    def matches(self, summary: Any) -> bool:
-        """Whether ``summary`` passes all three filters."""
-        return all(
-            v is None or v == getattr(summary, key)
-            for v, key in zip(self.values(), self.KEYS, strict=True)
+    def query(self) -> CatalogQuery:
+        """The search the fields hold."""
+        src = str(self.source.value)
+        return CatalogQuery(
+            text=str(self.text.value),
+            object_contains=str(self.object.value),
+            task_contains=str(self.task.value),
+            source=None if src == ALL else src,
         )
 
 

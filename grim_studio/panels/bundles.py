@@ -1,5 +1,5 @@
-"""Bundles panel: export a filtered selection of the memory as a ``.zip`` browser download, and
-import an uploaded bundle (validated by :func:`grim.memory.import_bundle`; a refusal is shown
+"""Bundles panel: export the entries a search finds (the same search as the memory tab's) as a
+``.zip`` browser download, and import an uploaded bundle (validated by :func:`grim.memory.import_bundle`; a refusal is shown
 and the store is left unchanged)."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ import logging
 import re
 import tempfile
 from pathlib import Path
-from typing import Any
 
 import viser
 
 from grim import export_bundle, import_bundle
 from grim.errors import BundleError, InputError
-from grim_studio.panels.base import FilterDropdowns, Panel, Services
+from grim.memory import CatalogQuery, MemoryCatalog
+from grim_studio.panels.base import Panel, SearchFields, Services, human_bytes, over_limit
 from grim_studio.panels.services import refuse_uploads_over
 
 log = logging.getLogger(__name__)
@@ -22,11 +22,13 @@ log = logging.getLogger(__name__)
 MAX_BUNDLE_UPLOAD_BYTES = 512 * 1024 * 1024
 
 
-def bundle_filename(object_name: str | None, task: str | None, source: str | None) -> str:
+def bundle_filename(query: CatalogQuery) -> str:
     """A download name that says what the bundle holds, e.g. ``grim-mug-pour.zip``."""
-    parts = [p for p in (object_name, task, source) if p]
-    slug = "-".join(re.sub(r"[^a-zA-Z0-9]+", "_", p).strip("_").lower() for p in parts) or "all"
-    return f"grim-{slug}.zip"
+    parts = [query.object_contains, query.task_contains, query.text, query.source or ""]
+    slug = "-".join(
+        p for p in (re.sub(r"[^a-zA-Z0-9]+", "_", p).strip("_").lower() for p in parts) if p
+    )
+    return f"grim-{slug or 'all'}.zip"
 
 
 class BundlesPanel(Panel):
@@ -36,13 +38,14 @@ class BundlesPanel(Panel):
 
     def __init__(self, services: Services) -> None:
         super().__init__(services)
-        self.summaries: list[Any] = []
+        self.catalog: MemoryCatalog = MemoryCatalog((), (), (), ())
+        self.selected_ids: list[str] = []
         self.last_export: bytes | None = None
         gui = services.client.gui
         cb = services.callback
 
         with gui.add_folder("Export"):
-            self.filters = FilterDropdowns(gui)
+            self.search = SearchFields(gui)
             self.selection = gui.add_markdown("")
             self.export_button = gui.add_button(
                 "Export bundle (download)", icon=viser.Icon.DOWNLOAD
@@ -56,7 +59,7 @@ class BundlesPanel(Panel):
             )
             self.import_result = gui.add_markdown("")
 
-        self.filters.on_update(cb(lambda _: self._update_selection()))
+        self.search.on_update(cb(lambda _: self._update_selection()))
         self.export_button.on_click(cb(lambda _: self.export()))
         self.upload.on_upload(cb(lambda _: self._on_upload()))
         refuse_uploads_over(
@@ -68,27 +71,29 @@ class BundlesPanel(Panel):
         self.refresh()
 
     def refresh(self) -> None:
-        """Re-read the summaries and offer their objects, tasks and sources as filters."""
-        self.summaries = self.services.memory.read(lambda s: s.summaries())
+        """Re-read the memory's catalog (its names only) and redo the selection."""
+        self.catalog = self.services.memory.read(lambda s: s.catalog())
         with self.services.client.atomic():
-            self.filters.set_summaries(self.summaries)
             self._update_selection()
 
     def _update_selection(self) -> None:
-        n = sum(1 for s in self.summaries if self.filters.matches(s))
-        self.selection.content = f"**{n}** of {len(self.summaries)} entries selected"
+        query = self.search.query()
+        matches = self.catalog.search(query)
+        self.selected_ids = [str(self.catalog.ids[i]) for i in matches]
+        n = len(self.selected_ids)
+        what = "every entry" if query.empty else "the entries the search finds"
+        self.selection.content = f"**{n:,}** of {len(self.catalog):,} entries selected ({what})"
         self.export_button.disabled = n == 0
 
     def export(self) -> bytes:
         """Export the selection and send it to this tab as a download; returns the bytes."""
-        obj, task, src = self.filters.values()
+        ids, name = list(self.selected_ids), bundle_filename(self.search.query())
+        if not ids:
+            raise InputError("nothing to export: no entry matches the search")
         with tempfile.TemporaryDirectory(prefix="grim-export-") as tmp:
             out = Path(tmp) / "bundle.zip"
-            manifest = self.services.memory.read(
-                lambda s: export_bundle(s, out, object_name=obj, task=task, source=src)
-            )
+            manifest = self.services.memory.read(lambda s: export_bundle(s, out, ids=ids))
             data = out.read_bytes()
-        name = bundle_filename(obj, task, src)
         self.last_export = data
         self.services.client.send_file_download(name, data, save_immediately=True)
         n = len(manifest.entries)
@@ -100,7 +105,7 @@ class BundlesPanel(Panel):
             len(data),
         )
         self.services.notify(
-            "Bundle exported", f"{name}: {n} entries, {len(data) / 1e6:.2f} MB", seconds=5
+            "Bundle exported", f"{name}: {n} entries, {human_bytes(len(data))}", seconds=5
         )
         return data
 
@@ -110,7 +115,7 @@ class BundlesPanel(Panel):
         self.import_result.content = f"**Refused** `{name}`: too large"
         self.services.notify(
             "Upload refused",
-            f"bundle {name!r}: {size:,} bytes is over the {MAX_BUNDLE_UPLOAD_BYTES:,} byte limit",
+            f"bundle {name!r}: {over_limit(size, MAX_BUNDLE_UPLOAD_BYTES)}",
             color="red",
             seconds=None,
         )
@@ -119,9 +124,7 @@ class BundlesPanel(Panel):
         file = self.upload.value
         name = Path(file.name).name or "bundle.zip"
         if len(file.content) > MAX_BUNDLE_UPLOAD_BYTES:
-            raise InputError(
-                f"{name}: {len(file.content)} bytes is over the {MAX_BUNDLE_UPLOAD_BYTES} byte limit"
-            )
+            raise InputError(f"{name}: {over_limit(len(file.content), MAX_BUNDLE_UPLOAD_BYTES)}")
         try:
             ids = self.services.memory.write(lambda s: import_bundle(s, file.content, name=name))
         except BundleError as exc:

@@ -49,6 +49,8 @@ GIZMO_NODE = "/demo/gizmo"
 GRIPPER_NODE = "/demo/gizmo/gripper"
 MARKER_NODE = "/demo/clicked"
 NO_ENTRY = "(no entry yet)"
+SAME_OBJECT_SHOWN = 50
+"""At most this many entries named like the scene's object are offered to add a view to."""
 VIEWS_HINT = (
     "An entry saved from one RGB-D view holds only the side its camera saw. To fill it in, "
     "load another view of the same object (Scene tab), choose the entry here and add the view."
@@ -143,7 +145,7 @@ class DemoPanel(Panel):
         self.width.on_update(cb(lambda _: self._redraw_gripper()))
         self.depth.on_update(cb(lambda _: self._apply_depth()))
         self.task.on_update(cb(lambda _: self._update_save_buttons()))
-        self.object_name.on_update(cb(lambda _: self._update_save_buttons()))
+        self.object_name.on_update(cb(lambda _: self._object_name_changed()))
         self.save_new.on_click(cb(lambda _: self.save_as_new()))
         self.save_correction.on_click(cb(lambda _: self.save_as_correction()))
         self.clear_button.on_click(cb(lambda _: self._clear()))
@@ -193,6 +195,8 @@ class DemoPanel(Panel):
             setv(self.task, query.task)
             if query.entry is not None:
                 setv(self.object_name, query.entry.object_name)
+        if not self.services.read_only:
+            self._list_entries()  # the retrieved entry is one a view could belong to
 
     def _update_correction(self) -> None:
         self._update_save_buttons()
@@ -440,7 +444,7 @@ class DemoPanel(Panel):
 
         def add(store: object) -> MemoryEntry:
             entry = MemoryEntry(
-                id=store.new_id(obj),  # type: ignore[attr-defined]
+                id=store.new_id(obj, task),  # type: ignore[attr-defined]
                 object_name=obj,
                 task=task,
                 cloud=cloud,
@@ -463,7 +467,10 @@ class DemoPanel(Panel):
             task,
         )
         services.notify(
-            "Demonstration saved", f"new entry {saved.id}: {obj} · {task}", color="green", seconds=5
+            "Demonstration saved",
+            f"new entry {saved.id}: {obj} · {task} · {len(saved.cloud):,} points",
+            color="green",
+            seconds=5,
         )
         services.memory_changed()
         self._choose_entry(saved.id)
@@ -540,14 +547,36 @@ class DemoPanel(Panel):
     # ---- more views of an entry --------------------------------------------------------------
 
     def _list_entries(self) -> None:
-        """Offer every live entry in the entry dropdown, keeping the current choice."""
-        summaries = self.services.memory.read(lambda st: st.summaries())
-        self._entry_labels = {entry_label(s): s.id for s in summaries}
+        """Offer the entries a view could belong to, keeping the current choice: those saved in
+        this tab, the query's retrieved entry and the first :data:`SAME_OBJECT_SHOWN` entries
+        named like the *Object name* field (read from the catalog: no entry is opened)."""
+        catalog = self.services.memory.read(lambda st: st.catalog())
+        ids: list[str] = [e.id for e in reversed(self.saved)]
+        q = self.services.query
+        if q is not None and q.entry is not None:
+            ids.append(q.entry.id)
+        name = str(self.object_name.value).strip().casefold()
+        if name:
+            same = np.flatnonzero(
+                np.fromiter(
+                    (o.casefold() == name for o in catalog.object_names.tolist()),
+                    dtype=bool,
+                    count=len(catalog),
+                )
+            )
+            ids += [str(catalog.ids[i]) for i in same[:SAME_OBJECT_SHOWN]]
+        rows = [r for r in (catalog.get(i) for i in dict.fromkeys(ids)) if r is not None]
+        self._entry_labels = {entry_label(r): r.id for r in rows}
         labels = tuple(self._entry_labels) or (NO_ENTRY,)
         current = self.view_entry.value if self.view_entry.value in labels else labels[0]
         self.view_entry.options = labels
         setv(self.view_entry, current)
         self._update_add_view()
+
+    def _object_name_changed(self) -> None:
+        self._update_save_buttons()
+        if not self.services.read_only:
+            self._list_entries()
 
     def _choose_entry(self, entry_id: str) -> None:
         label = next((k for k, v in self._entry_labels.items() if v == entry_id), None)

@@ -1,33 +1,47 @@
-"""Memory panel: browse and filter the entries, show one beside the scene with its grasp and the
-views its cloud was built from (partial entries say which side is missing), edit its task /
-object text (a new revision), delete (to the trash) and restore. The entry shown beside the
-scene shows while the Memory or the Features tab is in use (:data:`BESIDE_CLOUD_TABS`)."""
+"""Memory panel: search and page through the entries (a memory of any size: a page reads only
+the index's name columns), select one by clicking its row, show it beside the scene with its
+grasp and the views its cloud was built from (partial entries say which side is missing), edit
+its task / object text (a new revision), delete (to the trash) and restore. Only the selected
+entry's metadata is read, and only the shown entry's arrays. The entry shown beside the scene
+shows while the Memory or the Features tab is in use (:data:`BESIDE_CLOUD_TABS`)."""
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import viser
 
 from grim.errors import InputError
-from grim.memory import entry_views
+from grim.memory import CatalogPage, CatalogRow, EntrySummary, MemoryCatalog, entry_views
 from grim.types import MemoryEntry
-from grim_studio.draw import html_table
 from grim_studio.panels.base import (
     BESIDE_CLOUD_TABS,
-    FilterDropdowns,
     Panel,
+    SearchFields,
     Services,
-    entry_label,
     setv,
 )
 from grim_studio.state import QueryResult
 
 log = logging.getLogger(__name__)
 
-NONE = "(memory is empty)"
+PAGE_SIZE = 10
+"""Entries per page of the result list (one button each)."""
+
+TRASH_SHOWN = 200
+"""At most this many deleted entries are offered to restore (the first by id)."""
+
+SELECTED_COLOR: Literal["blue"] = "blue"
+ROW_COLOR: Literal["gray"] = "gray"
+"""The colours of the selected entry's row and of the others (the action buttons are blue)."""
+
+
+def row_label(row: CatalogRow) -> str:
+    """The text of an entry's row in the result list: ``object · task — id`` (the source is a
+    search field, and the row is one line wide)."""
+    return f"{row.object_name} · {row.task} — {row.id}"
 
 
 class MemoryPanel(Panel):
@@ -37,8 +51,13 @@ class MemoryPanel(Panel):
 
     def __init__(self, services: Services) -> None:
         super().__init__(services)
-        self.summaries: list[Any] = []
-        self.filtered: list[Any] = []
+        self.catalog: MemoryCatalog = MemoryCatalog((), (), (), ())
+        self.matches = np.zeros(0, dtype=np.int64)
+        self.page: CatalogPage | None = None
+        self.offset = 0
+        self.selected_id: str | None = None
+        self.selected: EntrySummary | None = None
+        """The selected entry's metadata (read when it is selected or the memory changes)."""
         self.deleted: list[str] = []
         self.shown_id: str | None = None
         gui = services.client.gui
@@ -46,11 +65,20 @@ class MemoryPanel(Panel):
         ro = services.read_only
 
         self.counts = gui.add_markdown("")
-        with gui.add_folder("Filter"):
-            self.filters = FilterDropdowns(gui)
-        self.table = gui.add_html("")
+        with gui.add_folder("Find entries"):
+            self.search = SearchFields(gui)
+        self.results = gui.add_markdown("")
+        self.rows: list[viser.GuiButtonHandle] = []
+        self._row_ids: list[str | None] = [None] * PAGE_SIZE
+        for k in range(PAGE_SIZE):
+            button = gui.add_button(f"row {k + 1}", color=ROW_COLOR, visible=False)
+            button.on_click(cb(lambda _, k=k: self._row_clicked(k)))
+            self.rows.append(button)
+        self.prev_button = gui.add_button(
+            "Previous page", icon=viser.Icon.CHEVRON_LEFT, disabled=True
+        )
+        self.next_button = gui.add_button("Next page", icon=viser.Icon.CHEVRON_RIGHT, disabled=True)
         with gui.add_folder("Entry"):
-            self.entry = gui.add_dropdown("Entry", (NONE,), disabled=True)
             self.entry_info = gui.add_markdown("")
             self.show_button = gui.add_button("Show beside the scene", disabled=True)
             self.hide_button = gui.add_button("Hide", disabled=True)
@@ -71,8 +99,9 @@ class MemoryPanel(Panel):
             self.trash = gui.add_dropdown("Deleted entry", ("(trash is empty)",), disabled=True)
             self.restore_button = gui.add_button("Restore", icon=viser.Icon.RESTORE, disabled=True)
 
-        self.filters.on_update(cb(lambda _: self._apply_filter()))
-        self.entry.on_update(cb(lambda _: self._entry_selected()))
+        self.search.on_update(cb(lambda _: self._search(reset=True)))
+        self.prev_button.on_click(cb(lambda _: self.go_to(self.offset - PAGE_SIZE)))
+        self.next_button.on_click(cb(lambda _: self.go_to(self.offset + PAGE_SIZE)))
         self.show_button.on_click(cb(lambda _: self.show_selected()))
         self.hide_button.on_click(cb(lambda _: self._hide()))
         self.save_edit.on_click(cb(lambda _: self._save_edit()))
@@ -91,68 +120,104 @@ class MemoryPanel(Panel):
             self.hide_button.disabled = True
 
     def refresh(self) -> None:
-        """Re-read the summaries (cheap: metadata only) and redraw the lists."""
+        """Re-read the catalog (the index's name columns, cached per store generation) and the
+        trash, then redo the search, staying on the same page and entry where they remain."""
         mem = self.services.memory
-        self.summaries, self.deleted = mem.read(lambda s: (s.summaries(), s.deleted_ids()))
+        self.catalog, self.deleted = mem.read(lambda s: (s.catalog(), s.deleted_ids()))
         with self.services.client.atomic():
-            self.filters.set_summaries(self.summaries)
-            self._apply_filter()
             if self.deleted:
-                self.trash.options = tuple(self.deleted)
+                self.trash.options = tuple(self.deleted[:TRASH_SHOWN])
                 self.trash.disabled = False
                 self.restore_button.disabled = False
             else:
                 self.trash.options = ("(trash is empty)",)
                 self.trash.disabled = True
                 self.restore_button.disabled = True
+            self._search(reset=False)
 
-    def _apply_filter(self) -> None:
-        self.filtered = [s for s in self.summaries if self.filters.matches(s)]
-        n, k = len(self.summaries), len(self.filtered)
-        by_source: dict[str, int] = {}
-        for s in self.summaries:
-            by_source[s.source] = by_source.get(s.source, 0) + 1
-        src = ", ".join(f"{v} {k_}" for k_, v in sorted(by_source.items()))
-        objects = len({s.object_name for s in self.summaries})
-        tasks = len({s.task for s in self.summaries})
+    def _search(self, *, reset: bool) -> None:
+        """Run the fields' search; ``reset`` goes back to the first page (a new search)."""
+        self.matches = self.catalog.search(self.search.query())
+        self.go_to(0 if reset else self.offset)
+
+    def go_to(self, offset: int) -> None:
+        """Show the page of results that holds ``offset`` (clamped to the results)."""
+        page = self.catalog.page(self.matches, offset, PAGE_SIZE)
+        self.page, self.offset = page, page.offset
+        n, k = len(self.catalog), page.matches
+        objects, tasks, by_source = self.catalog.stats()
+        src = ", ".join(f"{v} {k_.replace('_', ' ')}" for k_, v in sorted(by_source.items()))
         self.counts.content = (
-            f"**{n} entries** ({objects} objects, {tasks} tasks{'; ' + src if src else ''}) · "
-            f"showing {k} · {len(self.deleted)} in the trash"
+            f"**{n:,} entries** ({objects:,} objects, {tasks:,} tasks{'; ' + src if src else ''})"
+            f" · {k:,} match · {len(self.deleted):,} in the trash"
         )
-        rows = [
-            (s.object_name, s.task, s.source.replace("_", " "), s.revision) for s in self.filtered
-        ]
-        self.table.content = (
-            html_table(("object", "task", "source", "rev"), rows, max_height_px=230) if rows else ""
-        )
-        labels = tuple(entry_label(s) for s in self.filtered)
-        if labels:
-            current = self.entry.value if self.entry.value in labels else labels[0]
-            self.entry.options = labels
-            setv(self.entry, current)
-            self.entry.disabled = False
+        if not page.rows:
+            self.results.content = (
+                "The memory is empty: save a demonstration in the Teach tab, or import a bundle."
+                if n == 0
+                else "No entry matches the search."
+            )
         else:
-            self.entry.options = (NONE if not self.summaries else "(no entry matches)",)
-            self.entry.disabled = True
+            self.results.content = (
+                f"Entries {page.offset + 1:,}–{page.offset + len(page.rows):,} of {k:,} "
+                f"(page {page.page + 1:,} of {page.pages:,}). Click an entry to select it."
+            )
+        ids = [r.id for r in page.rows]
+        if self.selected_id not in self.catalog:
+            self.selected_id = None
+        if self.selected_id is None and ids:
+            self.selected_id = ids[0]  # a first entry is selected, as a list would
+        with self.services.client.atomic():
+            for k_, button in enumerate(self.rows):
+                row = page.rows[k_] if k_ < len(page.rows) else None
+                self._row_ids[k_] = None if row is None else row.id
+                if row is None:
+                    button.visible = False
+                    continue
+                button.label = row_label(row)
+                button.color = SELECTED_COLOR if row.id == self.selected_id else ROW_COLOR
+                button.visible = True
+            self.prev_button.disabled = page.offset == 0
+            self.next_button.disabled = page.offset + PAGE_SIZE >= page.matches
         self._entry_selected()
 
-    def selected_summary(self) -> Any | None:
-        labels = [entry_label(s) for s in self.filtered]
-        if self.entry.value in labels:
-            return self.filtered[labels.index(self.entry.value)]
-        return None
+    def _row_clicked(self, k: int) -> None:
+        entry_id = self._row_ids[k]
+        if entry_id is not None:
+            self.select(entry_id)
+
+    def select(self, entry_id: str) -> None:
+        """Select ``entry_id`` (a live entry): its row is highlighted where it is shown, and
+        its details fill the *Entry* folder."""
+        if entry_id not in self.catalog:
+            raise InputError(f"{entry_id!r} is not an entry of this memory")
+        self.selected_id = entry_id
+        with self.services.client.atomic():
+            for k, button in enumerate(self.rows):
+                button.color = SELECTED_COLOR if self._row_ids[k] == entry_id else ROW_COLOR
+        self._entry_selected()
+
+    def selected_summary(self) -> EntrySummary | None:
+        """The selected entry's metadata, or ``None`` when none is selected."""
+        return self.selected
 
     def _entry_selected(self) -> None:
-        s = self.selected_summary()
+        eid = self.selected_id
+        summaries = (
+            [] if eid is None else self.services.memory.read(lambda st: st.summaries(ids=[eid]))
+        )
+        s = summaries[0] if summaries else None
+        self.selected = s
         has = s is not None
         for h in (self.show_button, self.save_edit, self.delete_button):
             h.disabled = not has
         if s is None:
-            self.entry_info.content = ""
+            self.entry_info.content = "" if eid is None else f"`{eid}` could not be read"
             return
         views = entry_views(self.services.memory.read(lambda st: st.provenance(s.id)))
         self.entry_info.content = (
-            f"`{s.id}` rev {s.revision} · {s.source} · {s.n_points:,} points · "
+            f"**{s.object_name}** · {s.task}  \n"
+            f"`{s.id}` rev {s.revision} · {s.source.replace('_', ' ')} · {s.n_points:,} points · "
             f"features {s.feature_model or 'none'} · text {s.text_model or 'none'} · {s.created}"
             f"  \n**Views:** {'not recorded' if views is None else views.describe()}"
         )

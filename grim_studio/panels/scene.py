@@ -24,7 +24,7 @@ import viser
 from grim.errors import InputError, LoadError
 from grim.types import FeatureCloud, RGBDView
 from grim_studio.draw import pick_point, wxyz_position_to_pose
-from grim_studio.panels.base import SCENE_TABS, Panel, Services, setv
+from grim_studio.panels.base import SCENE_TABS, Panel, Services, over_limit, setv
 from grim_studio.panels.services import ServerPaths, refuse_uploads_over, scene_viewpoint
 from grim_studio.state import SceneState
 
@@ -186,8 +186,7 @@ class ScenePanel(Panel):
         """Called as the browser announces an upload over the limit (before any byte is kept)."""
         self.services.notify(
             "Upload refused",
-            f"upload {Path(filename).name!r}: {size:,} bytes is over the "
-            f"{MAX_UPLOAD_BYTES:,} byte limit",
+            f"upload {Path(filename).name!r}: {over_limit(size, MAX_UPLOAD_BYTES)}",
             color="red",
             seconds=None,
         )
@@ -200,9 +199,7 @@ class ScenePanel(Panel):
         if Path(name).suffix.lower() not in CLOUD_SUFFIXES:
             raise InputError(f"upload {name!r}: expected one of {', '.join(CLOUD_SUFFIXES)}")
         if len(file.content) > MAX_UPLOAD_BYTES:
-            raise InputError(
-                f"upload {name!r}: {len(file.content)} bytes is over the {MAX_UPLOAD_BYTES} byte limit"
-            )
+            raise InputError(f"upload {name!r}: {over_limit(len(file.content), MAX_UPLOAD_BYTES)}")
         cloud = load_cloud_bytes(file.content, name)
         self.set_cloud(cloud, name)
 

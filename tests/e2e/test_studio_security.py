@@ -50,7 +50,7 @@ def test_an_upload_over_the_limit_is_refused_before_it_is_buffered(
     d.upload("Upload a cloud", big)
     wait_until(lambda: any(t == "Upload refused" for t, _ in d.session.notifications), 60)
     body = next(b for t, b in d.session.notifications if t == "Upload refused")
-    assert "48,128 bytes is over the 10,000 byte limit" in body
+    assert "48.1 kB is over the 10.0 kB limit" in body
     assert d.session.client.gui._current_file_upload_states == {}  # nothing kept
     d.sync()  # a round trip after the browser's last chunk: had it been kept, it would show
     assert d.session.scene is None
@@ -70,7 +70,7 @@ def test_a_bundle_upload_over_the_limit_is_refused_before_it_is_buffered(
     d.upload("Import a bundle", big)
     wait_until(lambda: any(t == "Upload refused" for t, _ in d.session.notifications), 60)
     body = next(b for t, b in d.session.notifications if t == "Upload refused")
-    assert "30,000 bytes is over the 10,000 byte limit" in body
+    assert "30.0 kB is over the 10.0 kB limit" in body
     assert d.session.client.gui._current_file_upload_states == {}  # nothing kept
     d.wait_text("too large")
     assert d.session.panel(bundles.BundlesPanel).services.memory.read(lambda s: s.ids()) == before

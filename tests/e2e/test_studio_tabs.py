@@ -11,7 +11,7 @@ import pytest
 
 from grim.memory import MemoryStore
 from grim_studio.panels.demo import DemoPanel
-from grim_studio.panels.memory import MemoryPanel
+from grim_studio.panels.memory import MemoryPanel, row_label
 
 from .conftest import EXAMPLE
 from .driver import idle, run_together, wait_until
@@ -64,7 +64,7 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
         d.wait_text(f"{n0 + 2} entries")
         for i in saved:
             wait_until(
-                lambda d=d, i=i: any(s.id == i for s in d.session.panel(MemoryPanel).summaries),
+                lambda d=d, i=i: i in d.session.panel(MemoryPanel).catalog,
                 what=f"{i} in the list",
             )
     drivers[1].shot("memory-after-two-saves")
@@ -87,15 +87,21 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
     s0 = d0.session
     m0 = s0.panel(MemoryPanel)
     wait_until(
-        lambda: saved[0] in {s.id for s in m0.summaries} and not m0.deleted and idle(s0),
+        lambda: saved[0] in m0.catalog and not m0.deleted and idle(s0),
         timeout=90,
         what="tab 0 to show the restore",
     )
-    option = next(o for o in m0.entry.options if saved[1] in o)
-    d0.select("Entry", option)
+    d0.fill("Search", saved[1])  # its id: one row (the selection stays on another entry)
+    wait_until(
+        lambda: [r.id for r in m0.page.rows] == [saved[1]] and idle(s0),  # type: ignore[union-attr]
+        timeout=90,
+        what="tab 0's search to find the entry",
+    )
+    d0.click(row_label(m0.catalog.get(saved[1])))  # type: ignore[arg-type]
     wait_until(
         lambda: (
-            m0.entry.value == option
+            m0.selected is not None
+            and m0.selected.id == saved[1]
             and saved[1] in m0.entry_info.content
             and m0.edit_task.value == "lift"
             and idle(s0)
@@ -115,9 +121,9 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
     for d in drivers:
         d.wait_text(f"{n0 + 2} entries")
         wait_until(
-            lambda d=d: any(
-                s.id == saved[1] and s.task == "lift the mug"
-                for s in d.session.panel(MemoryPanel).summaries
+            lambda d=d: (
+                getattr(d.session.panel(MemoryPanel).catalog.get(saved[1]), "task", None)
+                == "lift the mug"
             ),
             what="the edited task in every tab",
         )

@@ -180,9 +180,9 @@ def test_overlays_show_in_their_tabs_and_a_scene_change_clears_them(
     assert shown() == (False, True, False), drawn(s, "/")
     # Bundles: no overlay at all
     d.tab("Bundles")
-    obj = sorted({e.object_name for e in bundles.summaries})[0]
-    d.select("Object", obj)
-    wait_until(lambda: bundles.filters.object.value == obj and idle(s), what="Bundles in use")
+    obj = sorted(bundles.catalog.object_names.tolist())[0]
+    d.fill("Object contains", obj)
+    wait_until(lambda: bundles.search.object.value == obj and idle(s), what="Bundles in use")
     assert shown() == (False, False, False), drawn(s, "/")
     # back in Grasps the grippers return (with the memory cloud); back in Teach its gripper
     d.tab("Grasps")

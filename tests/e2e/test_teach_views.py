@@ -13,11 +13,10 @@ from fixtures.scenes import write_scene_folder
 from fixtures.views import real_views
 
 from grim.memory import MemoryStore, entry_views
-from grim_studio.panels.base import entry_label
 from grim_studio.panels.demo import DemoPanel
-from grim_studio.panels.memory import MemoryPanel
+from grim_studio.panels.memory import MemoryPanel, row_label
 
-from .driver import wait_until
+from .driver import idle, wait_until
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -96,12 +95,20 @@ def test_teach_on_one_view_then_add_a_second_view_of_the_same_mug(
     # ---- the Memory tab shows two views --------------------------------------------------
     d.tab("Memory")
     memory_panel = s.panel(MemoryPanel)
+    wait_until(lambda: saved.id in memory_panel.catalog, what="the memory list to hold the entry")
+    d.fill("Object contains", "mug")  # the shipped mugs and this one: click this one's row
     wait_until(
-        lambda: any(x.id == saved.id and x.revision == 2 for x in memory_panel.summaries),
-        what="the memory list to show revision 2",
+        lambda: saved.id in [r.id for r in memory_panel.page.rows] and idle(s),  # type: ignore[union-attr]
+        what="the search to list the entry",
     )
-    label = entry_label(next(x for x in memory_panel.summaries if x.id == saved.id))
-    d.select("Entry", label)
+    d.click(row_label(memory_panel.catalog.get(saved.id)))  # type: ignore[arg-type]
+    wait_until(
+        lambda: (
+            memory_panel.selected is not None
+            and (memory_panel.selected.id, memory_panel.selected.revision) == (saved.id, 2)
+        ),
+        what="the click to select revision 2 of the entry",
+    )
     d.wait_text("2 views")
     d.shot("memory-two-views")
 
