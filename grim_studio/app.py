@@ -11,7 +11,9 @@ Threads: viser runs ``def`` callbacks on a thread pool, so
 * the models (image backbone, text encoder) are loaded once, lazily, and used under a lock
   (:class:`Models`);
 * all state of one browser tab lives in its :class:`~grim_studio.panels.session.ClientSession`,
-  whose callbacks run one at a time under the session's own lock.
+  whose callbacks run one at a time under the session's own lock; when its connection drops,
+  its state is parked under a key kept in the browser's storage and handed back to the session
+  that browser opens next (:meth:`StudioApp.park`).
 """
 
 from __future__ import annotations
@@ -24,17 +26,29 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import viser
 
 from grim import InputError, MemoryStore, MemoryStoreError
 from grim_studio._guard import AccessGuard, is_loopback, start_viser
 from grim_studio._resources import example_scenes
+from grim_studio.state import ParkedSession
+
+if TYPE_CHECKING:
+    from grim_studio.panels.session import ClientSession
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+
+RESUME_STORAGE_KEY = "grim-studio-resume"
+"""The browser localStorage key of the tab's resume key (viser namespaces it per origin)."""
+PARKED_MAX = 8
+"""At most this many dropped tabs' states are kept (the oldest goes first)."""
+PARKED_TTL_S = 30 * 60.0
+"""A dropped tab's state is kept this long for its browser to come back."""
+_RESUME_KEY_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_")
 
 DEFAULT_EXAMPLES_DIR = example_scenes()
 """A checkout's ``examples/scenes``, else the scenes a wheel carries (:mod:`._resources`)."""
@@ -205,6 +219,9 @@ class StudioApp:
         self._session_added = threading.Condition(self._sessions_lock)
         self._stopping = threading.Event()
         self._refresh_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="grim-refresh")
+        self._parked: dict[str, ParkedSession] = {}
+        self._parked_changed = threading.Condition(self._sessions_lock)
+        """Notified when a dropped tab is parked or leaves the session table."""
         self._last_generation = memory.generation()
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -277,12 +294,88 @@ class StudioApp:
             client.client_id,
             1e3 * (time.perf_counter() - t0),
         )
+        self._resume(session)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._sessions_lock:
-            session = self._sessions.pop(client.client_id, None)
-        if session is not None:
+            session = self._sessions.get(client.client_id)
+        if session is None:
+            return
+        try:  # parked before the session leaves the table: a reconnect waits for it (_resume)
+            if session.resume_key is not None and not self._stopping.is_set():
+                self.park(session.resume_key, session.snapshot())
+                log.info("client %s: kept its state for a reconnect", client.client_id)
+        finally:
+            with self._parked_changed:
+                self._sessions.pop(client.client_id, None)
+                self._parked_changed.notify_all()
             session.close()
+
+    # ---- reconnects ----------------------------------------------------------------------
+
+    def _resume(self, session: ClientSession) -> None:
+        """Give a new tab a resume key in its browser's storage (a fresh one, or the one it
+        has), and the state a dropped connection with that key left, if any.
+
+        A viser reconnect is a new client: without this, a dropped WebSocket resets the tab.
+        The key is random (unguessable), lives in the studio origin's localStorage (another
+        origin cannot read it) and is never logged."""
+        client = session.client
+        try:
+            key = client.local_storage.get_item(RESUME_STORAGE_KEY, timeout=15.0)
+        except (RuntimeError, TimeoutError) as exc:
+            log.warning("client %s: no browser storage (%s): no resume", client.client_id, exc)
+            return
+        if not key or not (16 <= len(key) <= 64 and set(key) <= _RESUME_KEY_CHARS):
+            key = secrets.token_urlsafe(24)
+            client.local_storage.set_item(RESUME_STORAGE_KEY, key)
+        session.resume_key = key
+        parked = self.take_parked(key)
+        if parked is None:
+            parked = self._wait_for_dropped(key, session)
+        if parked is not None and not session.closed:
+            session.restore(parked)
+            log.info("client %s reconnected: restored %s", client.client_id, parked.describe())
+
+    def _wait_for_dropped(self, key: str, session: ClientSession) -> ParkedSession | None:
+        """A reconnect can arrive before the dropped connection's disconnect was handled: when
+        a session with this key has lost its client but is not parked yet, wait for it."""
+        deadline = time.monotonic() + 20.0
+        with self._parked_changed:
+            while True:
+                if key in self._parked:
+                    return self._parked.pop(key)
+                live = self.server.get_clients()
+                dying = [
+                    s
+                    for s in self._sessions.values()
+                    if s is not session and s.resume_key == key and s.client.client_id not in live
+                ]
+                left = deadline - time.monotonic()
+                if not dying or left <= 0:
+                    return None
+                self._parked_changed.wait(min(left, 0.5))
+
+    def park(self, key: str, parked: ParkedSession) -> None:
+        """Keep a dropped tab's state under its browser's resume key (bounded, expiring)."""
+        with self._parked_changed:
+            self._expire_parked()
+            self._parked.pop(key, None)
+            self._parked[key] = parked
+            while len(self._parked) > PARKED_MAX:
+                self._parked.pop(next(iter(self._parked)))
+            self._parked_changed.notify_all()
+
+    def take_parked(self, key: str) -> ParkedSession | None:
+        """The state parked under ``key`` (removed: it comes back once), or ``None``."""
+        with self._parked_changed:
+            self._expire_parked()
+            return self._parked.pop(key, None)
+
+    def _expire_parked(self) -> None:
+        now = time.monotonic()
+        for k in [k for k, p in self._parked.items() if now - p.parked_at > PARKED_TTL_S]:
+            del self._parked[k]
 
     # ---- memory watcher ------------------------------------------------------------------
 

@@ -1,4 +1,5 @@
-"""The records one browser tab holds and its panels read: the scene and the query.
+"""The records one browser tab holds and its panels read: the scene and the query, and what a
+tab leaves with the server when its connection drops (:class:`ParkedSession`).
 
 Both are frozen: a panel that changes one builds a new record and hands it to the session
 (``set_scene`` / ``set_query``), which tells every panel. A panel therefore never sees a record
@@ -8,7 +9,7 @@ change under it, and "what changed" is always one event.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -91,3 +92,33 @@ class QueryResult:
     @property
     def ranked(self) -> RankedGrasps | None:
         return None if self.prediction is None else self.prediction.ranked
+
+
+@dataclass(frozen=True)
+class ParkedSession:
+    """A tab's state kept by the server after its connection dropped, for the same browser to
+    take back when it reconnects (a viser reconnect is a new client with a new session).
+
+    Attributes:
+        scene: the scene record, or ``None``.
+        query: the query record, or ``None``.
+        active_tab: the tab that was in use.
+        panels: each panel's :meth:`~grim_studio.panels.base.Panel.view_state`, by class name.
+        parked_at: ``time.monotonic()`` when the connection dropped.
+    """
+
+    scene: SceneState | None
+    query: QueryResult | None
+    active_tab: str
+    panels: dict[str, dict[str, Any]]
+    parked_at: float
+
+    def describe(self) -> str:
+        """What comes back, in a few words (for the notice and the log)."""
+        parts = []
+        if self.scene is not None:
+            parts.append(f"the scene {self.scene.name}")
+        if self.query is not None:
+            parts.append(f"the query {self.query.task!r}")
+        parts.append("the fields, searches and selections of every tab")
+        return ", ".join(parts[:-1]) + (" and " if len(parts) > 1 else "") + parts[-1]

@@ -159,3 +159,22 @@ def test_connects_actions_and_disconnects_are_logged_with_the_client_id(
     client.close()
     wait_for(lambda: logged(f"client {cid} disconnected"), "the disconnect line")
     assert cid not in app.sessions()
+
+
+def test_parked_states_come_back_once_are_bounded_and_expire(app: StudioApp) -> None:
+    from grim_studio.app import PARKED_MAX, PARKED_TTL_S
+    from grim_studio.state import ParkedSession
+
+    def parked(age_s: float = 0.0) -> ParkedSession:
+        return ParkedSession(None, None, "Memory", {}, time.monotonic() - age_s)
+
+    first = parked()
+    app.park("key-0", first)
+    assert app.take_parked("key-0") is first
+    assert app.take_parked("key-0") is None  # once
+    for k in range(PARKED_MAX + 1):
+        app.park(f"key-{k}", parked())
+    assert app.take_parked("key-0") is None  # the oldest went first
+    assert app.take_parked(f"key-{PARKED_MAX}") is not None
+    app.park("old", parked(age_s=PARKED_TTL_S + 1))
+    assert app.take_parked("old") is None  # expired

@@ -258,5 +258,14 @@ class Panel:
     def on_tab_changed(self, tab: str) -> None:
         """Another tab is in use (its title): show or hide this panel's 3D drawings."""
 
+    def view_state(self) -> dict[str, Any]:
+        """What the user set in this panel that a reconnected tab should get back (field
+        values, the page, the selection; records are the session's), as plain values."""
+        return {}
+
+    def restore_view(self, state: dict[str, Any]) -> None:
+        """Take back :meth:`view_state` after a reconnect (the records are restored first);
+        values that no longer apply (an entry since deleted) are skipped."""
+
     def close(self) -> None:
         """The tab is going away: stop background work."""

@@ -173,6 +173,14 @@ class DemoPanel(Panel):
             self._scene_cloud = scene.cloud
         self._update_add_view()
 
+    def view_state(self) -> dict[str, Any]:
+        return {"task": str(self.task.value), "object_name": str(self.object_name.value)}
+
+    def restore_view(self, state: dict[str, Any]) -> None:
+        for handle, key in ((self.task, "task"), (self.object_name, "object_name")):
+            if isinstance(state.get(key), str):
+                setv(handle, state[key])
+
     def on_tab_changed(self, tab: str) -> None:
         self._apply_scope()
 

@@ -228,6 +228,30 @@ class MemoryPanel(Panel):
             setv(self.edit_object, s.object_name)
             setv(self.edit_task, s.task)
 
+    def view_state(self) -> dict[str, Any]:
+        q = self.search
+        return {
+            "search": [str(h.value) for h in (q.text, q.object, q.task, q.source)],
+            "offset": self.offset,
+            "selected": self.selected_id,
+            "shown": self.shown_id,
+        }
+
+    def restore_view(self, state: dict[str, Any]) -> None:
+        values = state.get("search")
+        q = self.search
+        if isinstance(values, list) and len(values) == 4:
+            for handle, value in zip((q.text, q.object, q.task), values[:3], strict=False):
+                setv(handle, str(value))
+            if values[3] in q.source.options:
+                setv(q.source, values[3])
+        self.go_to(int(state.get("offset") or 0))
+        selected = state.get("selected")
+        if isinstance(selected, str) and selected in self.catalog:
+            self.select(selected)
+            if state.get("shown") == selected:
+                self.show_selected()
+
     # ---- showing ---------------------------------------------------------------------------
 
     def show_selected(self) -> MemoryEntry:

@@ -96,6 +96,15 @@ class QueryPanel(Panel):
             return
         self._show(query)
 
+    def view_state(self) -> dict[str, Any]:
+        return {"task": str(self.task.value), "alpha": float(self.alpha.value)}
+
+    def restore_view(self, state: dict[str, Any]) -> None:
+        if isinstance(state.get("task"), str):
+            setv(self.task, state["task"])
+        if isinstance(state.get("alpha"), float) and 0.0 <= state["alpha"] <= 1.0:
+            setv(self.alpha, state["alpha"])
+
     # ---- running ---------------------------------------------------------------------------
 
     def run_query(self) -> QueryResult:

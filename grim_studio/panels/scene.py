@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import viser
@@ -273,6 +274,13 @@ class ScenePanel(Panel):
             h.disabled = scene is None
         self.pick_button.disabled = True
         self._update_info()
+
+    def view_state(self) -> dict[str, Any]:
+        return {"example": str(self.example.value)}
+
+    def restore_view(self, state: dict[str, Any]) -> None:
+        if state.get("example") in self.example.options:  # the example in view, as it was
+            setv(self.example, state["example"])
 
     def on_tab_changed(self, tab: str) -> None:
         if self._crop is not None:  # the box is the gizmo's child

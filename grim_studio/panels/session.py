@@ -46,7 +46,7 @@ from grim_studio.panels.services import (
     run_grim,
     scene_viewpoint,
 )
-from grim_studio.state import QueryResult, SceneState
+from grim_studio.state import ParkedSession, QueryResult, SceneState
 
 if TYPE_CHECKING:
     from grim_studio.app import Models, SharedMemory, StudioApp, StudioConfig
@@ -94,6 +94,10 @@ class ClientSession:
         self.active_tab: str = TABS[0].title
         """The tab in use: the one whose control the user touched last (see the module doc)."""
         self._building: str | None = None
+        self.restored: ParkedSession | None = None
+        """What this tab took back from a dropped connection, or ``None`` (a fresh tab)."""
+        self.resume_key: str | None = None
+        """The browser's key to its parked state (see :meth:`StudioApp.park`), once known."""
 
     # ---- what panels read ------------------------------------------------------------------
 
@@ -186,6 +190,44 @@ class ClientSession:
         log.info("client %s disconnected", self.client.client_id)
         for p in self.panels:
             p.close()
+
+    # ---- a dropped connection: park, and take back -----------------------------------------
+
+    def snapshot(self) -> ParkedSession:
+        """This tab's records and each panel's view state, to park when the connection drops."""
+        with self.lock:
+            views: dict[str, dict[str, Any]] = {}
+            for p in self.panels:
+                try:
+                    views[type(p).__name__] = p.view_state()
+                except Exception:  # a panel's view state is a convenience, never a failure
+                    log.exception("could not keep the view state of %s", type(p).__name__)
+            return ParkedSession(self._scene, self._query, self.active_tab, views, time.monotonic())
+
+    def restore(self, parked: ParkedSession) -> None:
+        """Take back what a dropped connection of this browser left (records first, then each
+        panel's view state), and say so in the tab."""
+        self.callback(self._restore)(parked)
+
+    def _restore(self, parked: ParkedSession) -> None:
+        if parked.scene is not None:
+            self.set_scene(parked.scene)
+        if parked.query is not None:
+            self.set_query(parked.query)
+        for p in self.panels:
+            p.restore_view(parked.panels.get(type(p).__name__, {}))
+        self.restored = parked
+        where = (
+            ""
+            if parked.active_tab == TABS[0].title
+            else f" You were in the {parked.active_tab} tab; the page opens on the first one."
+        )
+        self.notify(
+            "Session restored",
+            f"The connection dropped and came back: {parked.describe()} restored.{where}",
+            color="green",
+            seconds=12,
+        )
 
     # ---- callbacks, notifications ----------------------------------------------------------
 
