@@ -229,11 +229,17 @@ class GripperModel:
             np.array([self.finger_length / 2, w / 2, self.finger_breadth / 2]),
         )
 
-    def mesh(self, width: float | None = None) -> trimesh.Trimesh:
-        """A triangle mesh of the gripper (fingers, palm, stem) in the gripper frame."""
+    def mesh(
+        self, width: float | None = None, style: Literal["hand", "boxes"] = "hand"
+    ) -> trimesh.Trimesh:
+        """A triangle mesh of the gripper in the gripper frame, opened to ``width`` (default
+        fully open): ``"hand"`` the Franka-like hand of :class:`HandShape` (what users know),
+        ``"boxes"`` the collision boxes of :meth:`boxes` plus a stem. Drawing only."""
         import trimesh  # lazily: a 1-3 s import that only drawing needs
 
-        w = self.max_width if width is None else width
+        w = float(np.clip(self.max_width if width is None else width, 0.0, self.max_width))
+        if style == "hand":
+            return FRANKA_HAND.mesh(w, self.finger_tip_beyond_centre)
         parts = []
         for centre, half in self.boxes(w):
             box = trimesh.creation.box(extents=2 * half)
@@ -250,5 +256,135 @@ class GripperModel:
         assert isinstance(mesh, trimesh.Trimesh)
         return mesh
 
+
+# ---- the drawn hand --------------------------------------------------------------------------
+
+
+def _loft(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A closed solid through convex rings ``(M, 3)`` (same M, same winding): side quads
+    between consecutive rings and a fan on each end ring."""
+    m = len(rings[0])
+    verts = np.concatenate(rings)
+    faces = []
+    for i in range(len(rings) - 1):
+        for j in range(m):
+            a, b = i * m + j, i * m + (j + 1) % m
+            c, d = b + m, a + m
+            faces += [(a, b, c), (a, c, d)]
+    last = (len(rings) - 1) * m
+    for j in range(1, m - 1):
+        faces += [(0, j + 1, j), (last, last + j, last + j + 1)]
+    return verts, np.asarray(faces, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class HandShape:
+    """The drawn shape of a Franka Emika hand, simplified to about 300 triangles (many
+    candidates are drawn at once), from its published dimensions. Metres, gripper frame.
+
+    Lengths along the approach axis ``x`` are measured back from the finger tips, so the hand
+    sits on whatever tip position the :class:`GripperModel` has; the pads close on ``±width/2``.
+    The collision boxes of :meth:`GripperModel.boxes` are not changed by it.
+
+    Attributes:
+        body_span: hand body length along the closing axis ``y`` (rounded ends).
+        body_depth: hand body size along ``z``.
+        body_height: hand body size along ``x``.
+        body_corner: radius of the rounded ends, seen along ``x``.
+        body_front: from the finger tips back to the hand's front face.
+        flange_length: the wrist flange behind the body, along ``x``.
+        flange_radius: its radius at the body and at its back end.
+        finger_length: from the tips back to the finger roots (inside the body).
+        finger_breadth: finger size along ``z``.
+        finger_root: finger size along ``y`` at the root.
+        finger_tip: finger size along ``y`` from the shoulder to the tip.
+        shoulder: from the tips back to where the finger narrows.
+        pad_length: the flat pad at the tip; behind it the inner face recedes by ``pad_relief``.
+        pad_relief: how far the inner face behind the pad stands back from ``±width/2``.
+    """
+
+    body_span: float = 0.204
+    body_depth: float = 0.063
+    body_height: float = 0.066
+    body_corner: float = 0.02
+    body_front: float = 0.0462
+    flange_length: float = 0.02
+    flange_radius: tuple[float, float] = (0.031, 0.025)
+    finger_length: float = 0.0537
+    finger_breadth: float = 0.021
+    finger_root: float = 0.024
+    finger_tip: float = 0.0143
+    shoulder: float = 0.035
+    pad_length: float = 0.0176
+    pad_relief: float = 0.0025
+
+    def mesh(self, width: float, tip_x: float) -> trimesh.Trimesh:
+        """The hand opened to ``width`` with its finger tips at ``x = tip_x``."""
+        import trimesh
+
+        parts = [self._body(tip_x), self._flange(tip_x)]
+        for side in (1.0, -1.0):
+            parts.append(self._finger(width, tip_x, side))
+        meshes = []
+        for verts, faces in parts:
+            mesh = trimesh.Trimesh(verts, faces, process=False)
+            trimesh.repair.fix_normals(mesh)  # outward, whatever the ring order
+            meshes.append(mesh)
+        out = trimesh.util.concatenate(meshes)
+        assert isinstance(out, trimesh.Trimesh)
+        return out
+
+    def _body(self, tip_x: float) -> tuple[np.ndarray, np.ndarray]:
+        """A prism over a rounded rectangle (y, z), its front edge chamfered."""
+        hy, hz, r = self.body_span / 2, self.body_depth / 2, self.body_corner
+        corners = [(hy - r, hz - r, 0.0), (-hy + r, hz - r, 90.0)]
+        corners += [(-hy + r, -hz + r, 180.0), (hy - r, -hz + r, 270.0)]
+        outline = []
+        for cy, cz, start in corners:
+            for a in np.radians(start + np.linspace(0.0, 90.0, 5)):
+                outline.append((cy + r * np.cos(a), cz + r * np.sin(a)))
+        yz = np.asarray(outline)
+        front = tip_x - self.body_front
+        back = front - self.body_height
+        chamfer = 0.004
+        inset = yz * (1.0 - chamfer / np.array([hy, hz]))
+
+        def ring(x: float, pts: np.ndarray) -> np.ndarray:
+            return np.column_stack([np.full(len(pts), x), pts])
+
+        return _loft([ring(back, yz), ring(front - chamfer, yz), ring(front, inset)])
+
+    def _flange(self, tip_x: float) -> tuple[np.ndarray, np.ndarray]:
+        """A short cone behind the body: the wrist the hand is mounted on."""
+        x0 = tip_x - self.body_front - self.body_height
+        a = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+        rings = []
+        for x, r in ((x0, self.flange_radius[0]), (x0 - self.flange_length, self.flange_radius[1])):
+            rings.append(np.column_stack([np.full(12, x), r * np.cos(a), r * np.sin(a)]))
+        return _loft(rings)
+
+    def _finger(self, width: float, tip_x: float, side: float) -> tuple[np.ndarray, np.ndarray]:
+        """One finger on the ``side`` (±1) of the closing axis: wide at the root, narrower past
+        the shoulder, a flat pad at the tip on ``±width/2``."""
+        w2, hz = width / 2, self.finger_breadth / 2
+        # (x, inner y, outer y) from the root to the tip
+        prof = [
+            (tip_x - self.finger_length, w2 + self.pad_relief, w2 + self.finger_root),
+            (tip_x - self.shoulder - 0.002, w2 + self.pad_relief, w2 + self.finger_root),
+            (tip_x - self.shoulder, w2 + self.pad_relief, w2 + self.finger_tip),
+            (tip_x - self.pad_length, w2, w2 + self.finger_tip),
+            (tip_x, w2, w2 + self.finger_tip),
+        ]
+        rings = [
+            np.array(
+                [[x, side * yi, -hz], [x, side * yo, -hz], [x, side * yo, hz], [x, side * yi, hz]]
+            )
+            for x, yi, yo in prof
+        ]
+        return _loft(rings)
+
+
+FRANKA_HAND = HandShape()
+"""The drawn Franka hand (:meth:`GripperModel.mesh`)."""
 
 DEFAULT_GRIPPER = GripperModel()

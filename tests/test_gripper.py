@@ -202,6 +202,49 @@ def test_width_is_clipped_to_the_gripper_opening() -> None:
     assert 2 * half[1] == pytest.approx(DEFAULT_GRIPPER.max_width)
 
 
+def test_the_drawn_hand_is_closed_and_its_pads_close_on_the_opening() -> None:
+    for width in (0.0, 0.03, 0.08):
+        mesh = DEFAULT_GRIPPER.mesh(width)
+        parts = mesh.split(only_watertight=False)
+        assert len(parts) == 4 and all(p.is_watertight and p.volume > 0 for p in parts)
+        assert len(mesh.faces) < 400  # a few hundred triangles: many candidates are drawn
+        ahead = mesh.vertices[mesh.vertices[:, 0] > -0.03]  # the fingers, ahead of the body
+        assert np.abs(ahead[:, 1]).min() == pytest.approx(width / 2, abs=1e-9)
+        assert mesh.vertices[:, 0].max() == pytest.approx(DEFAULT_GRIPPER.finger_tip_beyond_centre)
+    # an opening beyond the gripper's is clipped, as the collision boxes clip it
+    wide = DEFAULT_GRIPPER.mesh(0.5).vertices
+    assert np.abs(wide[wide[:, 0] > -0.03, 1]).min() == pytest.approx(DEFAULT_GRIPPER.max_width / 2)
+
+
+def test_the_collision_boxes_are_what_the_boxes_style_draws() -> None:
+    # Only the drawing changed: the collision boxes (and their drawing) are the old ones.
+    (lc, lh), (rc, rh), (pc, ph) = DEFAULT_GRIPPER.boxes(0.04)
+    assert np.allclose(lc, [-0.0125, -0.025, 0.0]) and np.allclose(lh, [0.0225, 0.005, 0.01])
+    assert np.allclose(rc, [-0.0125, 0.025, 0.0]) and np.allclose(rh, lh)
+    assert np.allclose(pc, [-0.045, 0.0, 0.0]) and np.allclose(ph, [0.01, 0.03, 0.01])
+    boxes = DEFAULT_GRIPPER.mesh(0.04, style="boxes")
+    assert boxes.vertices[:, 1].max() == pytest.approx(0.03)
+    assert len(boxes.faces) == 4 * 12
+
+
+def test_the_drawn_hand_has_the_extents_of_the_franka_collision_mesh(shared_data: Path) -> None:
+    """The procedural hand against the Franka hand's collision mesh shipped with ACRONYM
+    (its fingers fully open), in our frame: every extent within 1 cm."""
+    import trimesh
+
+    real = trimesh.load(shared_data / "acronym" / "franka_gripper_collision_mesh.stl")
+    T_acronym_from_ours = acronym_to_internal(np.eye(4))[0]  # ours -> acronym frame
+    v = real.vertices @ np.linalg.inv(T_acronym_from_ours)[:3, :3].T
+    v += np.linalg.inv(T_acronym_from_ours)[:3, 3]
+    ours = DEFAULT_GRIPPER.mesh(DEFAULT_GRIPPER.max_width)
+    assert np.abs(ours.bounds - np.stack([v.min(axis=0), v.max(axis=0)])).max() < 0.01
+    # the fingers alone: the same span along the closing axis and the same length
+    real_fingers = v[v[:, 0] > -0.03]
+    our_fingers = ours.vertices[ours.vertices[:, 0] > -0.03]
+    assert np.abs(np.abs(real_fingers[:, 1]).max() - np.abs(our_fingers[:, 1]).max()) < 0.005
+    assert np.abs(np.abs(real_fingers[:, 1]).min() - np.abs(our_fingers[:, 1]).min()) < 0.002
+
+
 # ---- real data: the same grasp in every convention -------------------------------------------
 
 # Each convention's own gripper drawing, in its own frame (finger centres, metres):
