@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import html
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import viser.transforms as vtf
@@ -24,17 +25,19 @@ from grim.gripper import DEFAULT_GRIPPER, GripperModel
 MAX_DISPLAY_POINTS = 100_000
 """Clouds larger than this are drawn from a fixed random subset (display only)."""
 
-# Viridis at 9 anchors (matplotlib's table, sampled evenly), interpolated linearly.
-_VIRIDIS = np.array(
+# Viridis from 0.25 to 1 at 9 anchors (matplotlib's table), interpolated linearly: blue, teal,
+# green, yellow. Its purple end is left out, as it reads as the magenta G_S; no anchor is red,
+# orange or magenta (the chosen, memory and transferred grasps).
+_RAMP = np.array(
     [
-        [68, 1, 84],
-        [71, 44, 122],
-        [59, 81, 139],
-        [44, 113, 142],
-        [33, 144, 141],
-        [39, 173, 129],
-        [92, 200, 99],
-        [170, 220, 50],
+        [59, 82, 139],
+        [47, 107, 142],
+        [38, 130, 142],
+        [31, 152, 139],
+        [40, 174, 128],
+        [78, 195, 107],
+        [132, 212, 75],
+        [194, 223, 35],
         [253, 231, 37],
     ],
     dtype=np.float64,
@@ -175,25 +178,27 @@ def rotations_to_wxyz(rotations: np.ndarray) -> np.ndarray:
 def score_colors(
     values: np.ndarray, vmin: float | None = None, vmax: float | None = None
 ) -> np.ndarray:
-    """``(N, 3)`` uint8 viridis colours for scores (low = purple, high = yellow)."""
+    """``(N, 3)`` uint8 colours for scores, low = blue to high = yellow (:data:`_RAMP`).
+
+    When all scores are equal (one gripper shown) they get the high end: the best shown."""
     v = np.asarray(values, dtype=np.float64)
     if v.size == 0:
         return np.zeros((0, 3), dtype=np.uint8)
     lo = float(np.min(v)) if vmin is None else float(vmin)
     hi = float(np.max(v)) if vmax is None else float(vmax)
-    t = np.zeros_like(v) if hi <= lo else np.clip((v - lo) / (hi - lo), 0.0, 1.0)
-    pos = t * (len(_VIRIDIS) - 1)
-    i0 = np.minimum(np.floor(pos).astype(int), len(_VIRIDIS) - 2)
+    t = np.ones_like(v) if hi <= lo else np.clip((v - lo) / (hi - lo), 0.0, 1.0)
+    pos = t * (len(_RAMP) - 1)
+    i0 = np.minimum(np.floor(pos).astype(int), len(_RAMP) - 2)
     frac = (pos - i0)[:, None]
-    rgb = _VIRIDIS[i0] * (1.0 - frac) + _VIRIDIS[i0 + 1] * frac
+    rgb = _RAMP[i0] * (1.0 - frac) + _RAMP[i0 + 1] * frac
     return np.round(rgb).astype(np.uint8)
 
 
 def colorbar_html(label: str, vmin: float, vmax: float) -> str:
     """An HTML colour bar for :func:`score_colors` between ``vmin`` and ``vmax``."""
     stops = ", ".join(
-        f"rgb({r},{g},{b}) {100 * i / (len(_VIRIDIS) - 1):.0f}%"
-        for i, (r, g, b) in enumerate(_VIRIDIS.astype(int))
+        f"rgb({r},{g},{b}) {100 * i / (len(_RAMP) - 1):.0f}%"
+        for i, (r, g, b) in enumerate(_RAMP.astype(int))
     )
     return (
         '<div style="font-size:0.8em;padding:0 0.5em">'
@@ -205,15 +210,66 @@ def colorbar_html(label: str, vmin: float, vmax: float) -> str:
     )
 
 
+LegendKind = Literal["solid", "outline", "ramp"]
+
+
+def legend_html(entries: Sequence[tuple[LegendKind, Sequence[int], str, str]]) -> str:
+    """An HTML legend, one row per ``(kind, rgb, name, description)``: a swatch filled with
+    ``rgb`` (``"solid"``), drawn as its outline (``"outline"``) or the score ramp
+    (``"ramp"``), then the name in bold and the description (all escaped)."""
+    ramp = ", ".join(f"rgb({r},{g},{b})" for r, g, b in _RAMP.astype(int))
+    rows = []
+    for kind, rgb, name, text in entries:
+        c = "rgb({},{},{})".format(*(int(x) for x in rgb))
+        fill = {
+            "solid": f"background:{c};border:2px solid {c}",
+            "outline": f"background:transparent;border:2px solid {c}",
+            "ramp": f"background:linear-gradient(to right, {ramp});border:2px solid transparent",
+        }[kind]
+        rows.append(
+            '<div style="display:flex;align-items:center;gap:6px;margin:2px 0">'
+            f'<span data-legend="{html.escape(kind)}" style="flex:none;width:22px;height:10px;'
+            f'border-radius:3px;{fill}"></span>'
+            f"<span><b>{html.escape(name)}</b> {html.escape(text)}</span></div>"
+        )
+    return f'<div style="font-size:0.8em;padding:0 0.5em">{"".join(rows)}</div>'
+
+
 # ---- gripper ---------------------------------------------------------------------------------
 
 
 def gripper_mesh(
-    width: float | None = None, gripper: GripperModel = DEFAULT_GRIPPER
+    width: float | None = None, gripper: GripperModel = DEFAULT_GRIPPER, marker: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(vertices (V,3) float32, faces (F,3) uint32)`` of the gripper in its own frame."""
-    mesh = gripper.mesh(width)
+    """``(vertices (V,3) float32, faces (F,3) uint32)`` of the Franka-like hand in its own
+    frame, split at its sharp edges so that it shades crisply. With ``marker`` a ball sits on
+    its wrist (:data:`CHOSEN_MARKER_RADIUS`): the chosen grasp differs in shape, not only hue."""
+    import trimesh
+
+    mesh = gripper.mesh(width).smooth_shaded
+    if marker:
+        ball = trimesh.creation.icosphere(subdivisions=1, radius=CHOSEN_MARKER_RADIUS)
+        ball.apply_translation([float(mesh.vertices[:, 0].min()) - CHOSEN_MARKER_RADIUS, 0, 0])
+        joined = trimesh.util.concatenate([mesh, ball])
+        assert isinstance(joined, trimesh.Trimesh)
+        mesh = joined
     return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.uint32)
+
+
+CHOSEN_MARKER_RADIUS = 0.014
+"""Metres: the ball on the chosen grasp's wrist."""
+
+
+def gripper_outline(
+    width: float | None = None, gripper: GripperModel = DEFAULT_GRIPPER, angle_deg: float = 30.0
+) -> np.ndarray:
+    """``(S, 2, 3)`` float32 line segments of the hand's outline in its own frame: the edges
+    where the surface bends by more than ``angle_deg`` (no triangulation diagonals), to draw a
+    grasp as a wire copy of the hand."""
+    mesh = gripper.mesh(width)
+    sharp = mesh.face_adjacency_angles > np.radians(angle_deg)
+    edges = mesh.face_adjacency_edges[sharp]
+    return np.asarray(mesh.vertices[edges], dtype=np.float32)
 
 
 def default_demo_frame(inward_normal: np.ndarray, view_right: np.ndarray) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import colorsys
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -51,11 +53,40 @@ def test_display_indices_cap_large_clouds_deterministically() -> None:
 def test_score_colors_span_the_colormap() -> None:
     c = draw.score_colors(np.array([0.0, 0.5, 1.0]))
     assert c.dtype == np.uint8 and c.shape == (3, 3)
-    assert c[0].tolist() == [68, 1, 84]  # viridis low end
+    assert c[0].tolist() == [59, 82, 139]  # blue low end (viridis at 0.25)
     assert c[2].tolist() == [253, 231, 37]  # viridis high end
+    assert draw.score_colors(np.zeros(0)).shape == (0, 3)
+
+
+def test_one_shown_score_gets_the_high_end_not_the_dark_one() -> None:
+    # With one gripper shown (or all equal) the best candidate is yellow, not a dark colour.
     flat = draw.score_colors(np.array([2.0, 2.0]))
     assert np.array_equal(flat[0], flat[1])
-    assert draw.score_colors(np.zeros(0)).shape == (0, 3)
+    assert flat[0].tolist() == [253, 231, 37]
+    assert draw.score_colors(np.array([0.7])).tolist() == [[253, 231, 37]]
+
+
+def _hue_deg(rgb: np.ndarray) -> float:
+    return 360.0 * colorsys.rgb_to_hsv(*(np.asarray(rgb, dtype=float) / 255.0))[0]
+
+
+def _luminance(rgb: np.ndarray) -> float:
+    c = np.asarray(rgb, dtype=float) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return float(lin @ [0.2126, 0.7152, 0.0722])
+
+
+def test_score_colours_stay_clear_of_the_special_grasps_hues_and_brighten() -> None:
+    # The ramp has no magenta, red or orange (G_S, chosen, memory grasp), and each higher score
+    # is brighter, so the order reads without the colour bar.
+    ramp = draw.score_colors(np.linspace(0.0, 1.0, 101))
+    for special in (draw.TRANSFERRED_COLOR, draw.CHOSEN_COLOR, draw.MEMORY_GRASP_COLOR):
+        h = _hue_deg(np.array(special))
+        for rgb in ramp:
+            d = abs(_hue_deg(rgb) - h) % 360.0
+            assert min(d, 360.0 - d) > 20.0, (rgb.tolist(), special)
+    lum = [_luminance(rgb) for rgb in ramp]
+    assert all(b > a for a, b in zip(lum, lum[1:], strict=False))
 
 
 def test_pick_point_returns_the_front_surface_point() -> None:
@@ -103,9 +134,48 @@ def test_html_table_escapes_cells(bad: str) -> None:
     assert "&lt;script&gt;" in out or "a&amp;b" in out
 
 
-def test_gripper_mesh_is_in_the_gripper_frame() -> None:
+def test_gripper_mesh_is_the_hand_in_the_gripper_frame() -> None:
     verts, faces = draw.gripper_mesh(0.04)
     assert verts.dtype == np.float32 and faces.dtype == np.uint32
-    # Fingers sit at +-(width/2 + thickness) along y, the stem behind the palm along -x.
-    assert verts[:, 1].max() == pytest.approx(0.04 / 2 + 0.01, abs=1e-6)
-    assert verts[:, 0].min() < -0.05
+    assert len(faces) < 400  # many candidates are drawn
+    # The finger pads close on +-width/2 ahead of the hand; the hand body spans ~0.2 m along y
+    # behind them, along -x.
+    ahead = verts[verts[:, 0] > -0.03]
+    assert np.abs(ahead[:, 1]).min() == pytest.approx(0.02, abs=1e-6)
+    assert verts[:, 0].max() == pytest.approx(0.01, abs=1e-6)
+    assert verts[:, 1].max() == pytest.approx(0.102, abs=1e-3)
+    assert verts[:, 0].min() < -0.1
+
+
+def test_chosen_gripper_has_a_ball_on_its_wrist() -> None:
+    plain, _ = draw.gripper_mesh(0.04)
+    marked, faces = draw.gripper_mesh(0.04, marker=True)
+    assert len(marked) > len(plain) and faces.max() < len(marked)
+    ball = marked[len(plain) :]
+    centre = ball.mean(axis=0)
+    assert centre[0] < plain[:, 0].min()  # behind the hand, on the approach axis
+    assert np.allclose(centre[1:], 0.0, atol=1e-6)
+    assert np.ptp(ball[:, 1]) == pytest.approx(2 * draw.CHOSEN_MARKER_RADIUS, rel=0.05)
+
+
+def test_gripper_outline_is_the_hands_sharp_edges() -> None:
+    seg = draw.gripper_outline(0.04)
+    verts, _ = draw.gripper_mesh(0.04)
+    assert seg.shape[1:] == (2, 3) and seg.dtype == np.float32
+    assert 40 < len(seg) < 300  # the outline, not every triangle edge
+    # every end is a vertex of the hand
+    d = np.linalg.norm(seg.reshape(-1, 1, 3) - verts[None], axis=2).min(axis=1)
+    assert d.max() < 1e-6
+
+
+def test_legend_names_each_drawing_with_its_swatch() -> None:
+    out = draw.legend_html(
+        [
+            ("ramp", (0, 0, 0), "Candidates", "blue to yellow"),
+            ("outline", draw.TRANSFERRED_COLOR, "G_S", "wire <outline>"),
+            ("solid", draw.CHOSEN_COLOR, "Chosen", "ball"),
+        ]
+    )
+    assert "<outline>" not in out and "wire &lt;outline&gt;" in out
+    assert 'data-legend="outline"' in out and "background:transparent" in out
+    assert "rgb(230,40,30)" in out and "linear-gradient" in out
