@@ -179,3 +179,15 @@ def test_legend_names_each_drawing_with_its_swatch() -> None:
     assert "<outline>" not in out and "wire &lt;outline&gt;" in out
     assert 'data-legend="outline"' in out and "background:transparent" in out
     assert "rgb(230,40,30)" in out and "linear-gradient" in out
+
+
+def test_grasps_tab_legend_names_every_gripper_by_colour_and_shape() -> None:
+    from grim_studio.panels.grasps import grasp_legend
+
+    out = grasp_legend()
+    for name in ("Candidates:", "Chosen:", "Transferred G_S:", "Memory grasp:", "Demonstration:"):
+        assert name in out
+    for rgb in (draw.CHOSEN_COLOR, draw.MEMORY_GRASP_COLOR, draw.DEMO_COLOR):
+        assert "rgb({},{},{})".format(*rgb) in out
+    assert out.count('data-legend="outline"') == 1  # G_S, told apart by shape
+    assert "ball on its wrist" in out and "wire outline" in out

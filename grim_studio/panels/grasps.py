@@ -1,6 +1,8 @@
-"""Grasps panel: the candidate grasps drawn as gripper meshes coloured by a score (S_final,
-S_task or S_geo, with a colour bar), the transferred grasp (magenta) and the chosen grasp (red)
-drawn distinctly, a click on a gripper shows its score components, and a top-k table.
+"""Grasps panel: the candidate grasps drawn as solid Franka hands coloured by a score (S_final,
+S_task or S_geo; blue low to yellow high, with a colour bar), the transferred grasp G_S as a
+magenta wire outline and the chosen grasp as a larger red hand with a ball on its wrist -- each
+told apart by shape as well as hue, and named in a legend --; a click on a gripper shows its
+score components, and a top-k table.
 
 When the chosen grasp lies far from G_S (:data:`DISAGREE_DISTANCE`, :data:`DISAGREE_ANGLE_DEG`)
 the re-ranking and the memory disagree, and one of them is wrong: a notice says so and offers to
@@ -13,7 +15,7 @@ the Grasps tab is in use (:data:`~grim_studio.panels.base.GRASP_TABS`)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import viser
@@ -24,10 +26,14 @@ from grim.gripper import DEFAULT_GRIPPER
 from grim.types import Grasp
 from grim_studio.draw import (
     CHOSEN_COLOR,
+    DEMO_COLOR,
+    MEMORY_GRASP_COLOR,
     TRANSFERRED_COLOR,
     colorbar_html,
     gripper_mesh,
+    gripper_outline,
     html_table,
+    legend_html,
     pose_to_wxyz_position,
     rotations_to_wxyz,
     score_colors,
@@ -54,6 +60,29 @@ UNIT_TERMS = {
     "outside": "approach from outside",
 }
 """Score terms in [0, 1] (the approach agreement in [−1, 1]) and the names a user reads."""
+CHOSEN_SCALE = 1.08
+"""The chosen hand is drawn this much larger, so it shows around a candidate at its pose."""
+OUTLINE_PX = 4.0
+"""Screen pixels: the thickness of G_S's wire outline."""
+OUTLINE_SCALE = 1.14
+"""G_S's outline is drawn this much larger, so it shows around the chosen hand (and the memory
+grasp) at its pose instead of inside them."""
+MATERIAL: Literal["standard", "toon3", "toon5"] = "toon5"
+"""Five-tone shading: the hands keep their colour on lit faces (a lit standard material
+washes the blue end out to pale grey)."""
+
+
+def grasp_legend() -> str:
+    """The legend of the Grasps tab's drawings: each gripper's colour and shape."""
+    return legend_html(
+        [
+            ("ramp", (0, 0, 0), "Candidates:", "solid hands, blue (low score) to yellow (high)."),
+            ("solid", CHOSEN_COLOR, "Chosen:", "red hand, a little larger, ball on its wrist."),
+            ("outline", TRANSFERRED_COLOR, "Transferred G_S:", "magenta wire outline."),
+            ("solid", MEMORY_GRASP_COLOR, "Memory grasp:", "orange hand on the memory cloud."),
+            ("solid", DEMO_COLOR, "Demonstration:", "blue hand being placed (Teach tab)."),
+        ]
+    )
 
 
 def num(x: float) -> str:
@@ -118,6 +147,7 @@ class GraspsPanel(Panel):
         self.score = gui.add_dropdown("Colour by", tuple(SCORES), initial_value="S_final")
         self.count = gui.add_slider("Shown (best first)", 1, 500, 1, 15, disabled=True)
         self.colorbar = gui.add_html("")
+        self.legend = gui.add_html("")
         self.show_candidates = gui.add_checkbox("Candidates", True)
         self.show_transferred = gui.add_checkbox("Transferred (magenta)", True)
         self.show_chosen = gui.add_checkbox("Chosen (red)", True)
@@ -179,8 +209,9 @@ class GraspsPanel(Panel):
                 f"**{n} candidates** re-ranked by S = {w_task:g}·S_task + {w_geo:g}·S_geo, "
                 f"from {r['S_final']} (S_task = approach·approach_S + exp(−‖t−t_S‖²/(2σ²)), "
                 f"from {r['S_task']}; S_geo from {r['S_geo']}; higher is better). "
-                "Magenta: the transferred grasp G_S; red: the chosen grasp. Click a gripper for its scores."
+                "The legend below names each gripper. Click a gripper for its scores."
             )
+            self.legend.content = grasp_legend()
         self.answer = None
         self.answer_info.content = ""
         self._draw_special()
@@ -277,6 +308,7 @@ class GraspsPanel(Panel):
         self.info.content = "Run a query (Query tab) to see the candidate grasps."
         self.table.content = ""
         self.colorbar.content = ""
+        self.legend.content = ""
         self.clicked_info.content = ""
         self.count.disabled = True
 
@@ -297,8 +329,8 @@ class GraspsPanel(Panel):
         return np.asarray(grasps.fields[key], dtype=np.float64)
 
     def _draw_candidates(self) -> None:
-        """The ``k`` best candidates as gripper meshes, one batched node per 5 mm width bin
-        (each gripper drawn at its own opening, to the nearest bin), coloured by the score."""
+        """The ``k`` best candidates as solid hands, one batched node per 5 mm width bin (each
+        gripper drawn at its own opening, to the nearest bin), coloured by the score."""
         if self.ranked is None:
             return
         grasps = self.ranked_grasps()
@@ -311,7 +343,6 @@ class GraspsPanel(Panel):
         for key in [key for key in self._nodes if key.startswith("candidates")]:
             self._nodes.pop(key).remove()
         bins = np.round(grasps.widths[self._shown] / WIDTH_BIN).astype(int)
-        opacity = 0.85 if k <= 10 else 0.6
         for b in np.unique(bins):
             members = self._shown[bins == b]
             verts, faces = gripper_mesh(
@@ -324,7 +355,7 @@ class GraspsPanel(Panel):
                 batched_wxyzs=rotations_to_wxyz(grasps.rotations[members]),
                 batched_positions=grasps.translations[members],
                 batched_colors=colors[bins == b],
-                opacity=opacity,
+                material=MATERIAL,
                 visible=bool(self.show_candidates.value) and self.in_scope(),
                 cast_shadow=False,
                 receive_shadow=False,
@@ -347,51 +378,44 @@ class GraspsPanel(Panel):
         return on_click
 
     def _draw_special(self) -> None:
-        """The transferred grasp G_S (magenta) and the chosen grasp (red, drawn a bit larger so
-        it shows around a candidate at the same pose)."""
+        """The transferred grasp G_S as a magenta wire outline of the hand, and the chosen
+        grasp as a solid red hand, a bit larger (so it shows around a candidate at the same
+        pose) with a ball on its wrist: told apart by shape, not only by hue."""
         transferred = self.ranked.transferred
         best = self.ranked_grasps().take(0)
         chosen_pose, chosen_width = best.poses()[0], float(best.widths[0])
         if self.answer is not None:
             chosen_pose, chosen_width = self.answer[1].pose, self.answer[1].width
-        for key, node, pose, width, color, box, opacity, scale in (
-            (
-                "transferred",
-                TRANSFERRED_NODE,
-                transferred.pose,
-                transferred.width,
-                TRANSFERRED_COLOR,
-                self.show_transferred,
-                0.75,
-                1.0,
-            ),
-            (
-                "chosen",
-                CHOSEN_NODE,
-                chosen_pose,
-                chosen_width,
-                CHOSEN_COLOR,
-                self.show_chosen,
-                None,
-                1.08,
-            ),
-        ):
+        scene = self.services.client.scene
+        for key in ("transferred", "chosen"):
             old = self._nodes.get(key)  # kept in the dict until replaced: readers on other
             if old is not None:  # threads never find the key missing
                 old.remove()
-            verts, faces = gripper_mesh(width)
-            wxyz, pos = pose_to_wxyz_position(pose)
-            self._nodes[key] = self.services.client.scene.add_mesh_simple(
-                node,
-                verts,
-                faces,
-                color=color,
-                wxyz=wxyz,
-                position=pos,
-                opacity=opacity,
-                scale=scale,
-                visible=bool(box.value) and self.in_scope(),
-            )
+        wxyz, pos = pose_to_wxyz_position(transferred.pose)
+        self._nodes["transferred"] = scene.add_line_segments(
+            TRANSFERRED_NODE,
+            gripper_outline(transferred.width),
+            TRANSFERRED_COLOR,
+            thickness=OUTLINE_PX,
+            thickness_units="screen",
+            scale=OUTLINE_SCALE,
+            wxyz=wxyz,
+            position=pos,
+            visible=bool(self.show_transferred.value) and self.in_scope(),
+        )
+        verts, faces = gripper_mesh(chosen_width, marker=True)
+        wxyz, pos = pose_to_wxyz_position(chosen_pose)
+        self._nodes["chosen"] = scene.add_mesh_simple(
+            CHOSEN_NODE,
+            verts,
+            faces,
+            color=CHOSEN_COLOR,
+            wxyz=wxyz,
+            position=pos,
+            scale=CHOSEN_SCALE,
+            material=MATERIAL,
+            visible=bool(self.show_chosen.value) and self.in_scope(),
+        )
 
     def show_candidates_now(self, visible: bool) -> None:
         """Show or hide the candidate grippers (and tick the box accordingly)."""

@@ -1,6 +1,7 @@
-"""A wrong answer must not look like a right one (issue 13, item 1): when the chosen grasp lies
-far from G_S the Grasps tab says so, and the user answers with G_S (fitted) or with the
-candidate they clicked, in a real headless Chromium."""
+"""The Grasps tab in a real headless Chromium (issue 13). Item 1: a wrong answer must not look
+like a right one -- when the chosen grasp lies far from G_S the tab says so, and the user answers
+with G_S (fitted) or with the candidate they clicked. Item 5: the grippers are readable -- solid
+hands, the special grasps told apart by shape, and a legend."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from grim_studio.draw import CHOSEN_COLOR, TRANSFERRED_COLOR, gripper_mesh, gripper_outline
 from grim_studio.panels.grasps import DISAGREE_ANGLE_DEG, DISAGREE_DISTANCE, GraspsPanel
 from grim_studio.panels.query import QueryPanel
 
@@ -103,3 +105,56 @@ def test_a_disagreement_is_shown_and_the_user_answers_with_g_s_or_a_candidate(
     d.tab("Query")
     d.click("Run query")
     wait_until(lambda: grasps.answer is None, timeout=180, what="the answer to reset")
+
+
+def test_grippers_are_solid_hands_told_apart_by_shape_with_a_legend(studio: Any) -> None:
+    """Issue 13, item 5: candidates are solid hands on a blue-to-yellow ramp (no magenta or red),
+    G_S a magenta wire outline, the chosen grasp a larger red hand with a ball on its wrist; the
+    Grasps tab has a legend; one shown candidate is yellow, not the darkest colour."""
+    [d] = studio("grasp-colours")
+    s = d.session
+    query_panel, grasps = s.panel(QueryPanel), s.panel(GraspsPanel)
+    d.select("Example", EXAMPLE)
+    d.click("Load example")
+    wait_until(lambda: s.scene is not None, timeout=60, what="the example scene")
+    d.tab("Query")
+    d.fill("Task", "pour")
+    wait_until(lambda: query_panel.task.value == "pour", what="the task text")
+    d.click("Run query")
+    wait_until(lambda: s.query is not None and s.query.prediction is not None
+               and grasps.shown_query is s.query, timeout=180, what="the query")  # fmt: skip
+    d.tab("Grasps")
+    for text in ("Candidates:", "Chosen:", "Transferred G_S:", "Memory grasp:", "Demonstration:"):
+        d.wait_text(text)
+    assert "magenta wire outline" in grasps.legend.content
+
+    nodes = {k: v for k, v in grasps._nodes.items() if k.startswith("candidates")}
+    assert nodes
+    plain, _ = gripper_mesh(0.04)
+    for node in nodes.values():
+        assert node.opacity in (None, 1.0)  # solid
+        assert len(node.vertices) == len(plain)  # the hand, not the boxes
+        for rgb in np.asarray(node.batched_colors):
+            assert not np.allclose(rgb, TRANSFERRED_COLOR, atol=60)
+            assert not np.allclose(rgb, CHOSEN_COLOR, atol=60)
+    chosen, transferred = grasps._nodes["chosen"], grasps._nodes["transferred"]
+    assert len(chosen.vertices) > len(plain) and chosen.opacity in (None, 1.0)  # the wrist ball
+    assert len(transferred.points) == len(gripper_outline(s.query.prediction.transferred.width))
+
+    # look at the object from the front and above, then take the picture
+    centre = s.scene.object_cloud.points.astype(np.float64).mean(axis=0)
+    d.set_camera(centre + np.array([0.0, -0.3, 0.22]), centre + np.array([0.0, 0.0, 0.06]))
+    d.shot("grasps-legend")
+
+    # one candidate shown: it gets the yellow (high) end of the ramp
+    d.slider("Shown (best first)").focus()
+    d.slider("Shown (best first)").press("Home")
+    wait_until(lambda: int(grasps.count.value) == 1, what="one candidate shown")
+
+    def one_yellow() -> bool:
+        shown = [v for k, v in grasps._nodes.items() if k.startswith("candidates")]
+        return len(shown) == 1 and np.asarray(shown[0].batched_colors).tolist() == [[253, 231, 37]]
+
+    wait_until(one_yellow, what="the single candidate drawn yellow")
+    d.sync()
+    d.shot("one-candidate")
