@@ -52,7 +52,6 @@ from grim.align import AlignConfig, AlignmentResult, align
 from grim.errors import FeatureMismatchError, InputError, PipelineError
 from grim.features.backbones import DEFAULT_BACKBONE
 from grim.features.text import DEFAULT_TEXT_ENCODER
-from grim.geometry import transform_points
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
 from grim.memory.index import index_from_entries
 from grim.retrieve import RetrievalResult, retrieve
@@ -235,7 +234,7 @@ class Prediction:
     def aligned_memory_points(self) -> np.ndarray:
         """``(N, 3)`` the retrieved entry's cloud moved onto the scene by the alignment: what
         the local candidates take for the scene object's unseen side."""
-        return transform_points(self.alignment.T_scene_from_memory, self.entry.cloud.points)
+        return self.alignment.memory_points_in_scene(self.entry.cloud.points)
 
     @property
     def T_scene_from_memory(self) -> np.ndarray:
@@ -478,9 +477,10 @@ class Grim:
             alignment = align(entry.cloud, scene, cfg.align)
         clock.take(alignment.trace.timings_ms, ("pca", "coarse", "icp"))
         with clock("transfer"):  # 5. transfer
-            transferred = transfer_grasp(entry.grasp, alignment.T_scene_from_memory)
+            memory_grasp = Grasp(alignment.memory_grasp_pose(entry.grasp.pose), entry.grasp.width)
+            transferred = transfer_grasp(memory_grasp, alignment.T_scene_from_memory)
         notes: list[str] = []
-        memory_points = transform_points(alignment.T_scene_from_memory, entry.cloud.points)
+        memory_points = alignment.memory_points_in_scene(entry.cloud.points)
         cands, estimate = self._candidates(  # 6. candidates
             scene, transferred, candidates, viewpoint, notes, clock, memory_points
         )

@@ -23,6 +23,8 @@ IcpBackend = Literal["numpy", "open3d"]
 ICP_BACKENDS: tuple[str, ...] = ("numpy", "open3d")
 Direction = Literal["scene_to_memory", "memory_to_scene"]
 DIRECTIONS: tuple[str, ...] = ("scene_to_memory", "memory_to_scene")
+MemoryScale = Literal["extent", "none"]
+MEMORY_SCALES: tuple[str, ...] = ("extent", "none")
 
 _POSITIVE_INTS = (
     "pca_dim",
@@ -43,10 +45,12 @@ _NON_NEGATIVE_INTS = (
 )
 _NON_NEGATIVE_FLOATS = ("w_geo", "w_feat", "icp_tolerance", "icp_gate")
 _POSITIVE_FLOATS = ("icp_max_distance", "translation_step")
+_AT_LEAST_ONE_FLOATS = ("memory_scale_ratio",)
 _CHOICES = (
     ("dissimilarity", DISSIMILARITIES),
     ("normalization", NORMALIZATIONS),
     ("direction", DIRECTIONS),
+    ("memory_scale", MEMORY_SCALES),
     ("icp_backend", ICP_BACKENDS),
     ("icp_select", ICP_SELECTS),
 )
@@ -120,6 +124,16 @@ class AlignConfig:
             offsets (at least ``top_k`` are searched).
         translation_points: at most this many of the coarse query points (seeded subsample)
             score the offsets.
+        memory_scale: ``"extent"`` (default, beyond the paper): when the memory object's size
+            differs from the scene object's by more than ``memory_scale_ratio`` (ratio of the
+            largest principal standard deviations of the two clouds), the memory cloud is
+            scaled by that ratio before the alignment, because no rigid pose fits a memory
+            instance of another size (a frying pan onto a saucepan: the handle then lands
+            wherever the big body fits best). Smaller ratios are left alone: a partial view's
+            spread differs from the complete object's by itself. ``T_scene_from_memory`` then
+            maps the *scaled* memory frame (:attr:`AlignmentResult.memory_scale`).
+            ``"none"``: the paper's rigid alignment, never scaled.
+        memory_scale_ratio: the size ratio (>= 1, either way) beyond which ``"extent"`` scales.
         seed: seed of the subsampling.
     """
 
@@ -149,6 +163,8 @@ class AlignConfig:
     translation_step: float = 0.5
     translation_rotations: int = 20
     translation_points: int = 128
+    memory_scale: MemoryScale = "extent"
+    memory_scale_ratio: float = 1.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -168,6 +184,9 @@ class AlignConfig:
         for name in _POSITIVE_FLOATS:
             val = getattr(self, name)
             _require(np.isfinite(val) and val > 0, f"{name} must be finite and > 0, got {val!r}")
+        for name in _AT_LEAST_ONE_FLOATS:
+            val = getattr(self, name)
+            _require(np.isfinite(val) and val >= 1, f"{name} must be finite and >= 1, got {val!r}")
         for name, choices in _CHOICES:
             val = getattr(self, name)
             _require(val in choices, f"{name}={val!r} is not one of {', '.join(choices)}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import time
 from collections.abc import Iterator
@@ -64,6 +65,9 @@ def _align_steps(
     """Validate -> normalise -> joint PCA -> coarse search -> ICP from the top k (select,
     polish) -> the trace."""
     cfg = check_inputs(memory_cloud, scene_cloud, config)
+    memory_scale = size_ratio(memory_cloud, scene_cloud, cfg)
+    if memory_scale != 1.0:
+        memory_cloud = dataclasses.replace(memory_cloud, points=memory_cloud.points * memory_scale)
     timings: dict[str, float] = {}
     rng = np.random.default_rng(cfg.seed)
     clouds = normalise_clouds(memory_cloud, scene_cloud, cfg)
@@ -101,7 +105,24 @@ def _align_steps(
         fitness=refined.fitness,
         rmse=refined.rmse,
         trace=trace,
+        memory_scale=memory_scale,
     )
+
+
+def size_ratio(memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, cfg: AlignConfig) -> float:
+    """The factor ``AlignConfig.memory_scale`` scales the memory cloud by: the ratio of the
+    clouds' largest principal standard deviations (scene / memory) when it lies beyond
+    ``memory_scale_ratio`` either way, else 1.0."""
+    if cfg.memory_scale == "none":
+        return 1.0
+    spreads = [
+        float(np.sqrt(max(np.linalg.eigvalsh(np.cov(c.points.astype(np.float64).T))[-1], 0.0)))
+        for c in (memory_cloud, scene_cloud)
+    ]
+    if spreads[0] <= 1e-9 or spreads[1] <= 1e-9:
+        return 1.0
+    ratio = spreads[1] / spreads[0]
+    return ratio if max(ratio, 1.0 / ratio) > cfg.memory_scale_ratio else 1.0
 
 
 def check_inputs(

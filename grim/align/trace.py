@@ -195,19 +195,34 @@ class AlignmentResult:
     """The result of :func:`align`.
 
     Attributes:
-        T_scene_from_memory: ``(4, 4)`` rigid transform mapping memory-frame points onto the
-            scene object.
+        T_scene_from_memory: ``(4, 4)`` rigid transform mapping memory-frame points, scaled by
+            ``memory_scale`` about the memory frame's origin, onto the scene object.
         fitness: inlier fraction at the result (coarse pose: measured with the ICP cut-off).
         rmse: inlier RMS distance at the result, metres.
-        trace: every intermediate.
+        trace: every intermediate (in the scaled memory frame).
+        memory_scale: the factor the memory cloud was scaled by before the alignment
+            (``AlignConfig.memory_scale``); 1.0 when it was not.
     """
 
     T_scene_from_memory: np.ndarray
     fitness: float
     rmse: float
     trace: AlignmentTrace
+    memory_scale: float = 1.0
 
     def __post_init__(self) -> None:
         T = np.array(self.T_scene_from_memory, dtype=np.float64, copy=True)
         T.flags.writeable = False
         object.__setattr__(self, "T_scene_from_memory", T)
+
+    def memory_points_in_scene(self, points: np.ndarray) -> np.ndarray:
+        """Memory-frame points ``(N, 3)`` mapped onto the scene (scaled, then moved)."""
+        pts = np.asarray(points, dtype=np.float64) * self.memory_scale
+        return pts @ self.T_scene_from_memory[:3, :3].T + self.T_scene_from_memory[:3, 3]
+
+    def memory_grasp_pose(self, pose: np.ndarray) -> np.ndarray:
+        """A memory-frame grasp pose ``(4, 4)`` in the scaled memory frame: its position
+        scaled, its orientation kept (``T_scene_from_memory`` then carries it to the scene)."""
+        out = np.array(pose, dtype=np.float64, copy=True)
+        out[:3, 3] *= self.memory_scale
+        return out

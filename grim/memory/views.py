@@ -204,6 +204,8 @@ class ViewMergeConfig:
 
     Attributes:
         align: options of GRIM's alignment (the coarse registration); ``AlignConfig()``.
+            The view shows the entry's own object, so it is never scaled
+            (``memory_scale="none"`` whatever this says).
         icp_voxel: both clouds are voxel-thinned to this for the ICP refinement.
         icp_distances: correspondence cut-offs of the successive point-to-plane ICP stages.
         icp_iterations: iteration cap of each stage.
@@ -321,7 +323,9 @@ def register_view(
     """
     cfg = ViewMergeConfig() if config is None else config
     _check_pair(entry_cloud, view)
-    alignment = align(entry_cloud, view, cfg.align)
+    # the same object: a rigid registration (a partial view's spread is no size estimate)
+    rigid = dataclasses.replace(cfg.align or AlignConfig(), memory_scale="none")
+    alignment = align(entry_cloud, view, rigid)
     view_pts = view.points.astype(np.float64)
     entry_pts = entry_cloud.points.astype(np.float64)
     T = refine_icp(view_pts, entry_pts, invert_transform(alignment.T_scene_from_memory), cfg)
