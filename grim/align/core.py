@@ -56,16 +56,30 @@ def align(
     # spends more time waking its threads than computing, so BLAS runs on one thread (the
     # KD-tree queries keep their own workers).
     with _blas_controller().limit(limits=1, user_api="blas"):
-        return _align_steps(memory_cloud, scene_cloud, config)
+        cfg = check_inputs(memory_cloud, scene_cloud, config)
+        rigid = _align_steps(memory_cloud, scene_cloud, cfg, 1.0)
+        memory_scale = size_ratio(memory_cloud, scene_cloud, cfg)
+        if memory_scale == 1.0:
+            return rigid
+        # the scale is a hypothesis like the poses: kept only when it fits the scene better
+        # (a strongly cropped view of the same object has a small spread too)
+        scaled = _align_steps(memory_cloud, scene_cloud, cfg, memory_scale)
+        return scaled if _fit_error(scaled) < _fit_error(rigid) else rigid
+
+
+def _fit_error(result: AlignmentResult) -> float:
+    """The chosen run's truncated geometric error (the coarse pose's when ICP is off)."""
+    runs = result.trace.icp_runs
+    if not runs:
+        return float(1.0 - result.fitness)
+    return float(runs[result.trace.chosen].truncated_error)
 
 
 def _align_steps(
-    memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, config: AlignConfig | None
+    memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, cfg: AlignConfig, memory_scale: float
 ) -> AlignmentResult:
-    """Validate -> normalise -> joint PCA -> coarse search -> ICP from the top k (select,
-    polish) -> the trace."""
-    cfg = check_inputs(memory_cloud, scene_cloud, config)
-    memory_scale = size_ratio(memory_cloud, scene_cloud, cfg)
+    """(Scale the memory) -> normalise -> joint PCA -> coarse search -> ICP from the top k
+    (select, polish) -> the trace."""
     if memory_scale != 1.0:
         memory_cloud = dataclasses.replace(memory_cloud, points=memory_cloud.points * memory_scale)
     timings: dict[str, float] = {}
