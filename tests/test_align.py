@@ -95,7 +95,7 @@ def test_a_different_sampling_of_the_same_object_is_aligned_too():
 def test_the_trace_holds_every_distinct_rotation_with_its_cost_parts():
     memory = _object()
     T_true = _pose(Rotation.from_euler("xyz", [0.3, 0.2, 0.1]).as_matrix(), [0.1, 0, 0])
-    cfg = AlignConfig()
+    cfg = AlignConfig(top_k=10)  # the paper's top 10
     tr = align(memory, memory.transformed(T_true), cfg).trace
     assert tr.n_distinct == 208 and tr.costs.shape == (208,)
     assert np.allclose(tr.costs, cfg.w_geo * tr.geo_costs + cfg.w_feat * tr.feature_costs)
@@ -118,7 +118,7 @@ def test_every_icp_iteration_is_recorded_from_its_coarse_start():
     T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.4, 1.0]).as_matrix(), [0.0, 0.1, 0.0])
     res = align(memory, memory.transformed(T_true))
     tr = res.trace
-    assert len(tr.icp_runs) == 10
+    assert len(tr.icp_runs) == AlignConfig().top_k
     for run in tr.icp_runs:
         n = run.n_iterations
         assert run.transforms.shape == (n + 1, 4, 4)
@@ -160,7 +160,7 @@ def test_open3d_icp_and_the_batched_numpy_icp_agree():
     scene = memory.transformed(T_true)
     a = align(memory, scene, AlignConfig(icp_backend="numpy"))
     b = align(memory, scene, AlignConfig(icp_backend="open3d"))
-    assert len(a.trace.icp_runs) == len(b.trace.icp_runs) == 10
+    assert len(a.trace.icp_runs) == len(b.trace.icp_runs) == AlignConfig().top_k
     for ra, rb in zip(a.trace.icp_runs, b.trace.icp_runs, strict=True):
         assert ra.n_iterations == rb.n_iterations
         assert np.allclose(ra.transforms, rb.transforms, atol=1e-8)
@@ -198,6 +198,7 @@ def test_both_directions_and_dissimilarities_align():
         AlignConfig(dissimilarity="sqeuclidean"),
         AlignConfig(icp_select="fitness"),
         AlignConfig(icp_select="cost"),
+        AlignConfig(icp_select="gated"),
     ):
         res = align(memory, scene, cfg)
         assert _rot_err_deg(res.T_scene_from_memory[:3, :3], T_true[:3, :3]) < 2.0, cfg
@@ -389,7 +390,7 @@ def test_without_the_translation_search_every_start_sits_on_the_centroids():
     tr = align(memory, memory.transformed(T_true), AlignConfig(translation_search=0)).trace
     assert np.array_equal(tr.offsets, np.zeros((1, 3))) and tr.zero_offset == 0
     assert tr.searched_indices.shape == (0,) and tr.offset_costs.shape == (0, 1)
-    assert np.array_equal(tr.top_offsets, np.zeros((10, 3)))
+    assert np.array_equal(tr.top_offsets, np.zeros((AlignConfig().top_k, 3)))
     assert np.array_equal(tr.top_costs, tr.costs[tr.top_indices])
     assert np.allclose(tr.start_transforms(), tr.coarse_transforms(tr.top_indices))
 
@@ -401,6 +402,7 @@ def test_the_translation_search_scores_each_cheap_rotation_at_every_offset():
     # every coarse query point in the offset search too, so its zero column is the centroid cost
     points = AlignConfig().coarse_points
     cfg = AlignConfig(
+        top_k=10,
         translation_search=1,
         translation_step=0.5,
         translation_rotations=20,
@@ -542,7 +544,11 @@ def test_a_scene_of_one_repeated_point_is_refused():
         ({"top_k": 0}, "top_k"),
         ({"normalization": "metres"}, "scene_rms, scene_diameter, none"),
         ({"icp_backend": "pcl"}, "numpy, open3d"),
-        ({"icp_select": "best"}, "gated, cost, fitness"),
+        ({"icp_select": "best"}, "truncated, gated, cost, fitness"),
+        ({"memory_scale": "fit"}, "extent, none"),
+        ({"memory_scale_ratio": 0.9}, "memory_scale_ratio"),
+        ({"icp_tie": -0.1}, "icp_tie"),
+        ({"icp_select_points": 0}, "icp_select_points"),
         ({"w_feat": -1.0}, "w_feat"),
         ({"icp_max_distance": 0.0}, "icp_max_distance"),
         ({"direction": "both"}, "scene_to_memory, memory_to_scene"),
@@ -569,3 +575,71 @@ def test_config_is_a_frozen_record():
     cfg = AlignConfig()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.top_k = 3  # type: ignore[misc]
+
+
+# ---- the run selection and the memory scale --------------------------------------------------
+
+
+def test_truncated_selection_takes_the_best_fit_and_features_only_among_its_near_equals():
+    """``"truncated"``: the lowest truncated error wins; runs within ``icp_tie`` of it are
+    equals and the cheapest joint cost among them wins. The ``"gated"`` selection's wide gate
+    hands the choice to the feature cost, which on cross-instance views is nearly flat."""
+    from grim.align.icp import _select_run
+
+    costs = np.array([1.0, 5.0, 2.0])
+    truncated = np.array([0.21, 0.20, 0.2015])
+    fitness, rmse = np.ones(3), np.ones(3)
+
+    def pick(**kw: object) -> int:
+        cfg = AlignConfig(**kw)  # type: ignore[arg-type]
+        in_gate = truncated <= truncated.min() * (1.0 + cfg.icp_gate) + 1e-12
+        return _select_run(costs, truncated, in_gate, fitness, rmse, cfg)
+
+    assert pick() == 2  # 0.2015 is within 1 % of 0.20 and cheaper; 0.21 is not an equal
+    assert pick(icp_tie=0.0) == 1
+    assert pick(icp_select="gated") == 0  # the 10 % gate lets the cheapest (worse fit) win
+    assert pick(use_features=False) == 1
+
+
+def test_the_truncated_selection_measures_every_run_on_more_points():
+    memory = _object()
+    T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.4, 1.0]).as_matrix(), [0.0, 0.1, 0.0])
+    tr = align(memory, memory.transformed(T_true)).trace
+    errors = np.array([r.truncated_error for r in tr.icp_runs])
+    assert tr.icp_runs[tr.chosen].truncated_error <= errors.min() * 1.01 + 1e-12
+    assert _rot_err_deg(tr.icp_runs[tr.chosen].transforms[-1][:3, :3], T_true[:3, :3]) < 2.0
+
+
+def test_a_memory_twice_the_scene_objects_size_is_scaled_onto_it():
+    """No rigid pose fits a memory instance of twice the size; ``memory_scale="extent"`` scales
+    it by the ratio of the spreads, and the scaled memory (points and grasp) lands on the
+    scene. ``"none"`` is the paper's rigid alignment."""
+    scene_object = _object()
+    big = dataclasses.replace(scene_object, points=scene_object.points * 2.0)
+    T_true = _pose(Rotation.from_euler("xyz", [0.3, -0.2, 0.9]).as_matrix(), [0.1, 0, 0])
+    scene = scene_object.transformed(T_true)
+    res = align(big, scene)
+    assert res.memory_scale == pytest.approx(0.5, rel=0.02)
+    moved = res.memory_points_in_scene(big.points)
+    assert np.sqrt(((moved - scene.points) ** 2).sum(axis=1).mean()) < 0.003
+    grasp_pose = _pose(np.eye(3), [0.08, 0.0, 0.0])  # in the big memory's frame
+    expected = T_true @ _pose(np.eye(3), [0.04, 0.0, 0.0])
+    got = res.T_scene_from_memory @ res.memory_grasp_pose(grasp_pose)
+    assert np.linalg.norm(got[:3, 3] - expected[:3, 3]) < 0.003
+    assert _rot_err_deg(got[:3, :3], expected[:3, :3]) < 2.0
+    rigid = align(big, scene, AlignConfig(memory_scale="none"))
+    assert rigid.memory_scale == 1.0
+    assert np.array_equal(
+        rigid.memory_points_in_scene(big.points)[:, 0],
+        (
+            big.points.astype(np.float64) @ rigid.T_scene_from_memory[:3, :3].T
+            + rigid.T_scene_from_memory[:3, 3]
+        )[:, 0],
+    )
+
+
+def test_a_size_difference_within_the_ratio_is_never_scaled():
+    scene_object = _object()
+    bigger = dataclasses.replace(scene_object, points=scene_object.points * 1.3)
+    res = align(bigger, scene_object)
+    assert res.memory_scale == 1.0

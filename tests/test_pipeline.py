@@ -617,7 +617,7 @@ def test_on_a_real_mug_view_the_aligned_memory_fills_the_unseen_side_behind_the_
     from fixtures.core import penetration_depths
     from fixtures.features import efficientnet, minilm
 
-    from grim.candidates import local_candidates
+    from grim.candidates import LocalConfig, local_candidates
 
     br = load_script("benchmarks/bench_real.py")
     view = next(v for v in br.real_scenes(quick=False) if v.name == "taskgrasp/018_mug/0")
@@ -637,7 +637,9 @@ def test_on_a_real_mug_view_the_aligned_memory_fills_the_unseen_side_behind_the_
         scene.cloud, pred.transferred, viewpoint=view.viewpoint, completion=memory_points
     )
     assert len(filled.grasps) >= 5
-    assert penetration_depths(memory_points, filled.grasps).max() < 0.004
+    # no deeper than the clearance the completion keeps (its test samples the gripper)
+    clearance = LocalConfig().completion_clearance
+    assert penetration_depths(memory_points, filled.grasps).max() < clearance
     assert any("is a local candidate" in n for n in pred.notes)
     assert grasp_error(pred.chosen.pose, pred.transferred.pose)[0] < 0.02
     assert br.part_of(scene, pred.chosen)[0] == "handle"

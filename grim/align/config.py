@@ -17,8 +17,8 @@ Normalization = Literal["scene_rms", "scene_diameter", "none"]
 NORMALIZATIONS: tuple[str, ...] = ("scene_rms", "scene_diameter", "none")
 Dissimilarity = Literal["cosine", "sqeuclidean"]
 DISSIMILARITIES: tuple[str, ...] = ("cosine", "sqeuclidean")
-IcpSelect = Literal["gated", "cost", "fitness"]
-ICP_SELECTS: tuple[str, ...] = ("gated", "cost", "fitness")
+IcpSelect = Literal["truncated", "gated", "cost", "fitness"]
+ICP_SELECTS: tuple[str, ...] = ("truncated", "gated", "cost", "fitness")
 IcpBackend = Literal["numpy", "open3d"]
 ICP_BACKENDS: tuple[str, ...] = ("numpy", "open3d")
 Direction = Literal["scene_to_memory", "memory_to_scene"]
@@ -36,6 +36,7 @@ _POSITIVE_INTS = (
     "icp_points",
     "translation_rotations",
     "translation_points",
+    "icp_select_points",
 )
 _NON_NEGATIVE_INTS = (
     "icp_max_iterations",
@@ -43,7 +44,7 @@ _NON_NEGATIVE_INTS = (
     "icp_polish_points",
     "translation_search",
 )
-_NON_NEGATIVE_FLOATS = ("w_geo", "w_feat", "icp_tolerance", "icp_gate")
+_NON_NEGATIVE_FLOATS = ("w_geo", "w_feat", "icp_tolerance", "icp_gate", "icp_tie")
 _POSITIVE_FLOATS = ("icp_max_distance", "translation_step")
 _AT_LEAST_ONE_FLOATS = ("memory_scale_ratio",)
 _CHOICES = (
@@ -69,7 +70,9 @@ class AlignConfig:
         k_neighbors: nearest target points per query point in the coarse cost (paper: 3).
         w_geo: weight of the mean squared K-NN distance (paper: 10).
         w_feat: weight of the mean feature dissimilarity (paper: 100).
-        top_k: distinct coarse rotations refined by ICP (paper: 10).
+        top_k: distinct coarse rotations refined by ICP (paper: 10; 20 here: on cross-instance
+            views the coarse cost is flat enough that the right rotation often ranks 11-20,
+            and the ``"truncated"`` selection finds it among the refined runs).
         use_features: ``False`` is the geometry-only ablation (cost = ``w_geo * d^2`` only; the
             clouds then need no features).
         dissimilarity: between a query point's PCA feature ``u`` and a neighbour's ``v`` (both
@@ -103,7 +106,15 @@ class AlignConfig:
         icp_max_distance: correspondence cut-off, as a fraction of the scene's RMS radius.
         icp_tolerance: a run stops when one iteration moves its pose by less than this: the
             rotation angle in radians plus the translation in normalised units.
-        icp_select: which ICP run wins. ``"gated"`` (default): geometry first, features among
+        icp_select: which ICP run wins. ``"truncated"`` (default, beyond the paper, which does
+            not say how the refined top-k are compared): the lowest truncated geometric error
+            (:attr:`IcpRun.truncated_error`'s measure) at each run's final pose, measured again
+            on ``icp_select_points`` query points rather than the few ICP ran on; runs within
+            ``icp_tie`` (relative) of the best are geometric equals, and the lowest joint cost
+            among them wins. The runs start from poses the features chose; among them, on
+            cross-instance views, the feature term is too flat to tell the pose whose handle
+            meets the scene's handle from one that tucks it into the body, while how much of
+            the scene the memory covers does. ``"gated"``: geometry first, features among
             the geometric equals -- the runs whose truncated geometric error
             (:attr:`IcpRun.truncated_error`) is within ``icp_gate`` (relative) of the best run's
             fit the scene equally well (symmetry, a partial view), and of those the one with the
@@ -111,6 +122,10 @@ class AlignConfig:
             ``"cost"``: lowest joint cost alone; ``"fitness"``: highest inlier fraction, then
             lowest RMSE (open3d's convention).
         icp_gate: relative tolerance of the ``"gated"`` selection.
+        icp_tie: relative tolerance of the ``"truncated"`` selection (differences below it
+            are sampling noise, not a better fit).
+        icp_select_points: at most this many query points (seeded subsample of its own) measure
+            the runs for ``"truncated"``.
         translation_search: steps per side of the coarse translation search. ``0`` is the paper
             (every rotation about the two centroids only). A partial scene's centroid lies
             toward its seen side, farther than ICP slides, so ``n >= 1`` also tries, for the
@@ -129,8 +144,10 @@ class AlignConfig:
             largest principal standard deviations of the two clouds), the memory cloud is
             scaled by that ratio before the alignment, because no rigid pose fits a memory
             instance of another size (a frying pan onto a saucepan: the handle then lands
-            wherever the big body fits best). Smaller ratios are left alone: a partial view's
-            spread differs from the complete object's by itself. ``T_scene_from_memory`` then
+            wherever the big body fits best). The scaled alignment is kept only when its
+            chosen run's truncated error is below the rigid one's (a strongly cropped view of
+            the same object has a small spread too); smaller ratios are never tried (a partial
+            view's spread differs from the whole object's by itself). ``T_scene_from_memory`` then
             maps the *scaled* memory frame (:attr:`AlignmentResult.memory_scale`).
             ``"none"``: the paper's rigid alignment, never scaled.
         memory_scale_ratio: the size ratio (>= 1, either way) beyond which ``"extent"`` scales.
@@ -142,7 +159,7 @@ class AlignConfig:
     k_neighbors: int = 3
     w_geo: float = 10.0
     w_feat: float = 100.0
-    top_k: int = 10
+    top_k: int = 20
     use_features: bool = True
     dissimilarity: Dissimilarity = "cosine"
     normalization: Normalization = "scene_rms"
@@ -157,8 +174,10 @@ class AlignConfig:
     icp_polish_iterations: int = 10
     icp_max_distance: float = 0.25
     icp_tolerance: float = 1e-3
-    icp_select: IcpSelect = "gated"
+    icp_select: IcpSelect = "truncated"
     icp_gate: float = 0.1
+    icp_tie: float = 0.01
+    icp_select_points: int = 8192
     translation_search: int = 0
     translation_step: float = 0.5
     translation_rotations: int = 20

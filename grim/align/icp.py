@@ -216,16 +216,28 @@ def score_runs(
     runs: list[IcpHistory],
     problem: CoarseProblem,
     roles: QueryAndTarget,
-    max_distance: float,
+    target: IcpTarget,
     config: AlignConfig,
 ) -> RunScores:
-    """Joint cost and truncated geometric error of each run's final pose, and the winner."""
-    finals = roles.from_query_frame(np.stack([run.transforms[-1] for run in runs]))
+    """Joint cost and truncated geometric error of each run's final pose, and the winner
+    (for ``"truncated"`` the error is measured on ``icp_select_points`` query points)."""
+    max_distance = target.max_distance
+    finals_query = np.stack([run.transforms[-1] for run in runs])
+    finals = roles.from_query_frame(finals_query)
     costs = joint_cost(
         *problem.costs(*roles.query_pose(finals[:, :3, :3], finals[:, :3, 3])), config
     )
-    fitness = np.array([run.fitness[-1] for run in runs])
-    rmse = np.array([run.rmse[-1] for run in runs])
+    if config.icp_select == "truncated":
+        # its own seeded subsample, so that the other draws stay those of the other modes
+        rng = np.random.default_rng([config.seed, 2])
+        measure = roles.query_points[
+            subsample(len(roles.query_points), config.icp_select_points, rng)
+        ]
+        _, inliers, rmse = target.match(measure, finals_query[:, :3, :3], finals_query[:, :3, 3])
+        fitness = inliers.mean(axis=1)
+    else:
+        fitness = np.array([run.fitness[-1] for run in runs])
+        rmse = np.array([run.rmse[-1] for run in runs])
     truncated = fitness * (rmse / max_distance) ** 2 + (1.0 - fitness)
     in_gate = truncated <= truncated.min() * (1.0 + config.icp_gate) + 1e-12
     chosen = _select_run(costs, truncated, in_gate, fitness, rmse, config)
@@ -244,6 +256,12 @@ def _select_run(
     same pose) go to the earliest start."""
     if config.icp_select == "fitness":
         return int(np.lexsort((rmse, -fitness))[0])
+    if config.icp_select == "truncated":
+        equal = truncated <= truncated.min() * (1.0 + config.icp_tie) + 1e-12
+        pick = costs if config.use_features else truncated
+        best = pick[equal].min()
+        tie = equal & (pick <= best + 1e-9 * max(1.0, abs(best)))
+        return int(np.flatnonzero(tie)[0])
     pick = costs if (config.use_features or config.icp_select == "cost") else truncated
     pool = in_gate if config.icp_select == "gated" else np.ones(len(costs), dtype=bool)
     best = pick[pool].min()
@@ -320,7 +338,7 @@ def refine(
     runs = target.run(
         source, roles.to_query_frame(starts_scene_from_memory), config.icp_max_iterations
     )
-    scores = score_runs(runs, problem, roles, target.max_distance, config)
+    scores = score_runs(runs, problem, roles, target, config)
     polish_from = None
     n_polish = min(config.icp_polish_points, len(query_points))
     if config.icp_polish_iterations > 0 and n_polish > len(source):
