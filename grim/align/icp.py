@@ -2,8 +2,9 @@
 
 Point-to-point ICP runs from every start at once (one KD-tree query per iteration for all
 starts, one batched Kabsch) on a small subsample of the query cloud; every iteration is kept.
-The winning run is chosen by geometry first and the joint cost among the geometric equals
-(``AlignConfig.icp_select``), then polished on more points. All poses here are in the
+The winning run is chosen by geometry first (by default its truncated error measured again on
+many query points) and the joint cost among the geometric equals (``AlignConfig.icp_select``),
+then polished on more points. All poses here are in the
 normalised query frame (:class:`~grim.align.coarse.QueryAndTarget`).
 """
 
