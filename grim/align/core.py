@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import time
 from collections.abc import Iterator
@@ -55,15 +56,32 @@ def align(
     # spends more time waking its threads than computing, so BLAS runs on one thread (the
     # KD-tree queries keep their own workers).
     with _blas_controller().limit(limits=1, user_api="blas"):
-        return _align_steps(memory_cloud, scene_cloud, config)
+        cfg = check_inputs(memory_cloud, scene_cloud, config)
+        rigid = _align_steps(memory_cloud, scene_cloud, cfg, 1.0)
+        memory_scale = size_ratio(memory_cloud, scene_cloud, cfg)
+        if memory_scale == 1.0:
+            return rigid
+        # the scale is a hypothesis like the poses: kept only when it fits the scene better
+        # (a strongly cropped view of the same object has a small spread too)
+        scaled = _align_steps(memory_cloud, scene_cloud, cfg, memory_scale)
+        return scaled if _fit_error(scaled) < _fit_error(rigid) else rigid
+
+
+def _fit_error(result: AlignmentResult) -> float:
+    """The chosen run's truncated geometric error (the coarse pose's when ICP is off)."""
+    runs = result.trace.icp_runs
+    if not runs:
+        return float(1.0 - result.fitness)
+    return float(runs[result.trace.chosen].truncated_error)
 
 
 def _align_steps(
-    memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, config: AlignConfig | None
+    memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, cfg: AlignConfig, memory_scale: float
 ) -> AlignmentResult:
-    """Validate -> normalise -> joint PCA -> coarse search -> ICP from the top k (select,
-    polish) -> the trace."""
-    cfg = check_inputs(memory_cloud, scene_cloud, config)
+    """(Scale the memory) -> normalise -> joint PCA -> coarse search -> ICP from the top k
+    (select, polish) -> the trace."""
+    if memory_scale != 1.0:
+        memory_cloud = dataclasses.replace(memory_cloud, points=memory_cloud.points * memory_scale)
     timings: dict[str, float] = {}
     rng = np.random.default_rng(cfg.seed)
     clouds = normalise_clouds(memory_cloud, scene_cloud, cfg)
@@ -101,7 +119,24 @@ def _align_steps(
         fitness=refined.fitness,
         rmse=refined.rmse,
         trace=trace,
+        memory_scale=memory_scale,
     )
+
+
+def size_ratio(memory_cloud: FeatureCloud, scene_cloud: FeatureCloud, cfg: AlignConfig) -> float:
+    """The factor ``AlignConfig.memory_scale`` scales the memory cloud by: the ratio of the
+    clouds' largest principal standard deviations (scene / memory) when it lies beyond
+    ``memory_scale_ratio`` either way, else 1.0."""
+    if cfg.memory_scale == "none":
+        return 1.0
+    spreads = [
+        float(np.sqrt(max(np.linalg.eigvalsh(np.cov(c.points.astype(np.float64).T))[-1], 0.0)))
+        for c in (memory_cloud, scene_cloud)
+    ]
+    if spreads[0] <= 1e-9 or spreads[1] <= 1e-9:
+        return 1.0
+    ratio = spreads[1] / spreads[0]
+    return ratio if max(ratio, 1.0 / ratio) > cfg.memory_scale_ratio else 1.0
 
 
 def check_inputs(
