@@ -627,6 +627,8 @@ def test_a_memory_twice_the_scene_objects_size_is_scaled_onto_it():
     got = res.T_scene_from_memory @ res.memory_grasp_pose(grasp_pose)
     assert np.linalg.norm(got[:3, 3] - expected[:3, 3]) < 0.003
     assert _rot_err_deg(got[:3, :3], expected[:3, :3]) < 2.0
+    # a correction made in the scene goes back to the entry's own (big) frame exactly
+    np.testing.assert_allclose(res.scene_pose_in_memory(got), grasp_pose, atol=1e-9)
     rigid = align(big, scene, AlignConfig(memory_scale="none"))
     assert rigid.memory_scale == 1.0
     assert np.array_equal(

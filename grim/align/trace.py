@@ -220,6 +220,13 @@ class AlignmentResult:
         pts = np.asarray(points, dtype=np.float64) * self.memory_scale
         return pts @ self.T_scene_from_memory[:3, :3].T + self.T_scene_from_memory[:3, 3]
 
+    def scene_pose_in_memory(self, pose: np.ndarray) -> np.ndarray:
+        """A scene-frame grasp pose ``(4, 4)`` in the entry's own (unscaled) frame: the inverse
+        of ``T_scene_from_memory @ memory_grasp_pose(.)`` (a correction saved to the entry)."""
+        out = np.linalg.inv(self.T_scene_from_memory) @ np.asarray(pose, dtype=np.float64)
+        out[:3, 3] /= self.memory_scale
+        return out
+
     def memory_grasp_pose(self, pose: np.ndarray) -> np.ndarray:
         """A memory-frame grasp pose ``(4, 4)`` in the scaled memory frame: its position
         scaled, its orientation kept (``T_scene_from_memory`` then carries it to the scene)."""

@@ -21,7 +21,9 @@
 Without ``--candidates`` grasp candidates are sampled on the scene. The JSON holds:
 
 * ``retrieved_id`` and the ``retrieval`` ranking (top hits with joint / visual / task scores);
-* ``T_scene_from_memory`` (4x4) and the alignment's ``fitness`` / ``rmse``;
+* ``T_scene_from_memory`` (4x4; it maps the memory frame scaled by ``alignment.memory_scale``,
+  1.0 unless the memory object was aligned scaled to the scene's size) and the alignment's
+  ``fitness`` / ``rmse``;
 * ``transferred_grasp`` and ``chosen_grasp``: 4x4 nested lists in the convention
   ``--grasp-format`` names (graspnet's pose is the internal frame; its 17-float rows are added as
   ``*_graspnet_row``), with their widths and where the chosen grasp came from;
@@ -134,6 +136,7 @@ def prediction_to_json(pred: Any, grasp_format: str = "internal", top: int | Non
             "rmse_m": _finite(al.rmse),
             "distinct_rotations": al.trace.n_distinct,
             "refined_starts": len(al.trace.icp_runs),
+            "memory_scale": float(al.memory_scale),
         },
     }
     doc.update(_grasp_json(pred.transferred, grasp_format, "transferred_grasp"))

@@ -54,7 +54,7 @@ class AlignmentPanel(Panel):
                     uplot.Series(label="rank"),
                     uplot.Series(label="cost", stroke="#228be6", width=1.5),
                     uplot.Series(
-                        label="top 10",
+                        label="refined (top k)",
                         auto=False,  # NaN gaps must not enter the auto range
                         stroke="#e8590c",
                         width=0,
@@ -70,7 +70,7 @@ class AlignmentPanel(Panel):
                 ),
                 scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)},
                 axes=(uplot.Axis(label="candidate rank"), uplot.Axis(label="cost")),
-                title="Coarse cost over candidates (orange: top 10)",
+                title="Coarse cost over candidates (orange: the top k refined by ICP)",
                 aspect=1.6,
                 visible=False,
             )
@@ -135,8 +135,15 @@ class AlignmentPanel(Panel):
             tint=True,
             owner="query",
             tabs=QUERY_CLOUD_TABS,
+            scale=pred.alignment.memory_scale,
         )
         self.set_trace(pred.alignment.trace)
+        scale = pred.alignment.memory_scale
+        if scale != 1.0:
+            self.info.content += (
+                f"  \nThe memory object is {1 / scale:.2f}× the scene object's size: it was "
+                f"aligned scaled by {scale:.2f} (drawn so), which fitted better than rigidly."
+            )
 
     def close(self) -> None:
         self.stop_playing()

@@ -514,8 +514,7 @@ class DemoPanel(Panel):
             raise InputError("run a query first: a correction revises the retrieved entry")
         grasp_scene = self.current_grasp()
         task, obj = self._texts()
-        T_memory_from_scene = np.linalg.inv(q.alignment.T_scene_from_memory)
-        grasp_memory = Grasp(T_memory_from_scene @ grasp_scene.pose, grasp_scene.width)
+        grasp_memory = Grasp(q.alignment.scene_pose_in_memory(grasp_scene.pose), grasp_scene.width)
         entry = q.entry
         note = f"[grasp corrected in GRIM Studio on scene {services.scene.name if services.scene else '?'!r} ({utc_now()})]"
         changes: dict[str, Any] = {

@@ -48,6 +48,8 @@ class MemoryView:
         self._grasp: viser.MeshHandle | None = None
         self._display_idx: np.ndarray | None = None
         self.pose = np.eye(4)
+        self.scale = 1.0
+        """The factor the shown entry's cloud is drawn scaled by (see :meth:`show`)."""
         self.tinted = False
         """Draw the cloud in flat orange instead of its own colours (overlaid on the scene)."""
         self.owner: str | None = None
@@ -76,11 +78,15 @@ class MemoryView:
         tint: bool = False,
         owner: str | None = None,
         tabs: frozenset[str] | None = None,
+        scale: float = 1.0,
     ) -> None:
-        """Draw ``entry`` at a pose (re-sends the cloud only when the entry changes), for
-        ``owner``, shown in the ``tabs`` (``None``: all).
+        """Draw ``entry`` at a pose (re-sends the cloud only when the entry or its scale
+        changes), for ``owner``, shown in the ``tabs`` (``None``: all).
 
-        ``tint`` draws it flat orange (when overlaid on the scene) unless ``colors`` are given."""
+        ``tint`` draws it flat orange (when overlaid on the scene) unless ``colors`` are given.
+        ``scale``: the entry's cloud and grasp position scaled about its frame's origin first
+        (an alignment that scaled the memory, :attr:`grim.AlignmentResult.memory_scale`: its
+        poses map the scaled frame)."""
         retint = tint != self.tinted
         self.tinted = tint
         self.owner = owner
@@ -90,15 +96,17 @@ class MemoryView:
             or self.entry.id != entry.id
             or self.entry.revision != entry.revision
             or self.handle is None
+            or scale != self.scale
         ):
             self.entry = entry
+            self.scale = float(scale)
             cloud = entry.cloud
             self._display_idx = display_indices(len(cloud), self.max_points)
             cols = self._colors(colors)
             wxyz, pos = pose_to_wxyz_position(T_world_from_memory)
             self.handle = self._add_cloud(
                 MEMORY_NODE,
-                cloud.points[self._display_idx],
+                cloud.points[self._display_idx] * np.float32(self.scale),
                 cols[self._display_idx],
                 point_size=point_size_for(cloud.points, len(self._display_idx)),
                 point_shape="circle",
@@ -107,7 +115,9 @@ class MemoryView:
                 visible=self.wanted and self.in_scope,
             )
             verts, faces = gripper_mesh(entry.grasp.width)
-            gw, gp = pose_to_wxyz_position(entry.grasp.pose)
+            grasp_pose = np.array(entry.grasp.pose, dtype=np.float64)
+            grasp_pose[:3, 3] *= self.scale
+            gw, gp = pose_to_wxyz_position(grasp_pose)
             self._grasp = self.client.scene.add_mesh_simple(
                 MEMORY_GRASP_NODE,
                 verts,

@@ -201,7 +201,9 @@ def test_query_step_teach_save_export_import_and_refuse(
     wait_until(lambda: len(demo_panel.saved) == 2, what="the correction to be saved")
     corrected = MemoryStore(memory_dir, create=False).get(retrieved.id)
     assert corrected.revision == retrieved.revision + 1
-    assert np.allclose(T @ corrected.grasp.pose, demo_pose, atol=1e-6)
+    # (through the alignment's memory scale, when it scaled the memory to the scene's size)
+    mapped = T @ s.query.alignment.memory_grasp_pose(corrected.grasp.pose)
+    assert np.allclose(mapped, demo_pose, atol=1e-6)
     assert (
         MemoryStore(memory_dir).get(retrieved.id, revision=retrieved.revision).grasp.pose.tolist()
         == retrieved.grasp.pose.tolist()
