@@ -56,6 +56,7 @@ def test_search_matches_words_substrings_and_source_case_insensitively(tmp_path)
         "web_image",
     )
     assert cat.get("nope") is None and "mug-a" in cat and "nope" not in cat
+    assert cat.position("pan-a") == 4 and cat.position("nope") is None
     objects, tasks, by_source = cat.stats()
     assert (objects, tasks, by_source) == (5, 5, {"expert_demo": 4, "web_image": 1})
 

@@ -136,6 +136,11 @@ class MemoryCatalog:
             str(self.ids[i]), str(self.object_names[i]), str(self.tasks[i]), str(self.sources[i])
         )
 
+    def position(self, entry_id: str) -> int | None:
+        """Where ``entry_id`` is in the catalog's order (what :meth:`search` returns), or
+        ``None`` when it is not a live entry."""
+        return self._position.get(entry_id)
+
     def get(self, entry_id: str) -> CatalogRow | None:
         """The row of ``entry_id``, ``None`` when it is not a live entry."""
         i = self._position.get(entry_id)

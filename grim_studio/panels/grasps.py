@@ -145,7 +145,7 @@ class GraspsPanel(Panel):
         cb = services.callback
         self.info = gui.add_markdown("Run a query (Query tab) to see the candidate grasps.")
         self.score = gui.add_dropdown("Colour by", tuple(SCORES), initial_value="S_final")
-        self.count = gui.add_slider("Shown (best first)", 1, 500, 1, 15, disabled=True)
+        self.count = gui.add_slider("Shown (best first)", 1, 500, 1, 5, disabled=True)
         self.colorbar = gui.add_html("")
         self.legend = gui.add_html("")
         self.show_candidates = gui.add_checkbox("Candidates", True)

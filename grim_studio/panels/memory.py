@@ -136,8 +136,14 @@ class MemoryPanel(Panel):
             self._search(reset=False)
 
     def _search(self, *, reset: bool) -> None:
-        """Run the fields' search; ``reset`` goes back to the first page (a new search)."""
+        """Run the fields' search; ``reset`` (a new search) goes back to the first page and, when
+        the selected entry is not among the results, selects the first one."""
         self.matches = self.catalog.search(self.search.query())
+        if reset and self.selected_id is not None:
+            pos = self.catalog.position(self.selected_id)
+            k = int(np.searchsorted(self.matches, pos)) if pos is not None else len(self.matches)
+            if k >= len(self.matches) or self.matches[k] != pos:
+                self.selected_id = None
         self.go_to(0 if reset else self.offset)
 
     def go_to(self, offset: int) -> None:

@@ -91,7 +91,7 @@ def test_two_tabs_saving_at_once_lose_nothing_and_see_each_other(
         timeout=90,
         what="tab 0 to show the restore",
     )
-    d0.fill("Search", saved[1])  # its id: one row (the selection stays on another entry)
+    d0.fill("Search", saved[1])  # its id: one row
     wait_until(
         lambda: [r.id for r in m0.page.rows] == [saved[1]] and idle(s0),  # type: ignore[union-attr]
         timeout=90,
