@@ -150,6 +150,13 @@ def screenshots(page: Any, session: Any, out: Path) -> list[Path]:
 
     def tab(name: str) -> None:
         page.get_by_role("tab", name=name).click()
+        session.use_tab(name)  # what touching one of its controls tells the server
+
+    def step_back(factor: float) -> None:
+        """Move the camera away from what it looks at (full-size hands need the room)."""
+        cam = session.client.camera
+        look = np.asarray(cam.look_at, dtype=np.float64)
+        cam.position = look + factor * (np.asarray(cam.position, dtype=np.float64) - look)
 
     tab("Scene")
     page.get_by_role("button", name="Find objects (remove plane, cluster)").click()
@@ -161,6 +168,7 @@ def screenshots(page: Any, session: Any, out: Path) -> list[Path]:
         np.flatnonzero(labels == labels[session.scene.object_index[0]])
     )
     tab("Memory")
+    step_back(1.8)
     memory_panel = session.panel(MemoryPanel)
     session.callback(setv)(memory_panel.search.object, "mug")
     session.callback(memory_panel.show_selected)()
