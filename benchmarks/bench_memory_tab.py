@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_studio import ARGS, CHROMIUM, open_page  # noqa: E402
+from bench_studio import launch_chromium, open_page  # noqa: E402
 from fixtures.memory import grow_store  # noqa: E402
 
 from grim.memory import MemoryStore  # noqa: E402
@@ -71,6 +71,17 @@ def timed(fn: Any, repeat: int) -> float:
     """Median seconds of ``repeat`` calls."""
     out = []
     for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return statistics.median(out)
+
+
+def timed_after(reset: Any, fn: Any, repeat: int = 3) -> float:
+    """Median seconds of ``fn`` over ``repeat`` calls, each after an untimed ``reset``."""
+    out = []
+    for _ in range(repeat):
+        reset()
         t0 = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
@@ -107,29 +118,13 @@ def bench_one(ctx: Any, models: Models, root: Path, loads: int) -> dict[str, Any
             cb(panel.refresh)()
 
         ms["refresh"] = timed(fresh_refresh, 3)
-
-        def search() -> None:
-            cb(setv)(panel.search.text, "")
-            t0 = time.perf_counter()
-            cb(setv)(panel.search.text, SEARCH)
-            search.seconds.append(time.perf_counter() - t0)  # type: ignore[attr-defined]
-
-        search.seconds = []  # type: ignore[attr-defined]
-        for _ in range(3):
-            search()
-        ms["search"] = statistics.median(search.seconds)  # type: ignore[attr-defined]
+        ms["search"] = timed_after(
+            lambda: cb(setv)(panel.search.text, ""), lambda: cb(setv)(panel.search.text, SEARCH)
+        )
         matches = panel.page.matches if panel.page else 0
-
-        def next_page() -> None:
-            cb(panel.go_to)(0)
-            t0 = time.perf_counter()
-            cb(panel.go_to)(PAGE_SIZE)
-            next_page.seconds.append(time.perf_counter() - t0)  # type: ignore[attr-defined]
-
-        next_page.seconds = []  # type: ignore[attr-defined]
-        for _ in range(3):
-            next_page()
-        ms["next page"] = statistics.median(next_page.seconds)  # type: ignore[attr-defined]
+        ms["next page"] = timed_after(
+            lambda: cb(panel.go_to)(0), lambda: cb(panel.go_to)(PAGE_SIZE)
+        )
         rows = panel.page.rows if panel.page else ()
         target = rows[min(2, len(rows) - 1)].id
         ms["select"] = timed(lambda: cb(panel.select)(target), 3)
@@ -218,13 +213,7 @@ def main() -> None:
     try:
         roots = [memory_of(n, cache) for n in sizes]
         with sync_playwright() as pw:
-            ctx = pw.chromium.launch_persistent_context(
-                str(tmp / "profile"),
-                executable_path=CHROMIUM,
-                headless=True,
-                args=ARGS,
-                viewport={"width": 1400, "height": 900},
-            )
+            ctx = launch_chromium(pw, tmp / "profile")
             for root in roots:
                 results.append(bench_one(ctx, models, root, args.loads))
                 print(f"measured {results[-1]['entries']:,} entries", file=sys.stderr)

@@ -68,6 +68,17 @@ def wait(pred: Any, timeout: float = 120.0) -> Any:
     return out
 
 
+def launch_chromium(pw: Any, profile: Path) -> Any:
+    """The benchmarks' headless Chromium (a persistent context in ``profile``)."""
+    return pw.chromium.launch_persistent_context(
+        str(profile),
+        executable_path=CHROMIUM,
+        headless=True,
+        args=ARGS,
+        viewport={"width": 1400, "height": 900},
+    )
+
+
 def open_page(ctx: Any, app: Any) -> tuple[Any, Any, float, float]:
     """A fresh page: (page, session, seconds to interactive, seconds to the scene drawn)."""
     known = tuple(app.sessions())
@@ -218,13 +229,7 @@ def main() -> None:
     result: dict[str, Any] = {"machine": "this machine (2 shared cores, SwiftShader WebGL)"}
     try:
         with sync_playwright() as pw:
-            ctx = pw.chromium.launch_persistent_context(
-                str(tmp / "profile"),
-                executable_path=CHROMIUM,
-                headless=True,
-                args=ARGS,
-                viewport={"width": 1400, "height": 900},
-            )
+            ctx = launch_chromium(pw, tmp / "profile")
             ui, drawn = [], []
             page = session = None
             for k in range(args.loads):

@@ -49,6 +49,8 @@ def test_search_matches_words_substrings_and_source_case_insensitively(tmp_path)
     assert _ids(cat, CatalogQuery(source="web_image")) == ["pan-a"]
     assert _ids(cat, CatalogQuery(text="pour", source="expert_demo")) == ["mug-a"]
     assert _ids(cat, CatalogQuery(text="kettle")) == []
+    assert [str(cat.ids[i]) for i in cat.named(" MUG ")] == ["mug-b", "mug-a"]  # exact name
+    assert len(cat.named("mu")) == 0
     row = cat.get("pan-a")
     assert row is not None and (row.object_name, row.task, row.source) == (
         "pan",

@@ -90,6 +90,11 @@ class _Column:
         hit = np.fromiter((needle in v for v in self.folded), dtype=bool, count=len(self.folded))
         return hit[self.codes]
 
+    def equals(self, needle: str) -> np.ndarray:
+        """``value.casefold() == needle`` per row (``needle`` already casefolded)."""
+        hit = np.fromiter((needle == v for v in self.folded), dtype=bool, count=len(self.folded))
+        return hit[self.codes]
+
     def distinct(self) -> int:
         return len(self.folded)
 
@@ -163,6 +168,10 @@ class MemoryCatalog:
                 | cols["id"].contains(word)
             )
         return np.flatnonzero(keep)
+
+    def named(self, object_name: str) -> np.ndarray:
+        """Positions of the entries whose object name is ``object_name`` (case-insensitive)."""
+        return np.flatnonzero(self._cols["object"].equals(object_name.strip().casefold()))
 
     def page(self, matches: np.ndarray, offset: int = 0, page_size: int = 10) -> CatalogPage:
         """The rows of ``matches`` (from :meth:`search`) on the page holding ``offset``; an

@@ -121,10 +121,10 @@ def human_bytes(n: int) -> str:
     """A size in the one unit every notice uses: ``"3.2 MB"`` (decimal; bytes below 1 kB)."""
     if n < 1000:
         return f"{n} bytes"
-    for unit, scale in (("kB", 1e3), ("MB", 1e6), ("GB", 1e9)):
-        if n < scale * 1000 or unit == "GB":
-            return f"{n / scale:.1f} {unit}"
-    raise AssertionError("unreachable")
+    unit, scale = next(
+        (u, f) for u, f in (("kB", 1e3), ("MB", 1e6), ("GB", 1e9)) if n < f * 1000 or u == "GB"
+    )
+    return f"{n / scale:.1f} {unit}"
 
 
 def over_limit(size: int, limit: int) -> str:

@@ -562,16 +562,9 @@ class DemoPanel(Panel):
         q = self.services.query
         if q is not None and q.entry is not None:
             ids.append(q.entry.id)
-        name = str(self.object_name.value).strip().casefold()
+        name = str(self.object_name.value).strip()
         if name:
-            same = np.flatnonzero(
-                np.fromiter(
-                    (o.casefold() == name for o in catalog.object_names.tolist()),
-                    dtype=bool,
-                    count=len(catalog),
-                )
-            )
-            ids += [str(catalog.ids[i]) for i in same[:SAME_OBJECT_SHOWN]]
+            ids += [str(catalog.ids[i]) for i in catalog.named(name)[:SAME_OBJECT_SHOWN]]
         rows = [r for r in (catalog.get(i) for i in dict.fromkeys(ids)) if r is not None]
         self._entry_labels = {entry_label(r): r.id for r in rows}
         labels = tuple(self._entry_labels) or (NO_ENTRY,)

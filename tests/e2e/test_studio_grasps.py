@@ -22,6 +22,24 @@ pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 NOTICE = "The re-ranking and the memory disagree"
 
 
+def _pour_query(studio: Any, prefix: str) -> tuple[Any, QueryPanel, GraspsPanel]:
+    """Open the studio, load the example scene and run the query "pour" through the page;
+    returns the driver and its query and grasps panels once the grasps are drawn."""
+    [d] = studio(prefix)
+    s = d.session
+    query_panel, grasps = s.panel(QueryPanel), s.panel(GraspsPanel)
+    d.select("Example", EXAMPLE)
+    d.click("Load example")
+    wait_until(lambda: s.scene is not None, timeout=60, what="the example scene")
+    d.tab("Query")
+    d.fill("Task", "pour")
+    wait_until(lambda: query_panel.task.value == "pour", what="the task text")
+    d.click("Run query")
+    wait_until(lambda: s.query is not None and s.query.prediction is not None
+               and grasps.shown_query is s.query, timeout=180, what="the query")  # fmt: skip
+    return d, query_panel, grasps
+
+
 def _transfer_until_disagreement(d: Any, query_panel: QueryPanel, grasps: GraspsPanel) -> str:
     """Transfer from the ranked entries, worst first (a wrong entry's G_S lands anywhere), until
     the chosen grasp lies far from G_S; the entry id. Deterministic for the shipped data."""
@@ -46,18 +64,8 @@ def _transfer_until_disagreement(d: Any, query_panel: QueryPanel, grasps: Grasps
 def test_a_disagreement_is_shown_and_the_user_answers_with_g_s_or_a_candidate(
     studio: Any,
 ) -> None:
-    [d] = studio("grasps")
+    d, query_panel, grasps = _pour_query(studio, "grasps")
     s = d.session
-    query_panel, grasps = s.panel(QueryPanel), s.panel(GraspsPanel)
-    d.select("Example", EXAMPLE)
-    d.click("Load example")
-    wait_until(lambda: s.scene is not None, timeout=60, what="the example scene")
-    d.tab("Query")
-    d.fill("Task", "pour")
-    wait_until(lambda: query_panel.task.value == "pour", what="the task text")
-    d.click("Run query")
-    wait_until(lambda: s.query is not None and s.query.prediction is not None
-               and grasps.shown_query is s.query, timeout=180, what="the query")  # fmt: skip
     # an agreeing answer shows no notice
     if not grasps.disagrees():
         assert not grasps.disagreement.visible and not grasps.use_transferred.visible
@@ -111,18 +119,8 @@ def test_grippers_are_solid_hands_told_apart_by_shape_with_a_legend(studio: Any)
     """Issue 13, item 5: candidates are solid hands on a blue-to-yellow ramp (no magenta or red),
     G_S a magenta wire outline, the chosen grasp a larger red hand with a ball on its wrist; the
     Grasps tab has a legend; one shown candidate is yellow, not the darkest colour."""
-    [d] = studio("grasp-colours")
+    d, query_panel, grasps = _pour_query(studio, "grasp-colours")
     s = d.session
-    query_panel, grasps = s.panel(QueryPanel), s.panel(GraspsPanel)
-    d.select("Example", EXAMPLE)
-    d.click("Load example")
-    wait_until(lambda: s.scene is not None, timeout=60, what="the example scene")
-    d.tab("Query")
-    d.fill("Task", "pour")
-    wait_until(lambda: query_panel.task.value == "pour", what="the task text")
-    d.click("Run query")
-    wait_until(lambda: s.query is not None and s.query.prediction is not None
-               and grasps.shown_query is s.query, timeout=180, what="the query")  # fmt: skip
     d.tab("Grasps")
     for text in ("Candidates:", "Chosen:", "Transferred G_S:", "Memory grasp:", "Demonstration:"):
         d.wait_text(text)
