@@ -44,6 +44,7 @@ from grim_studio.panels.memory import MemoryPanel  # noqa: E402
 from grim_studio.panels.memory_view import MEMORY_NODE  # noqa: E402
 from grim_studio.panels.query import QueryPanel  # noqa: E402
 from grim_studio.panels.scene import ScenePanel  # noqa: E402
+from grim_studio.panels.session import TABS  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = [
@@ -85,7 +86,7 @@ def open_page(ctx: Any, app: Any) -> tuple[Any, Any, float, float]:
     page = ctx.new_page()
     t0 = time.perf_counter()
     page.goto(app.url)
-    page.get_by_role("tab", name="Bundles").wait_for(timeout=120_000)
+    page.get_by_role("tab", name=TABS[-1].title).wait_for(timeout=120_000)
     session = app.wait_for_session(timeout=120, exclude=known)
     t_ui = time.perf_counter() - t0
     session.client.get_render(64, 64, timeout=120)
@@ -194,7 +195,7 @@ def screenshots(page: Any, session: Any, out: Path) -> list[Path]:
     session.callback(session.panel(AlignmentPanel).show_final)()
     tab("Grasps")
     shot("grasps")
-    tab("Features")
+    tab("Align")  # its Features folder
     page.get_by_role("combobox", name="Colour by").first.click()
     page.get_by_role("option", name="PCA features").click()
     wait(lambda: session.panel(FeaturesPanel).mode_value == "PCA features")

@@ -64,3 +64,11 @@ def test_results_pass_through_and_the_lock_is_held() -> None:
 def test_error_titles_name_the_kind_of_problem(exc: BaseException, title: str) -> None:
     assert error_title(exc) == title
     assert error_body(exc)
+
+
+def test_every_tab_has_its_own_hotkey_and_none_moves_the_camera():
+    from grim_studio.panels.session import TABS
+
+    keys = [t.key for t in TABS]
+    assert len(set(keys)) == len(keys) and all(len(k) == 1 and k.isupper() for k in keys), keys
+    assert not set(keys) & set("WASDQE"), keys  # viser moves the camera while these are held

@@ -140,7 +140,15 @@ def test_the_session_builds_every_tab_from_one_tabs_list():
     assert len(tabs) == 1, "session.py must define TABS once, at module level"
     value = tabs[0].value
     assert isinstance(value, ast.Tuple | ast.List)
-    assert len(value.elts) == len(TAB_MODULES)
+    # each item is Tab("label", (PanelClass, ...), "K"): every tab module's panel is placed once
+    placed = [
+        panel.id
+        for tab in value.elts
+        if isinstance(tab, ast.Call) and len(tab.args) >= 2
+        for panel in getattr(tab.args[1], "elts", [])
+        if isinstance(panel, ast.Name)
+    ]
+    assert len(placed) == len(set(placed)) == len(TAB_MODULES), placed
 
 
 def import_graph(package: str) -> dict[str, set[str]]:

@@ -46,9 +46,9 @@ ALL = "(all)"
 """The filter choice that lets every value through."""
 
 # Which tabs show which 3D drawings (the scene cloud shows everywhere); docs/studio.md says so.
-QUERY_CLOUD_TABS = frozenset({"Query", "Align", "Grasps", "Features"})
+QUERY_CLOUD_TABS = frozenset({"Query", "Align", "Grasps"})
 """Tabs that show the query's memory cloud, aligned on the scene object."""
-BESIDE_CLOUD_TABS = frozenset({"Memory", "Features"})
+BESIDE_CLOUD_TABS = frozenset({"Memory"})
 """Tabs that show the entry the Memory tab put beside the scene."""
 GRASP_TABS = frozenset({"Query", "Grasps"})
 """Tabs that show the candidate grippers, G_S and the chosen grasp."""
@@ -133,8 +133,9 @@ def over_limit(size: int, limit: int) -> str:
 
 
 class SearchFields:
-    """The fields that search the memory's catalog -- free text, object, task, source -- shared
-    by the memory and bundles tabs (a search reads the index's name columns, no entry)."""
+    """The fields that search the memory's catalog -- free text, object, task, source -- of the
+    Memory tab, whose bundles export what they find (a search reads the index's name columns,
+    no entry)."""
 
     def __init__(self, gui: viser.GuiApi) -> None:
         self.text = gui.add_text(
@@ -212,6 +213,9 @@ class Services(Protocol):
     def memory_changed(self) -> None:
         """The memory store was written: every panel re-reads what it shows of it."""
 
+    def memory_search(self, query: CatalogQuery) -> None:
+        """The Memory tab searched for ``query``: every panel hears of it."""
+
     def callback(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         """Wrap a GUI callback (one at a time per tab; exceptions become notifications)."""
 
@@ -231,14 +235,15 @@ class Services(Protocol):
 
 
 class Panel:
-    """One tab of the studio. A subclass sets :attr:`title`, builds its controls in
-    ``__init__`` and overrides the hooks it cares about; every hook defaults to nothing.
+    """The controls of one tab, or of one folder in a tab (the session's ``TABS`` says which). A
+    subclass sets :attr:`title`, builds its controls in ``__init__`` and overrides the hooks it
+    cares about; every hook defaults to nothing.
 
     The session calls the hooks under the tab's lock, in the order of ``TABS``.
     """
 
     title: ClassVar[str] = ""
-    """The tab's label."""
+    """The label of its tab, or of its folder when it shares a tab."""
 
     def __init__(self, services: Services) -> None:
         self.services = services
@@ -256,7 +261,10 @@ class Panel:
         """A panel started (``True``) or stopped listening to clicks in the 3D view."""
 
     def on_tab_changed(self, tab: str) -> None:
-        """Another tab is in use (its title): show or hide this panel's 3D drawings."""
+        """Another tab is in use (its label): show or hide this panel's 3D drawings."""
+
+    def on_memory_search(self, query: CatalogQuery) -> None:
+        """The Memory tab's search is now ``query`` (what a bundle exports)."""
 
     def view_state(self) -> dict[str, Any]:
         """What the user set in this panel that a reconnected tab should get back (field

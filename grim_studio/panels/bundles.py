@@ -1,6 +1,6 @@
-"""Bundles panel: export the entries a search finds (the same search as the memory tab's) as a
-``.zip`` browser download, and import an uploaded bundle (validated by :func:`grim.memory.import_bundle`; a refusal is shown
-and the store is left unchanged)."""
+"""Bundles panel, a folder of the Memory tab: export the entries the tab's search finds as a
+``.zip`` browser download, and import an uploaded bundle (validated by
+:func:`grim.memory.import_bundle`; a refusal is shown and the store is left unchanged)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import viser
 from grim import export_bundle, import_bundle
 from grim.errors import BundleError, InputError
 from grim.memory import CatalogQuery, MemoryCatalog
-from grim_studio.panels.base import Panel, SearchFields, Services, human_bytes, over_limit
+from grim_studio.panels.base import Panel, Services, human_bytes, over_limit
 from grim_studio.panels.services import refuse_uploads_over
 
 log = logging.getLogger(__name__)
@@ -32,24 +32,24 @@ def bundle_filename(query: CatalogQuery) -> str:
 
 
 class BundlesPanel(Panel):
-    """Controls of the *Bundles* tab."""
+    """Controls of the *Bundles* folder of the Memory tab."""
 
     title = "Bundles"
 
     def __init__(self, services: Services) -> None:
         super().__init__(services)
         self.catalog: MemoryCatalog = MemoryCatalog((), (), (), ())
+        self.query = CatalogQuery()
+        """The Memory tab's search (:meth:`on_memory_search`): a bundle holds what it finds."""
         self.selected_ids: list[str] = []
         self.last_export: bytes | None = None
         gui = services.client.gui
         cb = services.callback
 
-        with gui.add_folder("Export"):
-            self.search = SearchFields(gui)
-            self.selection = gui.add_markdown("")
-            self.export_button = gui.add_button(
-                "Export bundle (download)", icon=viser.Icon.DOWNLOAD
-            )
+        self.selection = gui.add_markdown("")
+        self.export_button = gui.add_button("Export bundle (download)", icon=viser.Icon.DOWNLOAD)
+        # a folder hides the import in read-only mode (viser draws an upload button created
+        # with visible=False all the same)
         with gui.add_folder("Import", visible=not services.read_only):
             gui.add_markdown(
                 "Upload a `.zip` bundle: it is checked completely before anything is written."
@@ -59,7 +59,6 @@ class BundlesPanel(Panel):
             )
             self.import_result = gui.add_markdown("")
 
-        self.search.on_update(cb(lambda _: self._update_selection()))
         self.export_button.on_click(cb(lambda _: self.export()))
         self.upload.on_upload(cb(lambda _: self._on_upload()))
         refuse_uploads_over(
@@ -70,6 +69,11 @@ class BundlesPanel(Panel):
     def on_memory_changed(self) -> None:
         self.refresh()
 
+    def on_memory_search(self, query: CatalogQuery) -> None:
+        if query != self.query:
+            self.query = query
+            self._update_selection()
+
     def refresh(self) -> None:
         """Re-read the memory's catalog (its names only) and redo the selection."""
         self.catalog = self.services.memory.read(lambda s: s.catalog())
@@ -77,17 +81,17 @@ class BundlesPanel(Panel):
             self._update_selection()
 
     def _update_selection(self) -> None:
-        query = self.search.query()
+        query = self.query
         matches = self.catalog.search(query)
         self.selected_ids = [str(self.catalog.ids[i]) for i in matches]
         n = len(self.selected_ids)
-        what = "every entry" if query.empty else "the entries the search finds"
-        self.selection.content = f"**{n:,}** of {len(self.catalog):,} entries selected ({what})"
+        what = "every entry" if query.empty else "the entries the search above finds"
+        self.selection.content = f"Export: **{n:,}** of {len(self.catalog):,} entries ({what})"
         self.export_button.disabled = n == 0
 
     def export(self) -> bytes:
         """Export the selection and send it to this tab as a download; returns the bytes."""
-        ids, name = list(self.selected_ids), bundle_filename(self.search.query())
+        ids, name = list(self.selected_ids), bundle_filename(self.query)
         if not ids:
             raise InputError("nothing to export: no entry matches the search")
         with tempfile.TemporaryDirectory(prefix="grim-export-") as tmp:

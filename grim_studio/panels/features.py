@@ -1,5 +1,6 @@
-"""Features panel: featurize the scene object with the image backbone and colour the clouds by
-RGB or by their features' joint PCA.
+"""Features panel, a folder of the Align tab: featurize the scene object with the image backbone
+and colour the clouds by RGB or by their features' joint PCA (the alignment's feature cost
+compares these features, so the colours show which parts it matches).
 
 The features and the colour mode belong to the tab (:class:`~grim_studio.panels.services.
 SceneFeatures`: the query and the demonstration featurize too); this panel shows them and sets
@@ -20,7 +21,7 @@ NOT_YET = "The scene object is featurized on the first query, or here."
 
 
 class FeaturesPanel(Panel):
-    """Controls of the *Features* tab."""
+    """Controls of the *Features* folder of the Align tab."""
 
     title = "Features"
 

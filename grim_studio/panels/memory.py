@@ -3,7 +3,8 @@ the index's name columns), select one by clicking its row, show it beside the sc
 grasp and the views its cloud was built from (partial entries say which side is missing), edit
 its task / object text (a new revision), delete (to the trash) and restore. Only the selected
 entry's metadata is read, and only the shown entry's arrays. The entry shown beside the scene
-shows while the Memory or the Features tab is in use (:data:`BESIDE_CLOUD_TABS`)."""
+shows while the Memory tab is in use (:data:`BESIDE_CLOUD_TABS`); every panel hears of each
+search (the tab's bundles export what it finds)."""
 
 from __future__ import annotations
 
@@ -138,7 +139,9 @@ class MemoryPanel(Panel):
     def _search(self, *, reset: bool) -> None:
         """Run the fields' search; ``reset`` (a new search) goes back to the first page and, when
         the selected entry is not among the results, selects the first one."""
-        self.matches = self.catalog.search(self.search.query())
+        query = self.search.query()
+        self.matches = self.catalog.search(query)
+        self.services.memory_search(query)
         if reset and self.selected_id is not None:
             pos = self.catalog.position(self.selected_id)
             k = int(np.searchsorted(self.matches, pos)) if pos is not None else len(self.matches)

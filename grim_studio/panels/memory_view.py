@@ -5,8 +5,8 @@ node (browsing beside the scene, stepping the alignment) moves both with one pos
 never re-sends the cloud.
 
 The node shows only in the tabs it belongs to (``tabs`` of :meth:`MemoryView.show`: the
-query's overlay in Query, Align, Grasps and Features; an entry shown beside the scene in Memory
-and Features), and only while the user wants it (the Grasps tab's *Memory cloud* box).
+query's overlay in Query, Align and Grasps; an entry shown beside the scene in Memory), and
+only while the user wants it (the Grasps tab's *Memory cloud* box).
 """
 
 from __future__ import annotations

@@ -9,25 +9,32 @@ every callback of a tab run one at a time under the session's lock, and turns an
 a notification in that tab and a log line -- a failing callback never takes the server down.
 
 viser does not tell the server which tab the browser shows, so the session keeps the tab *in
-use*: the tab of the last control the user touched (:attr:`ClientSession.active_tab`). Every
+use* (:attr:`ClientSession.active_tab`): the tab the page opened -- each tab is a command of
+viser's palette (Alt+Shift+its letter), and a small watcher sent into the page presses that
+command whenever the open tab changes -- or the tab of the last control the user touched. Every
 panel hears of it (:meth:`~grim_studio.panels.base.Panel.on_tab_changed`) and shows its 3D
-drawings only in the tabs they belong to; the line under the status says what to do next.
+drawings only in the tabs they belong to; the line under the status says what to do next. After
+a reconnect the page is sent back to the tab it had open (:meth:`ClientSession.show_tab`).
 """
 
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import TYPE_CHECKING, Any, TypeVar
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import numpy as np
 import viser
+from viser._messages import RunJavascriptMessage
 
 from grim.errors import GrimError, InputError
+from grim.memory import CatalogQuery
 from grim_studio.draw import pixel_tolerance_rad
 from grim_studio.panels.alignment import AlignmentPanel
 from grim_studio.panels.base import Panel, error_body, error_title, guard
@@ -53,19 +60,76 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+_SHOW_TAB_JS = """(() => {
+  const until = Date.now() + 60000;
+  const pick = () => {
+    const tab = [...document.querySelectorAll('[role="tab"]')].find(
+      (t) => t.textContent.trim() === TITLE);
+    if (tab) {
+      if (tab.getAttribute("aria-selected") === "true") return;
+      // the tab strip activates a tab on Enter, as for a keyboard user (a press starts a drag)
+      tab.focus();
+      tab.dispatchEvent(new KeyboardEvent("keydown", {key: "Enter", code: "Enter", bubbles: true}));
+    }
+    else if (Date.now() < until) setTimeout(pick, 100);
+  };
+  pick();
+})();"""
+"""Activates the tab labelled TITLE (a JSON string) once the page draws it (see ``show_tab``)."""
+
+_WATCH_TABS_JS = """(() => {
+  window.__grimTabKeys = KEYS;
+  if (window.__grimTabWatch) return;  // one watcher per page, across reconnects
+  window.__grimTabWatch = true;
+  let last = null;
+  const report = () => {
+    const keys = window.__grimTabKeys;
+    const open = [...document.querySelectorAll('[role="tab"][aria-selected="true"]')]
+      .map((t) => t.textContent.trim()).find((t) => t in keys);
+    if (open === undefined || open === last) return;
+    last = open;
+    const press = {key: keys[open].toLowerCase(), code: "Key" + keys[open], altKey: true,
+                   shiftKey: true, bubbles: true};
+    document.documentElement.dispatchEvent(new KeyboardEvent("keydown", press));
+    document.documentElement.dispatchEvent(new KeyboardEvent("keyup", press));
+  };
+  new MutationObserver(report).observe(document.body, {
+    subtree: true, childList: true, attributes: true, attributeFilter: ["aria-selected"]});
+  report();
+})();"""
+"""Tells the server which tab the page shows: when the open tab changes, however it changed, it
+presses that tab's command hotkey (KEYS: tab label -> letter, as JSON; see ``_add_tab_commands``)."""
+
+TAB_HOTKEY_MODIFIER: Literal["alt+shift"] = "alt+shift"
+"""Held with a tab's letter (its :attr:`Tab.key`) to open it; the command palette lists them."""
+
 P = TypeVar("P", bound=Panel)
 
-TABS: tuple[type[Panel], ...] = (
-    ScenePanel,
-    MemoryPanel,
-    FeaturesPanel,
-    QueryPanel,
-    AlignmentPanel,
-    GraspsPanel,
-    DemoPanel,
-    BundlesPanel,
+
+@dataclass(frozen=True)
+class Tab:
+    """One tab of the page: its label and the panels it holds, top to bottom. A panel whose
+    title is not the tab's sits in a folder of that title."""
+
+    title: str
+    panels: tuple[type[Panel], ...]
+    key: str
+    """The letter that opens it with :data:`TAB_HOTKEY_MODIFIER` (Alt+Shift+C: Scene); never one
+    of viser's camera keys (W A S D Q E move the camera while held, whatever the modifiers)."""
+
+
+TABS: tuple[Tab, ...] = (
+    Tab("Scene", (ScenePanel,), "C"),
+    Tab("Query", (QueryPanel,), "R"),
+    Tab("Align", (FeaturesPanel, AlignmentPanel), "L"),
+    Tab("Grasps", (GraspsPanel,), "G"),
+    Tab("Teach", (DemoPanel,), "T"),
+    Tab("Memory", (MemoryPanel, BundlesPanel), "M"),
 )
-"""The tabs, in order: the session builds one panel of each and tells each of every event."""
+"""The tabs, in the order of GRIM's steps (the memory last): the session builds one panel of each
+class and tells each of every event. Six labels fit on one row of the widest control panel
+(eight wrapped onto two): the PCA colouring explains the alignment's feature cost, so it sits in
+Align; a bundle exports what the memory search finds, so it sits in Memory."""
 
 
 class ClientSession:
@@ -76,6 +140,7 @@ class ClientSession:
         client: the viser client handle of the tab.
         lock: held while any callback of this tab runs.
         panels: the tab's panels, in the order of :data:`TABS`.
+        tab_titles: the labels of the page's tabs, in order.
         ready: ``True`` once the panels are built.
         notifications: every ``(title, body)`` shown in this tab (for tests).
     """
@@ -91,8 +156,9 @@ class ClientSession:
         self.closed = False
         self.notifications: list[tuple[str, str]] = []
         self._cloud_uploads: dict[str, int] = {}
+        self.tab_titles: tuple[str, ...] = tuple(t.title for t in TABS)
         self.active_tab: str = TABS[0].title
-        """The tab in use: the one whose control the user touched last (see the module doc)."""
+        """The tab in use: the one the page opened, or whose control was touched last (module doc)."""
         self._building: str | None = None
         self.restored: ParkedSession | None = None
         """What this tab took back from a dropped connection, or ``None`` (a fresh tab)."""
@@ -132,7 +198,8 @@ class ClientSession:
         for p in self.panels:
             if isinstance(p, cls):
                 return p
-        raise KeyError(f"no {cls.__name__} in this tab (TABS: {[t.__name__ for t in TABS]})")
+        built = [type(p).__name__ for p in self.panels]
+        raise KeyError(f"no {cls.__name__} in this tab (its panels: {built})")
 
     # ---- building ------------------------------------------------------------------------
 
@@ -164,15 +231,21 @@ class ClientSession:
             self.clicks = SceneClicks(self.client, self.callback, self._fan_click_mode)
             tabs = gui.add_tab_group()
             panels = []
-            for cls in TABS:
-                with tabs.add_tab(cls.title):
-                    self._building = cls.title  # the callbacks it wraps now belong to it
+            for tab in TABS:
+                with tabs.add_tab(tab.title):
+                    self._building = tab.title  # the callbacks it wraps now belong to it
                     try:
-                        panels.append(cls(self))
+                        for cls in tab.panels:
+                            if cls.title == tab.title:
+                                panels.append(cls(self))
+                            else:
+                                with gui.add_folder(cls.title):
+                                    panels.append(cls(self))
                     finally:
                         self._building = None
             self.panels = tuple(panels)
             self.tabs = tabs
+            self._add_tab_commands()
         if self.app.config.scene is not None:
             with self.lock:
                 try:
@@ -217,17 +290,46 @@ class ClientSession:
         for p in self.panels:
             p.restore_view(parked.panels.get(type(p).__name__, {}))
         self.restored = parked
-        where = (
-            ""
-            if parked.active_tab == TABS[0].title
-            else f" You were in the {parked.active_tab} tab; the page opens on the first one."
-        )
+        if parked.active_tab in self.tab_titles:
+            self.use_tab(parked.active_tab)
+            self.show_tab(parked.active_tab)
         self.notify(
             "Session restored",
-            f"The connection dropped and came back: {parked.describe()} restored.{where}",
+            f"The connection dropped and came back: {parked.describe()} restored.",
             color="green",
             seconds=12,
         )
+
+    def _add_tab_commands(self) -> None:
+        """One command per tab (the palette lists them; Alt+Shift+its letter opens it), and the
+        page's watcher that presses a tab's hotkey whenever the page opens that tab: so the
+        server always knows the tab shown, clicked or not, and scopes its drawings to it."""
+        for tab in TABS:
+            command = self.client.gui.add_command(
+                f"Open the {tab.title} tab",
+                hotkey=tab.key,  # type: ignore[arg-type]
+                modifier=TAB_HOTKEY_MODIFIER,
+            )
+            command.on_trigger(self.callback(lambda _, t=tab.title: self._open_tab(t)))
+        keys = json.dumps({t.title: t.key for t in TABS})
+        self._run_js(_WATCH_TABS_JS.replace("KEYS", keys))
+
+    def _open_tab(self, title: str) -> None:
+        """A tab's command ran (its hotkey, the palette, or the page's watcher)."""
+        self.use_tab(title)
+        self.show_tab(title)
+
+    def _run_js(self, source: str) -> None:
+        self.client._websock_connection.queue_message(RunJavascriptMessage(source=source))
+
+    def show_tab(self, title: str) -> None:
+        """Open tab ``title`` in the browser. viser has no call for it, so the studio sends the
+        page a few lines of its own JavaScript (viser's ``RunJavascriptMessage``, which viser
+        itself uses to load plotly) that activate the tab's label once it is drawn, as the Enter
+        key does."""
+        if title not in self.tab_titles:
+            raise InputError(f"no tab {title!r} (tabs: {', '.join(self.tab_titles)})")
+        self._run_js(_SHOW_TAB_JS.replace("TITLE", json.dumps(title)))
 
     # ---- callbacks, notifications ----------------------------------------------------------
 
@@ -408,6 +510,11 @@ class ClientSession:
     def _memory_changed(self) -> None:
         for p in self.panels:
             p.on_memory_changed()
+
+    def memory_search(self, query: CatalogQuery) -> None:
+        """The Memory tab searched for ``query``: tell every panel (a bundle exports it)."""
+        for p in self.panels:
+            p.on_memory_search(query)
 
     def _fan_click_mode(self, armed: bool) -> None:
         for p in self.panels:

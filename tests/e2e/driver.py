@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from grim_studio.draw import world_to_pixel
+from grim_studio.panels.session import TABS
 
 # The "software WebGL" toast sits in the top-left corner: never click there.
 TOAST_BOX = (0, 0, 320, 200)
@@ -37,9 +38,9 @@ class StudioDriver:
         known = tuple(self.app.sessions())
         t0 = time.perf_counter()
         self.page.goto(self.app.url)
-        self.page.get_by_role("tab", name="Scene").wait_for(timeout=timeout * 1e3)
+        self.page.get_by_role("tab", name=TABS[0].title).wait_for(timeout=timeout * 1e3)
         self.session = self.app.wait_for_session(timeout=timeout, exclude=known)
-        self.page.get_by_role("tab", name="Bundles").wait_for(timeout=timeout * 1e3)
+        self.page.get_by_role("tab", name=TABS[-1].title).wait_for(timeout=timeout * 1e3)
         return time.perf_counter() - t0
 
     def tab(self, name: str) -> None:

@@ -222,7 +222,7 @@ def test_query_step_teach_save_export_import_and_refuse(
     assert res.exit_code == 0, res.output
 
     # ---- export through the browser download, import into an empty store -----------------
-    d.tab("Bundles")
+    d.tab("Memory")  # its Bundles folder exports what the search finds: every entry
     with page.expect_download(timeout=60_000) as dl:
         d.click("Export bundle (download)")
     bundle = tmp_path / dl.value.suggested_filename

@@ -1,7 +1,7 @@
 """A dropped connection does not reset the tab (issue 13): the server closes the page's WebSocket
 (viser's supported way to force a reconnect), the page reconnects as a new viser client, and
 the new session gets back the scene, the query, the memory tab's search, selection and shown
-entry, and the fields the user typed, says so in the page and in the log; the state comes back
+entry, the fields the user typed and the open tab, says so in the page and in the log; the state comes back
 once (another page of the same browser then starts afresh)."""
 
 from __future__ import annotations
@@ -10,10 +10,12 @@ import logging
 from typing import Any
 
 import pytest
+from playwright.sync_api import expect
 
 from grim_studio.panels.demo import DemoPanel
 from grim_studio.panels.memory import MemoryPanel, row_label
 from grim_studio.panels.query import QueryPanel
+from grim_studio.panels.session import TABS
 
 from .conftest import EXAMPLE
 from .driver import StudioDriver, idle, wait_until
@@ -68,7 +70,11 @@ def test_a_dropped_connection_gives_the_tab_back_its_state(
     assert m.shown_id == "mug-pour" and new.memory_view.entry.id == "mug-pour"
     assert any(t == "Session restored" for t, _ in new.notifications)
     d.wait_text("Session restored")
-    d.tab("Memory")
+    # the page opens on the tab that was in use (the first one is Scene), without a click
+    assert new.active_tab == "Memory" != TABS[0].title
+    expect(d.page.get_by_role("tab", name="Memory")).to_have_attribute(
+        "aria-selected", "true", timeout=60_000
+    )
     d.wait_text("mug · pour — mug-pour")  # its row, in the restored search
     d.sync()
     d.shot("restored")

@@ -66,7 +66,7 @@ def test_a_bundle_upload_over_the_limit_is_refused_before_it_is_buffered(
     before = d.session.panel(bundles.BundlesPanel).services.memory.read(lambda s: s.ids())
     big = tmp_path / "big.zip"
     big.write_bytes(bytes(30_000))
-    d.tab("Bundles")
+    d.tab("Memory")  # the Bundles folder
     d.upload("Import a bundle", big)
     wait_until(lambda: any(t == "Upload refused" for t, _ in d.session.notifications), 60)
     body = next(b for t, b in d.session.notifications if t == "Upload refused")

@@ -19,13 +19,12 @@ from .driver import idle, run_together, wait_until
 pytestmark = pytest.mark.e2e
 
 WRITE_CONTROLS = {
-    "Memory": ("Save edit (new revision)", "Delete (to the trash)"),
+    "Memory": ("Save edit (new revision)", "Delete (to the trash)", "Import a bundle"),
     "Teach": (
         "Click on the object to place a gripper",
         "Save as new entry",
         "Save correction of the retrieved entry",
     ),
-    "Bundles": ("Import a bundle",),
 }
 
 
@@ -135,7 +134,7 @@ def test_read_only_hides_every_control_that_writes(studio: Any, memory_dir: Path
     [d] = studio("readonly", read_only=True)
     page = d.page
     try:
-        d.tab("Bundles")
+        d.tab("Memory")
         assert d.button("Export bundle (download)").is_visible()  # reading is fine
         for tab, names in WRITE_CONTROLS.items():
             d.tab(tab)

@@ -22,6 +22,7 @@ from grim_studio.panels.grasps import GraspsPanel
 from grim_studio.panels.query import QueryPanel
 from grim_studio.panels.scene import ScenePanel
 from grim_studio.panels.services import PCA
+from grim_studio.panels.session import TABS
 
 from .conftest import EXAMPLE
 from .driver import StudioDriver, idle, wait_until
@@ -91,6 +92,12 @@ def test_first_run_shows_the_example_guides_each_step_and_saves_once(
     def logged(text: str) -> bool:
         return any(f"client {cid}: {text}" in r.getMessage() for r in caplog.records)
 
+    # every tab's label sits on one row of the panel, in the order of GRIM's steps
+    labels = page.get_by_role("tab")
+    expect(labels).to_have_count(len(TABS))
+    assert [t.strip() for t in labels.all_inner_texts()] == [t.title for t in TABS]
+    boxes = [labels.nth(k).bounding_box() for k in range(len(TABS))]
+    assert len({round(b["y"]) for b in boxes if b}) == 1, boxes  # eight labels wrapped onto two
     # the Example dropdown names the loaded example, in the browser too
     assert s.scene is not None and s.panel(ScenePanel).example.value == EXAMPLE
     combo = page.get_by_role("combobox", name="Example").filter(visible=True).first
@@ -164,8 +171,11 @@ def test_overlays_show_in_their_tabs_and_a_scene_change_clears_them(
     assert shown() == (False, False, True), drawn(s, "/")
     d.sync()
     d.shot("teach")
-    # Align: the memory cloud it steps, nothing of Grasps or Teach
+    # Align: the memory cloud it steps, nothing of Grasps or Teach -- as soon as its label is
+    # clicked (the page tells the server which tab it opened), and while its controls are used
     d.tab("Align")
+    wait_until(lambda: s.active_tab == "Align" and idle(s), what="the page to report Align")
+    assert shown() == (False, True, False), drawn(s, "/")
     thumb = d.slider("Candidate (by cost)")
     thumb.focus()
     thumb.press("ArrowRight")
@@ -173,19 +183,27 @@ def test_overlays_show_in_their_tabs_and_a_scene_change_clears_them(
     assert shown() == (False, True, False), drawn(s, "/")
     d.sync()
     d.shot("align")
-    # Features: the two clouds it colours
-    d.tab("Features")
+    # Align's Features folder: the two clouds it colours
     d.select("Colour by", "PCA features")
-    wait_until(lambda: features.mode_value == PCA and idle(s), what="the Features tab in use")
+    wait_until(lambda: features.mode_value == PCA and idle(s), what="the Features folder in use")
     assert shown() == (False, True, False), drawn(s, "/")
-    # Bundles: no overlay at all
-    d.tab("Bundles")
+    # Memory, whose search picks what its Bundles folder exports: no overlay at all
+    d.tab("Memory")
+    wait_until(lambda: s.active_tab == "Memory" and idle(s), what="the page to report Memory")
+    assert shown() == (False, False, False), drawn(s, "/")
     obj = sorted(bundles.catalog.object_names.tolist())[0]
     d.fill("Object contains", obj)
-    wait_until(lambda: bundles.search.object.value == obj and idle(s), what="Bundles in use")
+    wait_until(lambda: bundles.query.object_contains == obj and idle(s), what="Memory in use")
     assert shown() == (False, False, False), drawn(s, "/")
-    # back in Grasps the grippers return (with the memory cloud); back in Teach its gripper
-    d.tab("Grasps")
+    n = len(bundles.catalog.search(bundles.query))
+    d.wait_text(f"Export: {n:,} of {len(bundles.catalog):,} entries")
+    # back in Grasps the grippers return (with the memory cloud); back in Teach its gripper.
+    # Alt+Shift+G opens Grasps from the keyboard (each tab is a command of the palette)
+    d.page.evaluate("document.activeElement.blur()")  # hotkeys are off while typing in a field
+    d.page.keyboard.press("Alt+Shift+G")
+    expect(d.page.get_by_role("tab", name="Grasps")).to_have_attribute("aria-selected", "true")
+    wait_until(lambda: s.active_tab == "Grasps" and idle(s), what="the Grasps tab in use")
+    assert shown() == (True, True, False), drawn(s, "/")
     d.select("Colour by", "S_geo")
     wait_until(lambda: grasps.score.value == "S_geo" and idle(s), what="the Grasps tab in use")
     assert shown() == (True, True, False), drawn(s, "/")
