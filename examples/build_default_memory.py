@@ -11,7 +11,7 @@ approach it):
    viewpoints all around it, low and high, go through the sensor model of :mod:`scene_renderer`
    (noise, grazing-angle holes, dropout); the object's valid depth pixels are back-projected and
    fused into one cloud (complete but for the underside on the table), voxel-thinned and
-   subsampled to :data:`N_POINTS` points, in the
+   subsampled to :data:`N_POINTS` points (:func:`grim.memory.budget_indices`), in the
    object's mesh frame (the frame of :mod:`grim.parts`). Normals come from
    :func:`grim.candidates.estimate_normals`, as the studio's demonstration panel gets them.
 2. **Features.** The default backbone (``efficientnet-lite0``) on the same RGB frames, lifted
@@ -57,18 +57,17 @@ from grim.features.backbones import get_backbone
 from grim.features.lifting import lift_features
 from grim.features.text import get_text_encoder
 from grim.gripper import DEFAULT_GRIPPER, GripperModel
-from grim.memory import MemoryStore
+from grim.memory import DEFAULT_ENTRY_POINTS, ENTRY_VOXEL, MemoryStore, budget_indices
 from grim.parts import object_parts
 from grim.retrieve import entry_task_embedding
 from grim.types import FeatureCloud, Grasp, MemoryEntry
 
-N_POINTS = 1200
-"""Points per shipped cloud (keeps the store near 20 MB with 112-d float32 features). A complete
-entry spreads them over the whole seen surface: about 3-4 mm apart on a mug, still finer than
-the alignment's voxels."""
+N_POINTS = DEFAULT_ENTRY_POINTS
+"""Points per shipped cloud (:data:`grim.memory.DEFAULT_ENTRY_POINTS`, the budget of every new
+entry). A complete entry spreads them over the whole seen surface."""
 VIEWS = 10
 """Camera frames per entry, all around the object (``--views``)."""
-VOXEL = 0.002
+VOXEL = ENTRY_VOXEL
 """Voxel size (metres) of the thinning before the subsampling."""
 CREATED = "2025-01-01T00:00:00+00:00"
 BACKBONE = DEFAULT_BACKBONE
@@ -325,11 +324,7 @@ def capture_cloud(
     table = sr.Table(centre=(float(centre[0]), float(centre[1])))
     cap = sr.capture([sr.Instance(asset, T_world_from_object)], cameras, rng, table=table)
     pts = cap.points_world
-    keys = np.floor((pts - pts.min(axis=0)) / VOXEL).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    keep = np.sort(first)
-    if len(keep) > N_POINTS:
-        keep = np.sort(rng.choice(keep, size=N_POINTS, replace=False))
+    keep = budget_indices(pts, N_POINTS, voxel=VOXEL, rng=rng)  # as the studio's Teach tab
     T_object_from_world = np.linalg.inv(T_world_from_object)
     pts_obj = pts[keep] @ T_object_from_world[:3, :3].T + T_object_from_world[:3, 3]
     return cap, T_world_from_object, pts_obj, cap.colors[keep]

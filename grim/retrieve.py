@@ -28,6 +28,7 @@ so that user-added and shipped entries are comparable.
 from __future__ import annotations
 
 import functools
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -44,6 +45,7 @@ __all__ = [
     "entry_task_embedding",
     "entry_task_texts",
     "retrieve",
+    "task_from_query",
 ]
 
 
@@ -382,3 +384,124 @@ def _retrieve_top_k(
         n_entries=m,
         alpha=alpha,
     )
+
+
+# ---- a query sentence's short task name -----------------------------------------------------
+
+_DETERMINERS = frozenset("the a an this that these those my your his her its our their".split())
+_STOP_WORDS = _DETERMINERS | frozenset(
+    """from with to it of into onto on in for some me please by at and or then up
+    can could would will you i we us let lets let's want need help how do so just""".split()
+)
+_PARTICLES = ("over", "up", "down", "on", "off", "out", "away", "in")
+_MEANS = frozenset("use using take grab hold get".split())
+"""A first word that names the means, not the task: in "use the knife to peel" the task is
+the verb after "to"."""
+_IRREGULAR = {"drink": ("drank", "drunk"), "hold": ("held",), "take": ("took", "taken")}
+_MAX_GAP = 3
+"""A split phrasal task ("pick the mug up") may put at most this many words between its parts."""
+_WORD = re.compile(r"[^\W_]+(?:'[^\W_]+)?")
+
+
+def _words(text: str) -> list[str]:
+    return _WORD.findall(text.casefold())
+
+
+def _forms(verb: str) -> frozenset[str]:
+    """``verb`` and its simple inflections (pours, poured, pouring; slicing; cutting)."""
+    forms = {verb, verb + "s", verb + "es", verb + "ed", verb + "d", verb + "ing"}
+    forms.update(_IRREGULAR.get(verb, ()))
+    if verb.endswith("e"):
+        forms.add(verb[:-1] + "ing")
+    if len(verb) > 2 and verb[-1] == "y" and verb[-2] not in "aeiou":
+        forms.update((verb[:-1] + "ies", verb[:-1] + "ied"))
+    vowels = "aeiou"
+    if (
+        len(verb) >= 3
+        and verb[-1] not in vowels + "wxy"
+        and verb[-2] in vowels
+        and verb[-3] not in vowels
+        and len(re.findall(r"[aeiou]+", verb)) == 1
+    ):  # one syllable ending consonant-vowel-consonant: cut -> cutting, stab -> stabbed
+        forms.update((verb + verb[-1] + "ing", verb + verb[-1] + "ed"))
+    return frozenset(forms)
+
+
+def _task_parts(task: str) -> list[tuple[str, ...]]:
+    """The word sequences a task may be written as: its own words ("pick up"), and a compound
+    of a verb and a particle split in two ("handover" -> "hand over")."""
+    words = tuple(_words(task))
+    out = [words] if words else []
+    if len(words) == 1:
+        for p in _PARTICLES:
+            w = words[0]
+            if w.endswith(p) and len(w) > len(p) + 1:
+                out.append((w[: -len(p)], p))
+    return out
+
+
+def _find(tokens: list[str], parts: tuple[str, ...]) -> int | None:
+    """Where the first word of ``parts`` (inflected) starts in ``tokens`` -- the rest following
+    in order, the last word at most :data:`_MAX_GAP` words after the one before -- or ``None``.
+    A first word right after a determiner is a noun ("the scoop"), not the task."""
+    verbs = _forms(parts[0])
+    for i, tok in enumerate(tokens):
+        if tok not in verbs or (i > 0 and tokens[i - 1] in _DETERMINERS):
+            continue
+        j = i
+        for k, word in enumerate(parts[1:], start=1):
+            gap = _MAX_GAP if k == len(parts) - 1 else 0
+            nxt = next(
+                (m for m in range(j + 1, j + 2 + gap) if m < len(tokens) and tokens[m] == word),
+                None,
+            )
+            if nxt is None:
+                break
+            j = nxt
+        else:
+            return i
+    return None
+
+
+def task_from_query(
+    sentence: str, known_tasks: Iterable[str], object_name: str | None = None
+) -> str:
+    """A short task name for a query sentence, to file a new memory entry under.
+
+    Entries store a short task ("pour", "pick up") and their object apart, and retrieval embeds
+    the two together (:func:`entry_task_embedding`), so a new entry is filed under the task the
+    memory already uses when the sentence names one: the longest of ``known_tasks`` found as
+    whole words (case-insensitive, simple inflections: "pouring" -> "pour"; a phrasal task may
+    be split: "pick the mug up", "hand it over" -> "handover"), earliest first on a tie, in the
+    spelling of ``known_tasks``. Otherwise the sentence's first word that is neither a stop word
+    nor a word of ``object_name`` (with a particle right after it: "put down"; after "use ...
+    to": the verb after "to"). Never empty: a sentence with no such word comes back stripped.
+
+    Raises:
+        InputError: ``sentence`` is empty.
+    """
+    if not isinstance(sentence, str) or not sentence.strip():
+        raise InputError(f"query: must be a non-empty sentence, got {sentence!r}")
+    tokens = _words(sentence)
+    best: tuple[int, int, int, str] | None = None  # (-words, -letters, start, task)
+    for task in dict.fromkeys(str(t).strip() for t in known_tasks if str(t).strip()):
+        for parts in _task_parts(task):
+            start = _find(tokens, parts)
+            if start is not None:
+                key = (-len(parts), -len(task), start, task)
+                best = key if best is None or key < best else best
+    if best is not None:
+        return best[3]
+    drop = _STOP_WORDS | set(_words(object_name or ""))
+    content = [i for i, tok in enumerate(tokens) if tok not in drop]
+    if not content:
+        return " ".join(sentence.split())
+    first = content[0]
+    if tokens[first] in _MEANS and "to" in tokens[first + 1 :]:
+        after = [i for i in content if i > tokens.index("to", first + 1)]
+        if after:
+            first = after[0]
+    nxt = tokens[first + 1] if first + 1 < len(tokens) else None
+    if nxt in _PARTICLES:
+        return f"{tokens[first]} {nxt}"
+    return tokens[first]

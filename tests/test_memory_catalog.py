@@ -133,3 +133,12 @@ def test_exporting_chosen_ids_reads_only_those_entries(tmp_path, caplog):
     assert "cup-z" not in caplog.text
     export_bundle(store, tmp_path / "all.zip")  # every entry: the damaged one is read, skipped
     assert "skipping entry cup-z" in caplog.text
+
+
+def test_task_names_are_the_distinct_tasks_as_first_spelled(tmp_path):
+    store = MemoryStore(tmp_path / "m")
+    for seed, task in enumerate(["pour", "Pour", "pick up", "drink"]):
+        store.add(make_entry(seed, entry_id=f"e{seed}", task=task))
+    names = store.catalog().task_names()
+    assert sorted(n.casefold() for n in names) == ["drink", "pick up", "pour"]
+    assert len(MemoryCatalog([], [], [], []).task_names()) == 0

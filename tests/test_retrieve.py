@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from grim.errors import FeatureMismatchError, InputError, PipelineError
-from grim.retrieve import entry_task_embedding, entry_task_texts, retrieve
+from grim.retrieve import entry_task_embedding, entry_task_texts, retrieve, task_from_query
 from grim.types import MemoryIndex
 
 
@@ -320,3 +322,74 @@ def test_real_scans_retrieve_an_entry_of_their_category_from_the_shipped_memory(
     )
     category_of = {p.name: p.category for p in PARTS.values()}
     assert category_of[res.best.object_name] == category, (res.best.entry_id, res.entry_ids[:4])
+
+
+# ---- task_from_query: the short task a query sentence names ---------------------------------
+
+SHIPPED_ROOT = Path(__file__).resolve().parents[1] / "memory_store"
+
+
+@pytest.fixture(scope="module")
+def shipped_tasks() -> tuple[str, ...]:
+    """The task names of the shipped memory, from its catalog (no entry read)."""
+    from grim.memory import MemoryStore
+
+    return MemoryStore(SHIPPED_ROOT, create=False).catalog().task_names()
+
+
+@pytest.mark.parametrize(
+    ("sentence", "object_name", "task"),
+    [
+        ("pour water from the mug", "mug", "pour"),
+        ("drink from the mug", "mug", "drink"),
+        ("hand over the knife", "knife", "handover"),
+        ("hand the knife over", "knife", "handover"),
+        ("Hand it over", None, "handover"),
+        ("use the drill to screw", "power drill", "screw"),
+        ("Pour!", None, "pour"),
+        ("Pouring some water", "mug", "pour"),
+        ("cutting bread", "knife", "cut"),
+        ("pick the mug up", "mug", "pick up"),
+        ("turn the drill on", "power drill", "turn on"),
+        ("I want to stir my coffee", "spoon", "stir"),
+    ],
+)
+def test_a_query_that_names_a_known_task_gives_that_task(
+    shipped_tasks: tuple[str, ...], sentence: str, object_name: str | None, task: str
+) -> None:
+    assert task in shipped_tasks
+    assert task_from_query(sentence, shipped_tasks, object_name) == task
+
+
+@pytest.mark.parametrize(
+    ("sentence", "object_name", "task"),
+    [
+        ("wiggle the spoon", "spoon", "wiggle"),
+        ("give me the scoop", "spoon", "give"),  # "the scoop" is a thing, not the task
+        ("pass me the hammer", "hammer", "pass"),
+        ("use the knife to peel the apple", "knife", "peel"),
+        ("put down the mug", "mug", "put down"),
+    ],
+)
+def test_an_unknown_task_is_the_first_word_left_after_stop_and_object_words(
+    shipped_tasks: tuple[str, ...], sentence: str, object_name: str, task: str
+) -> None:
+    assert task_from_query(sentence, shipped_tasks, object_name) == task
+
+
+def test_the_longest_known_task_wins_then_the_earliest_and_its_spelling_is_kept() -> None:
+    known = ["pick", "Pick Up", "pour", "scoop"]
+    assert task_from_query("pick up the mug", known) == "Pick Up"
+    assert task_from_query("scoop sugar then pour it", known) == "scoop"
+    assert task_from_query("hammer the nail", ["hammer"], "hammer") == "hammer"  # a verb here
+
+
+def test_a_sentence_of_stop_and_object_words_comes_back_stripped() -> None:
+    assert task_from_query("  the   mug ", ["pour"], "mug") == "the mug"
+    assert task_from_query("please", [], None) == "please"
+
+
+@pytest.mark.parametrize("sentence", ["", "   "])
+def test_an_empty_query_is_refused(sentence: str) -> None:
+    with pytest.raises(InputError, match="non-empty sentence"):
+        task_from_query(sentence, ["pour"])

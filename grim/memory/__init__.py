@@ -2,9 +2,16 @@
 (:class:`MemoryStore`), a catalog of their names to search and page (:class:`MemoryCatalog`),
 bundles to share a selection of entries (:func:`export_bundle`, :func:`import_bundle`), the
 index rule both the store and :func:`index_from_entries` use, and partial entries grown by more
-views of their object (:func:`merge_view`, :class:`EntryViews`)."""
+views of their object (:func:`merge_view`, :class:`EntryViews`), and the point budget of a
+new entry's cloud (:func:`thin_to_entry_budget`)."""
 
 from grim.memory._codec import EntrySummary
+from grim.memory.budget import (
+    DEFAULT_ENTRY_POINTS,
+    ENTRY_VOXEL,
+    budget_indices,
+    thin_to_entry_budget,
+)
 from grim.memory.bundle import (
     ON_DUPLICATE,
     Bundle,
@@ -32,6 +39,8 @@ from grim.memory.views import (
 )
 
 __all__ = [
+    "DEFAULT_ENTRY_POINTS",
+    "ENTRY_VOXEL",
     "ON_CONFLICT",
     "ON_DUPLICATE",
     "Bundle",
@@ -49,6 +58,7 @@ __all__ = [
     "MergedView",
     "ViewMergeConfig",
     "ViewRegistration",
+    "budget_indices",
     "camera_direction",
     "content_id",
     "entry_views",
@@ -59,5 +69,6 @@ __all__ = [
     "read_bundle",
     "register_view",
     "single_view",
+    "thin_to_entry_budget",
     "with_views",
 ]

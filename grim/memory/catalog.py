@@ -83,6 +83,7 @@ class _Column:
             dtype=np.int64,
             count=len(values),
         )
+        self.values = list(codes)
         self.folded = [v.casefold() for v in codes]
 
     def contains(self, needle: str) -> np.ndarray:
@@ -172,6 +173,14 @@ class MemoryCatalog:
     def named(self, object_name: str) -> np.ndarray:
         """Positions of the entries whose object name is ``object_name`` (case-insensitive)."""
         return np.flatnonzero(self._cols["object"].equals(object_name.strip().casefold()))
+
+    def task_names(self) -> tuple[str, ...]:
+        """The distinct task names of the live entries, as first spelled (the catalog's task
+        column: no entry is read)."""
+        seen: dict[str, str] = {}
+        for value, folded in zip(self._cols["task"].values, self._cols["task"].folded, strict=True):
+            seen.setdefault(folded, value)
+        return tuple(seen.values())
 
     def page(self, matches: np.ndarray, offset: int = 0, page_size: int = 10) -> CatalogPage:
         """The rows of ``matches`` (from :meth:`search`) on the page holding ``offset``; an
