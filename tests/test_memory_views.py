@@ -14,12 +14,14 @@ from scipy.spatial import cKDTree
 
 from grim.errors import FeatureMismatchError, InputError, RegistrationError
 from grim.memory import (
+    DEFAULT_ENTRY_POINTS,
     EntryViews,
     MemoryStore,
     ViewMergeConfig,
     entry_views,
     merge_view,
     single_view,
+    thin_to_entry_budget,
     with_views,
 )
 from grim.memory.views import thin_to_budget
@@ -111,6 +113,11 @@ def _coverage(points: np.ndarray, reference: np.ndarray, distance: float = 0.01)
     return float(np.mean(cKDTree(points).query(reference)[0] < distance))
 
 
+def _median_spacing(points: np.ndarray) -> float:
+    """Median distance from a point to its nearest neighbour."""
+    return float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+
+
 @pytest.fixture(scope="module")
 def merged(mug: dict[int, tuple[Any, FeatureCloud]]) -> Any:
     (v0, c0), (v1, c1) = mug[0], mug[1]
@@ -154,6 +161,29 @@ def test_the_merged_provenance_records_two_views_and_where_the_cameras_were(merg
     assert len(views.camera_directions) == 2
     assert merged.entry.provenance.startswith("taught on taskgrasp/018_mug/0\n")
     assert "view 2 added from view 1" in merged.entry.provenance
+
+
+def test_a_view_added_to_an_entry_at_the_memory_s_budget_keeps_its_density(mug):
+    """An entry taught in the studio holds 1,200 points (thin_to_entry_budget): the view is
+    registered as well as to the full entry, its new surface comes at the entry's spacing,
+    and the same view added again is refused."""
+    (v0, c0), (v1, c1) = mug[0], mug[1]
+    entry = entry_from(v0, thin_to_entry_budget(c0))
+    assert len(entry.cloud) == DEFAULT_ENTRY_POINTS
+    out = merge_view(entry, c1, camera_position=v1.viewpoint, note="view 1")
+    T = out.registration.T_entry_from_view
+    err = np.linalg.norm(v1.reference @ T[:3, :3].T + T[:3, 3] - v0.reference, axis=1)
+    assert float(np.mean(err)) < 0.006, f"mean registration error {1e3 * err.mean():.1f} mm"
+    assert out.registration.fitness >= ViewMergeConfig().min_fitness
+    assert out.new_points > 1000
+    assert DEFAULT_ENTRY_POINTS < out.n_points < 2 * DEFAULT_ENTRY_POINTS  # not 7,000+
+    assert _coverage(out.entry.cloud.points, v0.reference) > _coverage(
+        entry.cloud.points, v0.reference
+    )
+    spacing = _median_spacing(entry.cloud.points)
+    assert _median_spacing(out.entry.cloud.points) > 0.8 * spacing
+    with pytest.raises(InputError, match="adds almost no new surface"):
+        merge_view(out.entry, c1, camera_position=v1.viewpoint)
 
 
 def test_a_view_of_another_object_is_refused(mug):

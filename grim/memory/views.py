@@ -11,7 +11,8 @@ built from and where the cameras were (:class:`EntryViews`, one ``views:`` line)
    refused with :class:`~grim.errors.RegistrationError` when too few of its points then lie near
    the entry (another object, or too little shared surface): a bad merge would corrupt the entry.
 2. **Map** the view into the entry's frame (points, normals, the camera), keep only its points
-   farther than ``duplicate_distance`` from the entry (the surface the entry lacks).
+   farther than ``duplicate_distance`` from the entry (the surface the entry lacks), thinned to
+   the entry's own spacing when the view is much denser (an entry at the memory's point budget).
 3. **Merge** the clouds, every point with its own colour and feature, and voxel-thin the result
    to the point budget when it is over it (per voxel the point that a camera saw, the entry's
    first). The grasp stays as it is: it lives in the entry's frame, which does not move.
@@ -39,6 +40,9 @@ VIEWS_LINE = "views:"
 DEFAULT_MAX_POINTS = 40_000
 """Point budget of a merged entry (two single object views of a RealSense / TaskGrasp frame);
 an entry that already has more keeps its own count as the budget."""
+DENSER_VIEW = 1.5
+"""A view whose points lie closer than the entry's by more than this factor is thinned to the
+entry's spacing before the merge (:func:`at_entry_density`)."""
 PARTIAL_UNSEEN = 0.25
 """An entry is partial while more than this share of the directions around it faced no camera."""
 GRAZING_COS = 0.17
@@ -463,8 +467,10 @@ def merge_view(
     reg = register_view(entry.cloud, view, cfg) if registration is None else registration
     T = reg.T_entry_from_view
     mapped = transform_points(T, view.points.astype(np.float64))
-    new = new_surface(entry.cloud.points.astype(np.float64), mapped, cfg)
-    merged = _thinned(_merged_cloud(entry.cloud, view, T, new), len(entry.cloud), cfg)
+    entry_pts = entry.cloud.points.astype(np.float64)
+    new = new_surface(entry_pts, mapped, cfg)
+    keep = at_entry_density(entry_pts, mapped, new)
+    merged = _thinned(_merged_cloud(entry.cloud, view, T, keep), len(entry.cloud), cfg)
     cam = (
         None
         if camera_position is None
@@ -480,6 +486,31 @@ def merge_view(
     provenance = with_views(f"{entry.provenance}\n{line}" if entry.provenance else line, views)
     out = dataclasses.replace(entry, cloud=merged, provenance=provenance)
     return MergedView(out, reg, views, int(len(new)), len(merged))
+
+
+def at_entry_density(entry_points: np.ndarray, mapped: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """``new`` (indices into the view's ``mapped`` points) thinned to one point per voxel of the
+    entry's own point spacing when the view is more than :data:`DENSER_VIEW` times denser (an
+    entry thinned to the memory's budget, :func:`grim.memory.thin_to_entry_budget`): the merged
+    cloud keeps one density, so no dense patch outweighs the rest in the alignment and the same
+    view added again is still seen as surface the entry has."""
+    if len(new) < 2:
+        return new
+    spacing = _spacing(entry_points)
+    if spacing <= DENSER_VIEW * _spacing(mapped):
+        return new
+    pts, order = mapped[new], np.arange(len(new))
+    # the smallest voxel (bisection) whose thinned points lie as far apart as the entry's
+    lo, hi = spacing, 4.0 * spacing
+    best = _voxel_first(pts, order, hi)
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        idx = _voxel_first(pts, order, mid)
+        if len(idx) < 2 or _spacing(pts[idx]) >= spacing:
+            hi, best = mid, idx
+        else:
+            lo = mid
+    return new[best]
 
 
 def new_surface(
