@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import viser
 
 from grim import InputError, MemoryStore, MemoryStoreError
+from grim.memory import DEFAULT_ENTRY_POINTS
 from grim_studio._guard import AccessGuard, is_loopback, start_viser
 from grim_studio._resources import example_scenes
 from grim_studio.state import ParkedSession
@@ -68,6 +69,8 @@ class StudioConfig:
         text_model: text encoder id used to embed task texts.
         device: torch device both models run on (``"cpu"``, ``"cuda:0"``).
         max_display_points: clouds above this are drawn from a subset (display only).
+        entry_points: the point budget of an entry saved in the Teach tab (its cloud is
+            thinned as the shipped entries are, :func:`grim.memory.thin_to_entry_budget`).
         poll_interval_s: how often the memory store is checked for writes by other processes.
         allowed_paths: extra folders (or files) whose paths the browser may name (``--allow-path``);
             the examples, the memory folder and ``scene`` are always allowed.
@@ -82,6 +85,7 @@ class StudioConfig:
     text_model: str | None = None
     device: str = "cpu"
     max_display_points: int = 100_000
+    entry_points: int = DEFAULT_ENTRY_POINTS
     poll_interval_s: float = 1.0
     allowed_paths: tuple[Path, ...] = ()
 
@@ -443,6 +447,7 @@ def create_app(
     text_model: str | None = None,
     device: str = "cpu",
     max_display_points: int = 100_000,
+    entry_points: int = DEFAULT_ENTRY_POINTS,
     poll_interval_s: float = 1.0,
     allow_paths: Sequence[str | Path] = (),
     models: Models | None = None,
@@ -465,6 +470,8 @@ def create_app(
         text_model: text encoder id (default: GRIM's offline default).
         device: torch device of both models (checked here, before the server starts).
         max_display_points: display-only downsampling threshold.
+        entry_points: point budget of an entry saved in the Teach tab (default: that of the
+            shipped entries).
         poll_interval_s: how often to look for writes by other processes.
         allow_paths: more folders whose files the browser may load by path (the examples, the
             memory folder and ``scene`` always may; nothing else).
@@ -483,6 +490,8 @@ def create_app(
     scene_path = None if scene is None else Path(scene)
     if scene_path is not None and not scene_path.exists():
         raise InputError(f"scene: {scene_path} does not exist")
+    if isinstance(entry_points, bool) or not isinstance(entry_points, int) or entry_points < 10:
+        raise InputError(f"entry_points: must be an integer >= 10, got {entry_points!r}")
     for extra in allow_paths:
         if not Path(extra).exists():
             raise InputError(f"allow_paths: {extra} does not exist")
@@ -499,6 +508,7 @@ def create_app(
         text_model=text_model,
         device=device,
         max_display_points=int(max_display_points),
+        entry_points=entry_points,
         poll_interval_s=float(poll_interval_s),
         allowed_paths=tuple(Path(p) for p in allow_paths),
     )

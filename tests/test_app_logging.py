@@ -5,20 +5,13 @@ INFO with the client's id."""
 from __future__ import annotations
 
 import logging
-import threading
 import time
-import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
-import msgspec
 import pytest
-import viser
 from fixtures.memory import make_entry
-from viser import _messages
-from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection, connect
+from fixtures.studio_client import Client, wait_for
 
 from grim.memory import MemoryStore, export_bundle
 from grim_studio.app import StudioApp, create_app
@@ -29,69 +22,6 @@ from grim_studio.panels.scene import ScenePanel
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples" / "scenes"
 SCENE = "mug_and_bowl"
-PROTOCOL = f"viser-v{viser.__version__}"
-
-
-def wait_for(pred: Callable[[], Any], what: str, timeout: float = 60.0) -> Any:
-    """Poll ``pred`` until it is truthy; fail naming ``what`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while not (value := pred()):
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.05)
-    return value
-
-
-class Client:
-    """A WebSocket client of the studio that sends what a browser sends (and reads, unread,
-    everything the server sends)."""
-
-    def __init__(self, app: StudioApp) -> None:
-        self.ws: ClientConnection = connect(
-            f"ws://127.0.0.1:{app.port}/",
-            subprotocols=[PROTOCOL],  # type: ignore[list-item]
-            open_timeout=10,
-            max_size=None,
-        )
-        self._reader = threading.Thread(target=self._drain, daemon=True)
-        self._reader.start()
-        # viser counts a client as connected on its first camera report, as a page sends it
-        self.send(
-            _messages.ViewerCameraMessage(
-                (1.0, 0.0, 0.0, 0.0), (0.5, -0.5, 0.5), 1.0, 0.01, 100.0, 900, 1400,
-                (0.0, 0.0, 0.0), (0.0, 0.0, 1.0),
-            )
-        )  # fmt: skip
-
-    def _drain(self) -> None:
-        try:
-            for _ in self.ws:
-                pass
-        except ConnectionClosed:
-            pass
-
-    def send(self, message: Any) -> None:
-        self.ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
-
-    def click(self, button: Any) -> None:
-        self.send(_messages.GuiUpdateMessage(button._impl.uuid, {"value": True}))
-
-    def set(self, handle: Any, value: Any) -> None:
-        self.send(_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value}))
-
-    def upload(self, button: Any, name: str, content: bytes) -> None:
-        transfer = str(uuid.uuid4())
-        src = button._impl.uuid
-        self.send(
-            _messages.FileTransferStartUpload(
-                src, transfer, name, "application/zip", 1, len(content)
-            )
-        )
-        self.send(_messages.FileTransferPart(src, transfer, 0, content))
-
-    def close(self) -> None:
-        self.ws.close()
-        self._reader.join(timeout=10)
 
 
 @pytest.fixture

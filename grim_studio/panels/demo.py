@@ -4,7 +4,10 @@ Arm the click mode and click the object: the click ray picks the nearest cloud p
 cursor (:func:`grim_studio.draw.pick_point`), a gripper appears there approaching along the
 inward surface normal (normals from :func:`grim.candidates.estimate_normals`, turned to face the
 camera), and a transform gizmo adjusts it. *Save as new entry* stores the scene object's cloud
-and features with the grasp (source ``expert_demo``); *Save correction* stores the grasp as a new
+and features with the grasp (source ``expert_demo``), thinned to the point budget of the shipped
+entries (:func:`grim.memory.thin_to_entry_budget`); its task is the short task a query names
+(:func:`grim.retrieve.task_from_query`: "pour", not "pour water from the mug"), filled in after
+each query and free to edit. *Save correction* stores the grasp as a new
 revision of the retrieved entry, mapped into that entry's frame with the alignment.
 
 An entry saved from one RGB-D view is partial: its provenance records the view and where the
@@ -30,7 +33,15 @@ import viser
 
 from grim.errors import InputError, RegistrationError
 from grim.gripper import DEFAULT_GRIPPER
-from grim.memory import EntryViews, MergedView, camera_direction, merge_view, with_views
+from grim.memory import (
+    EntryViews,
+    MergedView,
+    camera_direction,
+    merge_view,
+    thin_to_entry_budget,
+    with_views,
+)
+from grim.retrieve import task_from_query
 from grim.types import Grasp, MemoryEntry, RGBDView, utc_now
 from grim_studio.draw import (
     DEMO_COLOR,
@@ -99,6 +110,8 @@ class DemoPanel(Panel):
         self._scene_cloud: Any = None  # the cloud of the scene the fields were filled for
         self._saved_new_key: tuple[Any, ...] | None = None
         self._saved_correction_key: tuple[Any, ...] | None = None
+        self._task_from: str | None = None  # the query sentence the task was filled from
+        self._task_filled = ""  # the task it gave
         gui = services.client.gui
         cb = services.callback
         ro = services.read_only
@@ -126,6 +139,7 @@ class DemoPanel(Panel):
             "Depth past the surface (m)", -0.02, 0.04, 0.001, 0.0, visible=not ro
         )
         self.task = gui.add_text("Task", services.config.task, visible=not ro)
+        self.task_info = gui.add_markdown("", visible=False)
         self.object_name = gui.add_text("Object name", "", visible=not ro)
         self.save_new = gui.add_button(
             "Save as new entry", icon=viser.Icon.DEVICE_FLOPPY, disabled=True, visible=not ro
@@ -144,7 +158,7 @@ class DemoPanel(Panel):
         self.arm_button.on_click(cb(lambda _: self.set_armed(not self.armed)))
         self.width.on_update(cb(lambda _: self._redraw_gripper()))
         self.depth.on_update(cb(lambda _: self._apply_depth()))
-        self.task.on_update(cb(lambda _: self._update_save_buttons()))
+        self.task.on_update(cb(lambda _: self._task_changed()))
         self.object_name.on_update(cb(lambda _: self._object_name_changed()))
         self.save_new.on_click(cb(lambda _: self.save_as_new()))
         self.save_correction.on_click(cb(lambda _: self.save_as_correction()))
@@ -171,6 +185,8 @@ class DemoPanel(Panel):
                 if task or not first:
                     setv(self.task, task)  # the example scene's suggested task
             self._scene_cloud = scene.cloud
+            self._task_from = None
+            self.task_info.visible = False
         self._update_add_view()
 
     def view_state(self) -> dict[str, Any]:
@@ -200,11 +216,31 @@ class DemoPanel(Panel):
     def on_query_changed(self, query: QueryResult | None) -> None:
         self._update_correction()
         if query is not None:
-            setv(self.task, query.task)
             if query.entry is not None:
                 setv(self.object_name, query.entry.object_name)
+            if query.task != self._task_from:  # the same query again keeps what was typed
+                self._fill_task(query.task)
         if not self.services.read_only:
             self._list_entries()  # the retrieved entry is one a view could belong to
+
+    def _fill_task(self, sentence: str) -> None:
+        """Fill *Task* with the short task ``sentence`` names (the memory's own task names,
+        from its catalog) and say where it came from."""
+        known = self.services.memory.read(lambda st: st.catalog()).task_names()
+        task = task_from_query(sentence, known, str(self.object_name.value))
+        self._task_from, self._task_filled = sentence, task
+        setv(self.task, task)
+        kind = "a task of the memory" if task in known else "a new task"
+        self.task_info.content = (
+            f"Task `{task}` ({kind}) from your query “{sentence.strip()}”; edit it if the "
+            "grasp is for something else."
+        )
+        self.task_info.visible = not self.services.read_only
+
+    def _task_changed(self) -> None:
+        self._update_save_buttons()
+        if self.task.value.strip() != self._task_filled:  # typed over: the line is stale
+            self.task_info.visible = False
 
     def _update_correction(self) -> None:
         self._update_save_buttons()
@@ -440,14 +476,15 @@ class DemoPanel(Panel):
         task, obj = self._texts()
         scene = services.scene
         assert scene is not None
-        cloud = services.features.ensure()
+        full = services.features.ensure()
+        # the views are those of the object as seen (its whole cloud), then it is thinned
+        views = scene_views(scene, full.points)
+        cloud = thin_to_entry_budget(full, services.config.entry_points)
         enc = services.models.text_encoder()
         with services.models.lock:
             from grim.retrieve import entry_task_embedding
 
             emb = entry_task_embedding(task, obj, enc)
-
-        views = scene_views(scene, cloud.points)
         note = f"expert demonstration in GRIM Studio on scene {scene.name!r} ({utc_now()})"
 
         def add(store: object) -> MemoryEntry:
@@ -468,15 +505,18 @@ class DemoPanel(Panel):
         self.saved.append(saved)
         self._saved_new_key = key
         log.info(
-            "client %s: saved a new entry %s (%s, task %r)",
+            "client %s: saved a new entry %s (%s, task %r, %d of %d points)",
             services.client.client_id,
             saved.id,
             obj,
             task,
+            len(saved.cloud),
+            len(full),
         )
+        thinned = f" (thinned from {len(full):,})" if len(saved.cloud) < len(full) else ""
         services.notify(
             "Demonstration saved",
-            f"new entry {saved.id}: {obj} · {task} · {len(saved.cloud):,} points",
+            f"new entry {saved.id}: {obj} · {task} · {len(saved.cloud):,} points{thinned}",
             color="green",
             seconds=5,
         )
