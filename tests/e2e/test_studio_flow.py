@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from grim.memory import MemoryStore, import_bundle
+from grim.memory import DEFAULT_ENTRY_POINTS, MemoryStore, import_bundle
 from grim_studio.draw import pose_to_wxyz_position
 from grim_studio.panels.alignment import AlignmentPanel
 from grim_studio.panels.demo import DemoPanel
@@ -210,7 +210,8 @@ def test_query_step_teach_save_export_import_and_refuse(
     )
     on_disk = store.get(saved.id)
     assert on_disk.source == "expert_demo"
-    assert on_disk.cloud.features is not None and len(on_disk.cloud) == len(s.scene.object_cloud)
+    assert on_disk.cloud.features is not None  # thinned to the budget, like the shipped entries
+    assert len(on_disk.cloud) == DEFAULT_ENTRY_POINTS < len(s.scene.object_cloud)
     gap = float(np.linalg.norm(on_disk.grasp.pose[:3, 3] - clicked))
     assert gap < 0.01, (
         f"gripper centre {1e3 * gap:.1f} mm from the clicked point (moved {1e3 * moved:.1f} mm)"

@@ -12,7 +12,7 @@ import pytest
 from fixtures.scenes import write_scene_folder
 from fixtures.views import real_views
 
-from grim.memory import MemoryStore, entry_views
+from grim.memory import DEFAULT_ENTRY_POINTS, MemoryStore, entry_views
 from grim_studio.panels.demo import DemoPanel
 from grim_studio.panels.memory import MemoryPanel, row_label
 
@@ -68,6 +68,7 @@ def test_teach_on_one_view_then_add_a_second_view_of_the_same_mug(
     d.click("Save as new entry")
     wait_until(lambda: demo.saved, timeout=180, what="the demonstration to be saved")
     saved = demo.saved[-1]
+    assert len(saved.cloud) == DEFAULT_ENTRY_POINTS < len(s.scene.object_cloud)  # thinned
     d.wait_text("Partial entry")
     d.wait_text("the side facing away from the camera is missing")
     d.shot("partial-entry")
