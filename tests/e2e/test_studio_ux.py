@@ -154,11 +154,14 @@ def test_overlays_show_in_their_tabs_and_a_scene_change_clears_them(
     s = d.session
     query_panel = s.panel(QueryPanel)
     d.tab("Query")
-    d.fill("Task", "pour")
-    wait_until(lambda: query_panel.task.value == "pour", what="the typed task")
+    d.fill("Task", "pour water from the mug")
+    wait_until(lambda: query_panel.task.value == "pour water from the mug", what="the typed task")
     run_query(d)
     assert drawn(s, "/grasps") and drawn(s, "/memory")  # the Query tab shows the answer
     demo = place_teach_gripper(d)
+    # the Teach tab offers the short task the memory files entries under, and says why
+    wait_until(lambda: d.field("Task").input_value() == "pour", what="the short task in Teach")
+    d.wait_text("from your query “pour water from the mug”")
     width = float(demo.width.value)
     align, features = s.panel(AlignmentPanel), s.panel(FeaturesPanel)
     grasps, bundles = s.panel(GraspsPanel), s.panel(BundlesPanel)
