@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from fixtures import ROOT
 from fixtures.studio_client import Client, wait_for
 from scipy.spatial import cKDTree
 
@@ -21,7 +21,6 @@ from grim_studio.panels.demo import DemoPanel, view_camera
 from grim_studio.panels.query import QueryPanel
 from grim_studio.panels.scene import ScenePanel
 
-ROOT = Path(__file__).resolve().parents[1]
 SENTENCE = "pour water from the mug"
 
 
@@ -66,6 +65,15 @@ def taught(app: StudioApp) -> Iterator[tuple[Client, Any]]:
     client.close()
 
 
+def save_new(client: Client, demo: DemoPanel) -> Any:
+    """Press *Save as new entry* as the page does; the entry it saved."""
+    n_before = len(demo.saved)
+    wait_for(lambda: not demo.save_new.disabled, "the save button")
+    client.click(demo.save_new)
+    wait_for(lambda: len(demo.saved) > n_before, "the entry to be saved", timeout=120)
+    return demo.saved[-1]
+
+
 def test_a_query_fills_the_task_with_the_short_task_and_says_so(
     taught: tuple[Client, Any],
 ) -> None:
@@ -86,10 +94,7 @@ def test_a_saved_entry_holds_the_budget_with_each_point_s_own_colour_and_feature
     client.set(demo.object_name, "mug")
     wait_for(lambda: demo.object_name.value == "mug", "the object name")
     pose = demo.pose.copy()
-    n_before = len(demo.saved)
-    client.click(demo.save_new)
-    wait_for(lambda: len(demo.saved) > n_before, "the entry to be saved", timeout=120)
-    saved = demo.saved[-1]
+    saved = save_new(client, demo)
     full = s.features.ensure()  # the scene object's whole featurized cloud
     assert len(full) == len(s.scene.object_cloud) > 5 * DEFAULT_ENTRY_POINTS  # 9,583
 
@@ -122,9 +127,5 @@ def test_a_typed_task_is_saved_as_typed_and_the_same_query_keeps_it(
     wait_for(lambda: not demo.task_info.visible, "the stale line to hide")
     s.callback(s.set_query)(s.query)  # the same query again (e.g. another entry chosen)
     assert demo.task.value == "  drink  "
-    n_before = len(demo.saved)
-    wait_for(lambda: not demo.save_new.disabled, "the save button")
-    client.click(demo.save_new)
-    wait_for(lambda: len(demo.saved) > n_before, "the second entry to be saved", timeout=120)
-    entry = MemoryStore(app.config.memory_dir, create=False).get(demo.saved[-1].id)
+    entry = MemoryStore(app.config.memory_dir, create=False).get(save_new(client, demo).id)
     assert entry.task == "drink"

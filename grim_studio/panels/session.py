@@ -130,6 +130,7 @@ TABS: tuple[Tab, ...] = (
 class and tells each of every event. Six labels fit on one row of the widest control panel
 (eight wrapped onto two): the PCA colouring explains the alignment's feature cost, so it sits in
 Align; a bundle exports what the memory search finds, so it sits in Memory."""
+TAB_TITLES = tuple(t.title for t in TABS)
 
 
 class ClientSession:
@@ -140,7 +141,6 @@ class ClientSession:
         client: the viser client handle of the tab.
         lock: held while any callback of this tab runs.
         panels: the tab's panels, in the order of :data:`TABS`.
-        tab_titles: the labels of the page's tabs, in order.
         ready: ``True`` once the panels are built.
         notifications: every ``(title, body)`` shown in this tab (for tests).
     """
@@ -156,7 +156,6 @@ class ClientSession:
         self.closed = False
         self.notifications: list[tuple[str, str]] = []
         self._cloud_uploads: dict[str, int] = {}
-        self.tab_titles: tuple[str, ...] = tuple(t.title for t in TABS)
         self.active_tab: str = TABS[0].title
         """The tab in use: the one the page opened, or whose control was touched last (module doc)."""
         self._building: str | None = None
@@ -290,7 +289,7 @@ class ClientSession:
         for p in self.panels:
             p.restore_view(parked.panels.get(type(p).__name__, {}))
         self.restored = parked
-        if parked.active_tab in self.tab_titles:
+        if parked.active_tab in TAB_TITLES:
             self.use_tab(parked.active_tab)
             self.show_tab(parked.active_tab)
         self.notify(
@@ -327,8 +326,8 @@ class ClientSession:
         page a few lines of its own JavaScript (viser's ``RunJavascriptMessage``, which viser
         itself uses to load plotly) that activate the tab's label once it is drawn, as the Enter
         key does."""
-        if title not in self.tab_titles:
-            raise InputError(f"no tab {title!r} (tabs: {', '.join(self.tab_titles)})")
+        if title not in TAB_TITLES:
+            raise InputError(f"no tab {title!r} (tabs: {', '.join(TAB_TITLES)})")
         self._run_js(_SHOW_TAB_JS.replace("TITLE", json.dumps(title)))
 
     # ---- callbacks, notifications ----------------------------------------------------------
